@@ -1,0 +1,159 @@
+"""Continuous-discrete particle-filter belief (Section "Belief Space Model").
+
+Between measurements every particle follows the SDE with independent noise (Eq.
+BeliefDynamics, integrated by Euler-Maruyama); at a measurement the particles are weighted by
+the likelihood (Eq. Bayes, in log space) and resampled with the low-variance scheme, giving
+the discrete map Delta of Eq. hybridsys.  The belief also carries the per-particle history
+state ``xi`` (running minimum of the barrier h since the last measurement, Section "Belief
+Space Safety Filter") that the BCBF needs for its horizon guarantee.
+
+Impossible measurements
+-----------------------
+If every particle gives a measurement zero likelihood (all log-likelihoods -inf, e.g. a
+perfect binary sensor firing where no particle is), Bayes' rule is undefined.  The update is
+then *skipped*: the particles are kept as predicted, the history state is reset as after a
+normal update, and the event is counted in ``n_recoveries`` (and returned in `UpdateInfo`).
+This keeps the filter running and makes the event visible, rather than inventing particles.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import resampling
+from .conformal import localization_radius, min_samples
+from .errors import InvalidParameterError, NonFiniteError, require_finite
+from .problem import ReachAvoidProblem, em_step
+
+
+@dataclass(frozen=True)
+class UpdateInfo:
+    """What a measurement update did."""
+
+    ess: float            #: effective sample size of the weights before resampling
+    recovered: bool       #: True when the measurement was impossible and the update skipped
+    log_evidence: float   #: log mean likelihood of the measurement (-inf when recovered)
+
+
+class ParticleBelief:
+    """N equally weighted particles (after each resampling) plus the history state xi.
+
+    Parameters
+    ----------
+    problem : ReachAvoidProblem
+    particles : (N, n) array
+    rng : numpy Generator used for the process noise and the resampling offsets.
+    track_history : keep xi = running min of h (needed by the BCBF; costs one barrier
+        evaluation per propagation step).
+    """
+
+    def __init__(self, problem: ReachAvoidProblem, particles: np.ndarray,
+                 rng: np.random.Generator, *, track_history: bool = True):
+        X = np.array(particles, dtype=float, order="C")
+        if X.ndim != 2 or X.shape[1] != problem.n:
+            raise InvalidParameterError(
+                f"particles must have shape (N, {problem.n}), got {X.shape}")
+        if X.shape[0] < 1:
+            raise InvalidParameterError("a belief needs at least one particle")
+        require_finite("particles", X)
+        if not isinstance(rng, np.random.Generator):
+            raise InvalidParameterError("rng must be a numpy.random.Generator")
+        self.problem = problem
+        self.X = X
+        self.rng = rng
+        self.track_history = track_history
+        self.xi = problem.barrier(X) if track_history else np.full(X.shape[0], np.inf)
+        self.n_updates = 0
+        self.n_recoveries = 0
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def initial(cls, problem: ReachAvoidProblem, rng: np.random.Generator,
+                n_particles: int | None = None, *, track_history: bool = True) -> "ParticleBelief":
+        """The problem's initial belief with ``n_particles`` (default problem.n_particles).
+
+        Raises `InvalidParameterError` if N is too small for the conformal statements the
+        problem asks for (N >= (1 - delta)/delta for delta_l and delta_a_bar, Lemma 1).
+        """
+        N = int(problem.n_particles if n_particles is None else n_particles)
+        need = max(min_samples(problem.delta_l), min_samples(problem.delta_a_bar))
+        if N < need:
+            raise InvalidParameterError(
+                f"{N} particles are too few for {problem.name}: delta_l={problem.delta_l} and "
+                f"delta_a_bar={problem.delta_a_bar} need N >= {need} (Lemma 1)")
+        return cls(problem, problem.sample_initial(N, rng), rng, track_history=track_history)
+
+    def copy(self, rng: np.random.Generator | None = None) -> "ParticleBelief":
+        """An independent copy (same particles and history), optionally with another rng."""
+        b = ParticleBelief.__new__(ParticleBelief)
+        b.problem, b.X, b.xi = self.problem, self.X.copy(), self.xi.copy()
+        b.rng = self.rng if rng is None else rng
+        b.track_history = self.track_history
+        b.n_updates, b.n_recoveries = self.n_updates, self.n_recoveries
+        return b
+
+    # ------------------------------------------------------------------ verbs
+    def propagate(self, u, dt: float | None = None) -> None:
+        """Euler-Maruyama step of every particle under input u (Eq. BeliefDynamics)."""
+        u = np.asarray(u, dtype=float).reshape(self.problem.m)
+        require_finite("input u", u)
+        dt = self.problem.dt if dt is None else float(dt)
+        self.X = em_step(self.problem, self.X, u, dt, self.rng)
+        if self.track_history:
+            np.minimum(self.xi, self.problem.barrier(self.X), out=self.xi)
+
+    def update(self, z) -> UpdateInfo:
+        """Bayes weighting by p(z | x) in log space, then systematic resampling (Eq. Bayes)."""
+        z = np.asarray(z, dtype=float).ravel()
+        require_finite("measurement z", z)
+        ll = self.problem.log_likelihood(z, self.X)
+        if np.isnan(ll).any():
+            raise NonFiniteError(f"{self.problem.name}.log_likelihood returned NaN")
+        self.n_updates += 1
+        lmax = float(ll.max())
+        if lmax == -math.inf:
+            self.n_recoveries += 1
+            if self.track_history:
+                self.xi = self.problem.barrier(self.X)
+            return UpdateInfo(ess=0.0, recovered=True, log_evidence=-math.inf)
+        w = np.exp(ll - lmax)
+        sw = float(w.sum())
+        ess = sw * sw / float(np.dot(w, w))
+        idx = resampling.systematic(w, self.rng)
+        self.X = self.X[idx]
+        if self.track_history:
+            self.xi = self.problem.barrier(self.X)
+        return UpdateInfo(ess=ess, recovered=False,
+                          log_evidence=lmax + math.log(sw / w.shape[0]))
+
+    # ------------------------------------------------------------------ summaries
+    @property
+    def N(self) -> int:
+        return self.X.shape[0]
+
+    @property
+    def mean(self) -> np.ndarray:
+        return self.X.mean(axis=0)
+
+    @property
+    def cov(self) -> np.ndarray:
+        return np.atleast_2d(np.cov(self.X, rowvar=False))
+
+    def localization_radius(self) -> float:
+        """eps_hat(b) over the problem's localisation coordinates."""
+        return localization_radius(self.X, self.problem.delta_l, self.problem.loc_dims, strict=False)
+
+    def uncertainty(self) -> float:
+        """R_eps(b) = eps_hat(b) - eps."""
+        return self.localization_radius() - self.problem.eps
+
+    def in_goal_set(self) -> bool:
+        """b in S_b: R_eps(b) <= 0 and goal_margin(mean) >= eps."""
+        if self.uncertainty() > 0:
+            return False
+        return bool(self.problem.goal_margin(self.mean[None])[0] >= self.problem.eps)
+
+    def __repr__(self) -> str:
+        return f"ParticleBelief({self.problem.name}, N={self.N}, mean={np.round(self.mean, 3)})"

@@ -1,0 +1,627 @@
+"""Exact, fast solver of the safety-filter QP of the belief CBF (Eq. ConformalQP, Algorithm 1).
+
+Algorithm 1 of the paper (``../shared/paper/reach_avoid_belief_control.tex``, "Horizon BCBF
+Safety Filter") ends by solving the QP of Eq. ConformalQP: stay as close as possible to the
+information-gathering input ``u^IG`` while every one of the top-``p`` particles satisfies its
+stochastic RCBF condition.  Each particle contributes one linear row, so with ``u_nom = u^IG``
+
+    min_u ||u - u_nom||^2   s.t.   A u <= b   (p rows),   lo <= u <= hi   (the input set U).
+
+``p`` is the conformal rank ``ceil((N+1)(1-delta_a))``, i.e. up to the number of particles
+(8000 on the space platform), and the filter runs at up to 50 Hz; the input has m = 1 or 2
+components in every environment of the paper.  The solver is therefore specialised:
+
+* **m = 1**: closed form.  Each row is a half-line ``u <= b_i/a_i`` or ``u >= b_i/a_i``;
+  intersect them with the box and clip ``u_nom`` to the interval (empty -> infeasible).
+* **m = 2**: a compiled (numba) *working-set cutting-plane* method, exact up to rounding.
+  The optimum of a 2-D projection onto a polygon is ``u_nom``, the projection of ``u_nom`` onto
+  one constraint line, or the intersection of two lines (box edges counted as rows).  Start at
+  the projection of ``u_nom`` onto the box with the clipped bounds as working set ``W`` (at most
+  two rows, the optimum of the QP restricted to ``W``).  Repeatedly scan all rows for the most
+  violated one in normalised distance ``(A_i u - b_i)/||A_i||``; if none is violated (up to a
+  relative tolerance of 2e-12) the iterate is optimal for the full problem, because it is
+  optimal for a subset of the constraints and feasible for all.  Otherwise solve the QP on the
+  at most three rows ``W + {j}`` exactly by enumerating its candidates (three line
+  projections, three pairwise vertices; the feasible one of least cost is the optimum) and keep
+  as new ``W`` only the one or two rows that define the new iterate.  The cost strictly
+  increases at every step (the old iterate is the unique optimum of the relaxation and is cut
+  off), so no working set repeats and the method terminates; in practice it takes 2-6 scans of
+  the ``p`` rows, i.e. O(p) work, no O(p^2).  If the three-row sub-QP has no feasible
+  candidate, those three rows are a certificate that the whole problem is infeasible.
+  A (never observed) iteration limit or non-finite iterate hands the problem to daqp.
+* **m >= 3**: the dual active-set solver ``daqp`` on row-normalised data.
+
+Why not a generic solver: ``../shared/notes/measurements.md`` measured this exact problem.
+proxsuite returned "solved" with answers off by 0.4-0.6 at its default tolerance and OSQP hit
+its iteration limit at p = 10k with errors near 1e-2, so first-order / proximal methods are
+unfit for a safety filter; daqp and quadprog are exact (agree to 1e-15) but 2-10x slower than
+the compiled 2-D method (37/58/288 us for daqp vs 6/20/192 us at p = 100/1k/10k, matrices
+built per call), and a Python prefilter around them does not help.
+
+Infeasibility (the condition of Theorem BCBFQP fails) is an expected outcome, returned as
+``status="infeasible"`` with a documented fallback input, never raised.  See
+`solve_safety_qp` for the exact definition of the fallback.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from ..errors import BeliefCertError, InvalidParameterError, NonFiniteError, require_finite
+
+__all__ = ["QPSolution", "solve_safety_qp"]
+
+# --- tolerances -------------------------------------------------------------------------
+#: feasibility tolerance of the 2-D sub-QPs, a normalised distance relative to 1 + |u|_inf;
+#: the outer scan treats a row as violated above twice this value.
+FEAS_TOL = 1e-12
+#: a row counts as active when |A_i u - b_i| <= ACTIVE_TOL * ||A_i|| * (1 + |u|_inf).
+ACTIVE_TOL = 1e-9
+#: a row with ||A_i|| <= ZERO_ROW_TOL * max_j ||A_j|| (or exactly 0) is a "zero row".
+ZERO_ROW_TOL = 1e-13
+#: two unit normals with |sin(angle)| below this are treated as parallel (no vertex).
+PARALLEL_TOL = 1e-14
+#: relative slack added to the least worst violation when polishing the infeasible fallback.
+FALLBACK_SLACK = 1e-9
+#: iteration cap of the 2-D working-set loop (never reached in tests; then daqp takes over).
+MAX_ITER_2D = 500
+
+# kernel exit codes
+_OPTIMAL = 0        # optimal
+_INFEASIBLE = 1     # geometric certificate: a sub-QP of <= 3 rows (or the 1-D interval) empty
+_ZERO_ROW_BAD = 2   # only zero rows with b_i < 0 are violated; u solves the QP without them
+_HAND_OVER = 3      # iteration cap or non-finite iterate: solve with daqp instead
+_NONFINITE = 4      # NaN or inf in the input
+_BAD_BOX = 5        # lo > hi somewhere
+
+_BIG = 1.7976931348623157e308
+
+
+@dataclass(frozen=True)
+class QPSolution:
+    """Result of `solve_safety_qp`.
+
+    Attributes
+    ----------
+    u : (m,) the returned input: the optimum, or the fallback when infeasible.
+    status : ``"optimal"`` or ``"infeasible"`` (then ``u`` is the fallback of `solve_safety_qp`).
+    active : number of rows of ``A u <= b`` (box excluded) active at ``u``, i.e. with
+        ``|A_i u - b_i| <= 1e-9 * ||A_i|| * (1 + |u|_inf)``; zero rows never count.
+    max_violation : ``max(0, max_i (A_i u - b_i))`` at the returned ``u`` (raw units; 0 if p = 0).
+    modified : whether ``u`` differs from ``u_nom`` (clipping ``u_nom`` to the box counts).
+    """
+
+    u: np.ndarray
+    status: str
+    active: int
+    max_violation: float
+    modified: bool
+
+
+# ======================================================================================
+# compiled kernels (all arguments are always passed positionally: leaving out default
+# arguments of a jitted function costs ~200 us per call, see measurements.md)
+# ======================================================================================
+
+@numba.njit(cache=True)
+def _check_vectors(u_nom, lo, hi):
+    m = u_nom.shape[0]
+    chk = 0.0
+    for k in range(m):
+        chk += (u_nom[k] - u_nom[k]) + (lo[k] - lo[k]) + (hi[k] - hi[k])
+    if chk != 0.0:          # NaN when any entry is NaN or inf
+        return _NONFINITE
+    for k in range(m):
+        if lo[k] > hi[k]:
+            return _BAD_BOX
+    return _OPTIMAL
+
+
+@numba.njit(cache=True)
+def _final_pass(A, b, inv, x0, x1, m2):
+    """Raw max residual and number of active rows at (x0, x1) (x1 ignored when m2 is False)."""
+    p = A.shape[0]
+    rmax = 0.0
+    active = 0
+    act = ACTIVE_TOL * (1.0 + max(abs(x0), abs(x1)))
+    for i in range(p):
+        if m2:
+            r = A[i, 0] * x0 + A[i, 1] * x1 - b[i]
+        else:
+            r = A[i, 0] * x0 - b[i]
+        if r > rmax:
+            rmax = r
+        if inv[i] > 0.0 and abs(r) * inv[i] <= act:
+            active += 1
+    return rmax, active
+
+
+@numba.njit(cache=True)
+def _qp1_kernel(A, b, u_nom, lo, hi):
+    """m = 1 closed form.  Returns (u, code, active, max_violation)."""
+    code = _check_vectors(u_nom, lo, hi)
+    if code != _OPTIMAL:
+        return 0.0, code, 0, 0.0
+    p = A.shape[0]
+    chk = 0.0
+    amax = 0.0
+    for i in range(p):
+        a = A[i, 0]
+        chk += (a - a) + (b[i] - b[i])
+        if abs(a) > amax:
+            amax = abs(a)
+    if chk != 0.0:
+        return 0.0, _NONFINITE, 0, 0.0
+    thr = ZERO_ROW_TOL * amax
+    inv = np.empty(p)
+    upper_rows = np.inf     # rows a > 0:  u <= b/a
+    lower_rows = -np.inf    # rows a < 0:  u >= b/a
+    zero_bad = False
+    for i in range(p):
+        a = A[i, 0]
+        if abs(a) <= thr or a == 0.0:
+            inv[i] = 0.0
+            if b[i] < 0.0:
+                zero_bad = True
+            continue
+        inv[i] = 1.0 / abs(a)
+        q = b[i] / a
+        if a > 0.0:
+            if q < upper_rows:
+                upper_rows = q
+        elif q > lower_rows:
+            lower_rows = q
+    lower = max(lo[0], lower_rows)
+    upper = min(hi[0], upper_rows)
+    tol = 2.0 * FEAS_TOL * (1.0 + max(abs(lower), abs(upper)))
+    if lower <= upper:
+        u = min(max(u_nom[0], lower), upper)
+        code = _OPTIMAL
+    elif lower - upper <= tol:
+        u = 0.5 * (lower + upper)
+        code = _OPTIMAL
+    else:
+        # fallback: minimise max(u - upper_rows, lower_rows - u) over [lo, hi]
+        if upper_rows < np.inf and lower_rows > -np.inf:
+            u = 0.5 * (lower_rows + upper_rows)
+        elif upper_rows < np.inf:
+            u = lo[0]
+        else:
+            u = hi[0]
+        u = min(max(u, lo[0]), hi[0])
+        code = _INFEASIBLE
+    if zero_bad and code == _OPTIMAL:
+        code = _ZERO_ROW_BAD
+    rmax, active = _final_pass(A, b, inv, u, 0.0, False)
+    if zero_bad:
+        for i in range(p):
+            if inv[i] == 0.0 and -b[i] > rmax:
+                rmax = -b[i]
+    return u, code, active, rmax
+
+
+@numba.njit(cache=True)
+def _row(A, b, inv, p, k, lo, hi):
+    """Normalised row k as (a0, a1, c) with a.u <= c; k >= p are the 4 box rows."""
+    if k < p:
+        w = inv[k]
+        return A[k, 0] * w, A[k, 1] * w, b[k] * w
+    j = k - p
+    if j == 0:
+        return 1.0, 0.0, hi[0]
+    if j == 1:
+        return -1.0, 0.0, -lo[0]
+    if j == 2:
+        return 0.0, 1.0, hi[1]
+    return 0.0, -1.0, -lo[1]
+
+
+@numba.njit(cache=True)
+def _sub_qp(wa0, wa1, wc, nw, un0, un1):
+    """Exact projection of u_nom onto <= 3 half-planes by candidate enumeration.
+
+    Returns (found, y0, y1, mask) where mask is a bit set of the rows defining y.
+    """
+    best = np.inf
+    by0 = un0
+    by1 = un1
+    mask = 0
+    # projections onto one line (only rows violated by u_nom: multiplier d > 0)
+    for s in range(nw):
+        d = wa0[s] * un0 + wa1[s] * un1 - wc[s]
+        if d <= 0.0:
+            continue
+        obj = d * d
+        if obj >= best:
+            continue
+        y0 = un0 - d * wa0[s]
+        y1 = un1 - d * wa1[s]
+        tol = FEAS_TOL * (1.0 + max(abs(y0), abs(y1)))
+        ok = True
+        for t in range(nw):
+            if t != s and wa0[t] * y0 + wa1[t] * y1 - wc[t] > tol:
+                ok = False
+                break
+        if ok:
+            best = obj
+            by0 = y0
+            by1 = y1
+            mask = 1 << s
+    # vertices of two non-parallel lines
+    for s in range(nw):
+        for t in range(s + 1, nw):
+            det = wa0[s] * wa1[t] - wa1[s] * wa0[t]
+            if abs(det) <= PARALLEL_TOL:
+                continue
+            y0 = (wc[s] * wa1[t] - wa1[s] * wc[t]) / det
+            y1 = (wa0[s] * wc[t] - wc[s] * wa0[t]) / det
+            obj = (y0 - un0) ** 2 + (y1 - un1) ** 2
+            if obj >= best:
+                continue
+            tol = FEAS_TOL * (1.0 + max(abs(y0), abs(y1)))
+            ok = True
+            for q in range(nw):
+                if q != s and q != t and wa0[q] * y0 + wa1[q] * y1 - wc[q] > tol:
+                    ok = False
+                    break
+            if ok:
+                best = obj
+                by0 = y0
+                by1 = y1
+                mask = (1 << s) | (1 << t)
+    return best < np.inf, by0, by1, mask
+
+
+@numba.njit(cache=True)
+def _qp2_kernel(A, b, u_nom, lo, hi, max_iter):
+    """m = 2 working-set cutting-plane method.  Returns (u0, u1, code, active, max_viol, iters)."""
+    code = _check_vectors(u_nom, lo, hi)
+    if code != _OPTIMAL:
+        return 0.0, 0.0, code, 0, 0.0, 0
+    p = A.shape[0]
+    # pass 1: finiteness, row norms, largest norm
+    inv = np.empty(p)
+    chk = 0.0
+    nmax = 0.0
+    for i in range(p):
+        a0 = A[i, 0]
+        a1 = A[i, 1]
+        chk += (a0 - a0) + (a1 - a1) + (b[i] - b[i])
+        n = math.sqrt(a0 * a0 + a1 * a1)
+        inv[i] = n
+        if n > nmax:
+            nmax = n
+    if chk != 0.0:
+        return 0.0, 0.0, _NONFINITE, 0, 0.0, 0
+    if nmax > 1e150 or (nmax < 1e-150 and nmax > 0.0):   # squares over/underflowed
+        nmax = 0.0
+        for i in range(p):
+            n = math.hypot(A[i, 0], A[i, 1])
+            inv[i] = n
+            if n > nmax:
+                nmax = n
+    # pass 2: inverse norms; zero rows get 0 and are ignored by the scans
+    thr = ZERO_ROW_TOL * nmax
+    zero_bad = False
+    for i in range(p):
+        n = inv[i]
+        if n <= thr or n == 0.0:
+            inv[i] = 0.0
+            if b[i] < 0.0:
+                zero_bad = True
+        else:
+            inv[i] = 1.0 / n
+
+    un0 = u_nom[0]
+    un1 = u_nom[1]
+    wa0 = np.empty(3)
+    wa1 = np.empty(3)
+    wc = np.empty(3)
+    widx = np.empty(3, dtype=np.int64)
+    nw = 0
+    # start: projection onto the box; the clipped bounds are the working set
+    x0 = un0
+    x1 = un1
+    if un0 > hi[0]:
+        x0 = hi[0]
+        widx[nw] = p + 0
+        nw += 1
+    elif un0 < lo[0]:
+        x0 = lo[0]
+        widx[nw] = p + 1
+        nw += 1
+    if un1 > hi[1]:
+        x1 = hi[1]
+        widx[nw] = p + 2
+        nw += 1
+    elif un1 < lo[1]:
+        x1 = lo[1]
+        widx[nw] = p + 3
+        nw += 1
+    for k in range(nw):
+        wa0[k], wa1[k], wc[k] = _row(A, b, inv, p, widx[k], lo, hi)
+
+    code = _HAND_OVER
+    it = 0
+    while it < max_iter:
+        it += 1
+        # scan: most violated row in normalised distance
+        vbest = -np.inf
+        jbest = -1
+        for i in range(p):
+            v = (A[i, 0] * x0 + A[i, 1] * x1 - b[i]) * inv[i]
+            if v > vbest:
+                vbest = v
+                jbest = i
+        v = x0 - hi[0]
+        if v > vbest:
+            vbest = v
+            jbest = p
+        v = lo[0] - x0
+        if v > vbest:
+            vbest = v
+            jbest = p + 1
+        v = x1 - hi[1]
+        if v > vbest:
+            vbest = v
+            jbest = p + 2
+        v = lo[1] - x1
+        if v > vbest:
+            vbest = v
+            jbest = p + 3
+        if vbest <= 2.0 * FEAS_TOL * (1.0 + max(abs(x0), abs(x1))):
+            code = _OPTIMAL
+            break
+        widx[nw] = jbest
+        wa0[nw], wa1[nw], wc[nw] = _row(A, b, inv, p, jbest, lo, hi)
+        nw += 1
+        found, y0, y1, mask = _sub_qp(wa0, wa1, wc, nw, un0, un1)
+        if not found:
+            code = _INFEASIBLE
+            break
+        if not (abs(y0) <= _BIG and abs(y1) <= _BIG):
+            code = _HAND_OVER
+            break
+        x0 = y0
+        x1 = y1
+        k = 0
+        for s in range(nw):
+            if mask & (1 << s):
+                widx[k] = widx[s]
+                wa0[k] = wa0[s]
+                wa1[k] = wa1[s]
+                wc[k] = wc[s]
+                k += 1
+        nw = k
+    if code == _OPTIMAL and zero_bad:
+        code = _ZERO_ROW_BAD
+    if code == _OPTIMAL and nw == 0:     # u_nom was feasible: return it exactly
+        x0 = un0
+        x1 = un1
+    rmax, active = _final_pass(A, b, inv, x0, x1, True)
+    if zero_bad:
+        for i in range(p):
+            if inv[i] == 0.0 and -b[i] > rmax:
+                rmax = -b[i]
+    return x0, x1, code, active, rmax, it
+
+
+# ======================================================================================
+# Python layer
+# ======================================================================================
+
+def _as_vector(name: str, value, m: int) -> np.ndarray:
+    v = np.asarray(value, dtype=np.float64)
+    if v.ndim == 0:
+        v = np.full(m, float(v))
+    elif v.shape != (m,):
+        raise InvalidParameterError(f"{name} must have shape ({m},), got {v.shape}")
+    return v if v.flags.c_contiguous else np.ascontiguousarray(v)
+
+
+def _prepare(A, b, u_nom, lo, hi):
+    u_nom = np.asarray(u_nom, dtype=np.float64)
+    if u_nom.ndim == 0:
+        u_nom = u_nom.reshape(1)
+    if u_nom.ndim != 1 or u_nom.shape[0] < 1:
+        raise InvalidParameterError(f"u_nom must be a non-empty vector, got shape {u_nom.shape}")
+    m = u_nom.shape[0]
+    A = np.asarray(A, dtype=np.float64)
+    if A.size == 0:
+        A = A.reshape(0, m)
+    if A.ndim != 2 or A.shape[1] != m:
+        raise InvalidParameterError(f"A must have shape (p, {m}) to match u_nom, got {A.shape}")
+    if not A.flags.c_contiguous:
+        A = np.ascontiguousarray(A)
+    b = np.asarray(b, dtype=np.float64)
+    if b.ndim != 1 or b.shape[0] != A.shape[0]:
+        raise InvalidParameterError(f"b must have shape ({A.shape[0]},) to match A, got {b.shape}")
+    if not b.flags.c_contiguous:
+        b = np.ascontiguousarray(b)
+    if not u_nom.flags.c_contiguous:
+        u_nom = np.ascontiguousarray(u_nom)
+    return A, b, u_nom, _as_vector("lo", lo, m), _as_vector("hi", hi, m)
+
+
+def _raise_input_error(code, A, b, u_nom, lo, hi):
+    if code == _NONFINITE:
+        for name, arr in (("A", A), ("b", b), ("u_nom", u_nom), ("lo", lo), ("hi", hi)):
+            require_finite(name, arr)
+        raise NonFiniteError("input holds non-finite values")  # pragma: no cover
+    bad = np.flatnonzero(lo > hi)
+    raise InvalidParameterError(
+        f"lo > hi in component(s) {bad.tolist()}: lo={lo[bad].tolist()}, hi={hi[bad].tolist()}")
+
+
+def _metrics(A, b, u):
+    """(active, max_violation) at u by the definitions of `QPSolution` (numpy version)."""
+    if A.shape[0] == 0:
+        return 0, 0.0
+    r = A @ u - b
+    norms = np.sqrt(np.einsum("ij,ij->i", A, A))
+    nz = norms > ZERO_ROW_TOL * norms.max()
+    act = np.abs(r) <= ACTIVE_TOL * norms * (1.0 + np.abs(u).max())
+    return int(np.count_nonzero(act & nz)), float(max(0.0, r.max()))
+
+
+def _normalised_rows(A, b):
+    """Row-normalised (A_hat, b_hat) of the non-zero rows and whether a zero row has b < 0."""
+    if A.shape[0] == 0:
+        return A, b, False
+    norms = np.sqrt(np.einsum("ij,ij->i", A, A))
+    nz = (norms > ZERO_ROW_TOL * norms.max()) & (norms > 0.0)
+    zero_bad = bool(np.any(~nz & (b < 0.0)))
+    n = norms[nz]
+    return A[nz] / n[:, None], b[nz] / n, zero_bad
+
+
+def _daqp(Ah, bh, u_nom, lo, hi):
+    """daqp on min 1/2 u'u - u_nom'u, lo <= u <= hi, Ah u <= bh.  Returns (x, exitflag)."""
+    import daqp
+
+    m = u_nom.shape[0]
+    p = Ah.shape[0]
+    H = np.eye(m)
+    f = -u_nom
+    bupper = np.concatenate([hi, bh])
+    blower = np.concatenate([lo, np.full(p, -np.inf)])
+    sense = np.zeros(m + p, dtype=np.intc)
+    x, _fval, flag, _info = daqp.solve(H, f, np.ascontiguousarray(Ah), bupper, blower, sense)
+    return np.asarray(x, dtype=np.float64), int(flag)
+
+
+def _least_violation(Ah, bh, lo, hi):
+    """min_{lo<=u<=hi} max_i (Ah_i u - bh_i) by LP (scipy/HiGHS).  Returns (t*, u*)."""
+    from scipy.optimize import linprog
+
+    p, m = Ah.shape
+    c = np.zeros(m + 1)
+    c[m] = 1.0
+    A_ub = np.hstack([Ah, -np.ones((p, 1))])
+    bounds = [(float(lo[k]), float(hi[k])) for k in range(m)] + [(None, None)]
+    res = linprog(c, A_ub=A_ub, b_ub=bh, bounds=bounds, method="highs")
+    if res.status != 0:  # pragma: no cover - the LP is always feasible and bounded
+        raise BeliefCertError(f"least-violation LP failed: {res.message}")
+    return float(res.x[m]), np.asarray(res.x[:m], dtype=np.float64)
+
+
+def _project(Ah, bh, u_nom, lo, hi):
+    """Exact projection of u_nom onto {Ah u <= bh, box}; (u, optimal?) via our kernels/daqp."""
+    m = u_nom.shape[0]
+    if m == 1:
+        u, code, _, _ = _qp1_kernel(Ah, bh, u_nom, lo, hi)
+        return np.array([u]), code == _OPTIMAL
+    if m == 2:
+        u0, u1, code, _, _, _ = _qp2_kernel(Ah, bh, u_nom, lo, hi, MAX_ITER_2D)
+        if code == _OPTIMAL:
+            return np.array([u0, u1]), True
+        if code == _INFEASIBLE:
+            return np.array([u0, u1]), False
+    x, flag = _daqp(Ah, bh, u_nom, lo, hi)
+    return x, flag in (1, 2)
+
+
+def _fallback(A, b, u_nom, lo, hi):
+    """The infeasible-case input (see `solve_safety_qp`).  Returns (u, really_infeasible)."""
+    Ah, bh, zero_bad = _normalised_rows(A, b)
+    if Ah.shape[0] == 0:
+        return np.clip(u_nom, lo, hi), True
+    t_star, u_lp = _least_violation(Ah, bh, lo, hi)
+    scale = 1.0 + float(max(np.abs(lo).max(), np.abs(hi).max()))
+    if t_star <= 2.0 * FEAS_TOL * scale:
+        # the polygon is not empty after all (rounding at the tolerance): project onto it
+        u, ok = _project(Ah, bh + max(t_star, 0.0), u_nom, lo, hi)
+        return (u if ok else u_lp), zero_bad
+    relax = t_star + FALLBACK_SLACK * (1.0 + abs(t_star))
+    u, ok = _project(Ah, bh + relax, u_nom, lo, hi)
+    return (u if ok else u_lp), True
+
+
+def _solve_general(A, b, u_nom, lo, hi):
+    """m >= 3 (and the 2-D hand-over): daqp on row-normalised data."""
+    if not (np.isfinite(A).all() and np.isfinite(b).all() and np.isfinite(u_nom).all()
+            and np.isfinite(lo).all() and np.isfinite(hi).all()):
+        _raise_input_error(_NONFINITE, A, b, u_nom, lo, hi)
+    if np.any(lo > hi):
+        _raise_input_error(_BAD_BOX, A, b, u_nom, lo, hi)
+    Ah, bh, zero_bad = _normalised_rows(A, b)
+    x, flag = _daqp(Ah, bh, u_nom, lo, hi)
+    if flag in (1, 2):          # DAQP_EXIT_OPTIMAL, DAQP_EXIT_SOFT_OPTIMAL
+        return x, ("infeasible" if zero_bad else "optimal")
+    if flag == -1:              # DAQP_EXIT_INFEASIBLE
+        u, infeasible = _fallback(A, b, u_nom, lo, hi)
+        return u, ("infeasible" if infeasible else "optimal")
+    # -2 cycle, -3 unbounded, -4 iteration limit, ...: not expected for a projection
+    raise BeliefCertError(f"daqp failed on the safety QP with exit flag {flag}")
+
+
+def _solution(A, b, u, u_nom, status, active=None, max_violation=None):
+    if active is None:
+        active, max_violation = _metrics(A, b, u)
+    return QPSolution(u=u, status=status, active=int(active),
+                      max_violation=float(max(0.0, max_violation)),
+                      modified=bool(np.any(u != u_nom)))
+
+
+def solve_safety_qp(A, b, u_nom, lo, hi) -> QPSolution:
+    """Solve the BCBF safety-filter QP of Eq. ConformalQP (last step of Algorithm 1) exactly.
+
+        min_u ||u - u_nom||^2   s.t.   A u <= b,   lo <= u <= hi
+
+    Parameters
+    ----------
+    A : (p, m) float array, one row per top-p particle (p may be 0).
+    b : (p,) right-hand sides.
+    u_nom : (m,) nominal input (the BCLF / information-gathering input ``u^IG``).
+    lo, hi : (m,) box of admissible inputs (scalars are broadcast); ``lo <= hi`` required.
+
+    Returns
+    -------
+    `QPSolution`.  ``status="optimal"``: ``u`` is the exact minimiser (it agrees with
+    quadprog/daqp to ~1e-12; rows are satisfied up to 2e-12 * ||A_i|| * (1 + |u|_inf)).  If
+    ``u_nom`` is feasible it is returned unchanged and ``modified`` is False.
+
+    ``status="infeasible"`` (the polygon ``{A u <= b}`` misses the box): ``u`` is the
+    *least-violation fallback*: the point of the box minimising the worst normalised violation
+    ``max_i (A_i u - b_i)/||A_i||`` (a distance) -- found by a small LP (scipy/HiGHS; closed
+    form for m = 1) -- and among those minimisers (up to a relative slack of 1e-9) the one
+    closest to ``u_nom``, obtained by re-solving the projection with every row relaxed by the
+    least worst violation.  Zero rows (``||A_i|| ~ 0``) are trivially satisfied when
+    ``b_i >= 0``; one with ``b_i < 0`` makes the problem infeasible for every ``u``, and it is
+    left out of the fallback (so ``u`` then solves the QP of the remaining rows).
+
+    Method: closed form for m = 1, a compiled working-set cutting-plane method for m = 2,
+    daqp for m >= 3; see the module docstring.
+
+    Raises
+    ------
+    InvalidParameterError (a ValueError) on shape mismatch or ``lo > hi``;
+    NonFiniteError (a ValueError) on NaN/inf in any input.
+    """
+    A, b, u_nom, lo, hi = _prepare(A, b, u_nom, lo, hi)
+    m = u_nom.shape[0]
+    if m == 2:
+        u0, u1, code, active, rmax, _ = _qp2_kernel(A, b, u_nom, lo, hi, MAX_ITER_2D)
+        if code == _OPTIMAL or code == _ZERO_ROW_BAD:
+            u = np.array([u0, u1])
+            status = "optimal" if code == _OPTIMAL else "infeasible"
+            return QPSolution(u, status, active, rmax, bool(u0 != u_nom[0] or u1 != u_nom[1]))
+        if code >= _NONFINITE:
+            _raise_input_error(code, A, b, u_nom, lo, hi)
+        if code == _INFEASIBLE:
+            u, infeasible = _fallback(A, b, u_nom, lo, hi)
+            return _solution(A, b, u, u_nom, "infeasible" if infeasible else "optimal")
+        u, status = _solve_general(A, b, u_nom, lo, hi)      # _HAND_OVER
+        return _solution(A, b, u, u_nom, status)
+    if m == 1:
+        u1d, code, active, rmax = _qp1_kernel(A, b, u_nom, lo, hi)
+        if code >= _NONFINITE:
+            _raise_input_error(code, A, b, u_nom, lo, hi)
+        u = np.array([u1d])
+        status = "optimal" if code == _OPTIMAL else "infeasible"
+        return QPSolution(u, status, active, rmax, bool(u1d != u_nom[0]))
+    u, status = _solve_general(A, b, u_nom, lo, hi)
+    return _solution(A, b, u, u_nom, status)

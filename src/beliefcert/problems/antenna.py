@@ -1,0 +1,132 @@
+"""Constrained Antenna (Section "Simulation Setup"; constants from the authors' baselines).
+
+2-D single integrator ``dx = u dt + 0.04 dW``; range measurement to the antenna at
+``a = (0, 0.8)``: ``z ~ N(||p - a||, sigma^2)`` with ``sigma = ||p - a|| + 1e-4`` (noise grows
+with distance, so the belief becomes ring-shaped and highly non-Gaussian); goal disc centre
+(1.8, 0) radius 0.2; avoid set ``x >= 1 and |y| >= 0.3`` (a wall with a corridor |y| < 0.3
+that leads to the goal); ``x0 ~ U([-1, 1]^2)``.
+
+Barrier: the smooth over-approximation of the avoid set with the smooth min / max operators
+of Molnar & Ames (see `beliefcert.geometry`):
+``h = smax(1 - x, smin(0.3 - y, 0.3 + y))`` with sharpness k; since both operators
+under-estimate the exact max/min, ``h <= h_exact`` and ``{h < 0}`` contains the avoid set.
+
+Choices the paper leaves open: 5 Hz measurements (as Lightdark), dt = 0.02, speed 1 m/s per
+axis (the MCTS moves are steps of 0.1 per 0.1 s), eps = 0.1 (the ball must fit the goal disc
+of radius 0.2), delta_l = 0.01, horizon 10 s (as the MCTS runs: 100 steps of 0.1 s), N = 1000, smooth-operator sharpness k = 20.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .. import geometry as geo
+from ._common import arr, const, eight_directions, gaussian_loglik, uniform_box
+
+
+@dataclass(frozen=True, eq=False)
+class Antenna:
+    name: str = "antenna"
+    n: int = 2
+    m: int = 2
+    dt: float = 0.02
+    meas_period: float = 0.2
+    ig_period: float = 0.2
+    horizon: float = 10.0
+    n_particles: int = 1000
+    process_noise: float = 0.04
+    antenna_x: float = 0.0
+    antenna_y: float = 0.8
+    noise_floor: float = 1e-4
+    wall_x: float = 1.0               #: the avoid set starts at x >= wall_x ...
+    corridor_half: float = 0.3        #: ... outside the corridor |y| < corridor_half
+    goal_x: float = 1.8
+    goal_y: float = 0.0
+    goal_radius: float = 0.2
+    smooth_k: float = 20.0
+    eps: float = 0.1
+    delta_l: float = 0.01
+    delta_a_bar: float = 0.01
+    speed: float = 1.0
+    ref_gain: float = 1.0
+    u_low: np.ndarray = field(default_factory=lambda: arr(-1.0, -1.0))
+    u_high: np.ndarray = field(default_factory=lambda: arr(1.0, 1.0))
+    bounds: np.ndarray = field(default_factory=lambda: const([[-1.5, 2.5], [-1.5, 1.5]]))
+    loc_dims: tuple = (0, 1)
+    goal_center: np.ndarray = field(default_factory=lambda: arr(1.8, 0.0))
+    ig_actions: np.ndarray = field(default_factory=lambda: eight_directions(1.0))
+
+    def __post_init__(self):
+        s = self.speed
+        object.__setattr__(self, "u_low", arr(-s, -s))
+        object.__setattr__(self, "u_high", arr(s, s))
+        object.__setattr__(self, "goal_center", arr(self.goal_x, self.goal_y))
+        object.__setattr__(self, "ig_actions", const(eight_directions(s)))
+
+    @property
+    def sigma(self):
+        return self.process_noise * np.eye(2)
+
+    @property
+    def G(self):
+        return np.eye(2)
+
+    def _range(self, X):
+        return np.hypot(X[:, 0] - self.antenna_x, X[:, 1] - self.antenna_y)
+
+    def drift(self, X):
+        return np.zeros_like(X)
+
+    def input_matrix(self, X):
+        return np.broadcast_to(np.eye(2), (X.shape[0], 2, 2)).copy()
+
+    def measure(self, X, rng):
+        r = self._range(X)
+        return (r + (r + self.noise_floor) * rng.standard_normal(X.shape[0]))[:, None]
+
+    def log_likelihood(self, z, X):
+        r = self._range(X)
+        return gaussian_loglik(float(z[0]), r, r + self.noise_floor)
+
+    def _field(self, X):
+        k = self.smooth_k
+        wall = geo.affine(X, np.array([-1.0, 0.0]), self.wall_x)               # 1 - x
+        up = geo.affine(X, np.array([0.0, -1.0]), self.corridor_half)          # 0.3 - y
+        down = geo.affine(X, np.array([0.0, 1.0]), self.corridor_half)         # 0.3 + y
+        return geo.smooth_max([wall, geo.smooth_min([up, down], k)], k)
+
+    def barrier(self, X):
+        # h only (cheap path used at every propagation step for the history state)
+        k = self.smooth_k
+        a = self.wall_x - X[:, 0]
+        c = -np.logaddexp(-k * (self.corridor_half - X[:, 1]), -k * (self.corridor_half + X[:, 1])) / k
+        return np.logaddexp(k * a, k * c) / k - np.log(2.0) / k
+
+    def barrier_grad(self, X):
+        return self._field(X).grad
+
+    def barrier_hess(self, X):
+        return self._field(X).hess
+
+    def barrier_all(self, X):
+        """(h, grad, hess) in one pass (used by the safety filter)."""
+        return self._field(X)
+
+    def in_goal(self, X):
+        return self.goal_margin(X) > 0
+
+    def goal_margin(self, X):
+        return geo.disc_margin(X, self.goal_center, self.goal_radius)
+
+    def in_unsafe(self, X):
+        return (X[:, 0] >= self.wall_x) & (np.abs(X[:, 1]) >= self.corridor_half)
+
+    def constrain(self, X):
+        return X
+
+    def sample_initial(self, N, rng):
+        return uniform_box(N, [-1.0, -1.0], [1.0, 1.0], rng)
+
+    def initial_state(self, rng):
+        return self.sample_initial(1, rng)[0]

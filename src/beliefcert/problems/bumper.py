@@ -1,0 +1,159 @@
+"""Constrained Bumper: localise by bumping into walls (Section "Simulation Setup").
+
+The paper gives the dynamics (as Antenna: ``dx = u dt + 0.04 dW``), the sensor (binary
+contact, wrong with probability 0.01), walls that stop the robot, a circular avoid region with
+``h = ||x - O|| - r_O``, 5 Hz measurements and a 10 s timeout; the geometry is not published.
+Our map, chosen so that the paper's qualitative behaviour holds (anchors note):
+
+* room [0, 4] x [0, 3] m with a solid notch [3.2, 4] x [0, 1.2] in the lower-right corner, so
+  the "right wall" is at x = 4 above y = 1.2 and at x = 3.2 below it: a right-wall bump from a
+  vertically uncertain belief leaves a bimodal belief (Fig. ConflictRes);
+* initial belief uniform over [0.4, 2.4] x [0.4, 2.0] (the true state is drawn from it);
+* goal disc centre (3.5, 2.55), radius 0.35, near the top wall, so the robot can localise
+  horizontally on the left wall and vertically on the top wall on its way (Fig. ComparisonSC);
+* avoid disc O = (2.9, 1.8), r_O = 0.35, next to the straight line from the initial belief
+  to the goal, so the filter must act from the start (per-interval safety 0.9, the paper's
+  choice "because the robot would not move otherwise");
+* contact: the position lies within ``contact_tol`` of a wall (walls clip the motion, so a
+  robot pushing into a wall stays in contact); speed 1 m/s (paths of 3-8 m in 10 s).
+* eps = 0.15 (the ball must fit the goal disc), delta_l = 0.01, N = 1000, dt = 0.02.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .. import geometry as geo
+from ._common import arr, binary_loglik, const, eight_directions, uniform_box
+
+
+@dataclass(frozen=True, eq=False)
+class Bumper:
+    name: str = "bumper"
+    n: int = 2
+    m: int = 2
+    dt: float = 0.02
+    meas_period: float = 0.2
+    ig_period: float = 0.2
+    horizon: float = 10.0
+    n_particles: int = 1000
+    process_noise: float = 0.04
+    width: float = 4.0
+    height: float = 3.0
+    notch_x: float = 3.2                 #: the notch occupies [notch_x, width] x [0, notch_y]
+    notch_y: float = 1.2
+    contact_tol: float = 0.01
+    p_false: float = 0.01                #: probability of a wrong bump reading
+    obstacle_x: float = 2.9
+    obstacle_y: float = 1.8
+    obstacle_r: float = 0.35
+    goal_x: float = 3.5
+    goal_y: float = 2.55
+    goal_radius: float = 0.35
+    init_x0: float = 0.4
+    init_x1: float = 2.4
+    init_y0: float = 0.4
+    init_y1: float = 2.0
+    eps: float = 0.15
+    delta_l: float = 0.01
+    delta_a_bar: float = 0.1             #: per-interval safety 0.9 (paper)
+    speed: float = 1.0
+    ref_gain: float = 1.0
+    u_low: np.ndarray = field(default_factory=lambda: arr(-1.0, -1.0))
+    u_high: np.ndarray = field(default_factory=lambda: arr(1.0, 1.0))
+    bounds: np.ndarray = field(default_factory=lambda: const([[0.0, 4.0], [0.0, 3.0]]))
+    loc_dims: tuple = (0, 1)
+    goal_center: np.ndarray = field(default_factory=lambda: arr(3.5, 2.55))
+    ig_actions: np.ndarray = field(default_factory=lambda: eight_directions(1.0))
+
+    def __post_init__(self):
+        s = self.speed
+        object.__setattr__(self, "u_low", arr(-s, -s))
+        object.__setattr__(self, "u_high", arr(s, s))
+        object.__setattr__(self, "bounds", const([[0.0, self.width], [0.0, self.height]]))
+        object.__setattr__(self, "goal_center", arr(self.goal_x, self.goal_y))
+        object.__setattr__(self, "ig_actions", const(eight_directions(s)))
+
+    @property
+    def sigma(self):
+        return self.process_noise * np.eye(2)
+
+    @property
+    def G(self):
+        return np.eye(2)
+
+    @property
+    def obstacle(self) -> np.ndarray:
+        return np.array([self.obstacle_x, self.obstacle_y])
+
+    def drift(self, X):
+        return np.zeros_like(X)
+
+    def input_matrix(self, X):
+        return np.broadcast_to(np.eye(2), (X.shape[0], 2, 2)).copy()
+
+    def wall_distance(self, X) -> np.ndarray:
+        """Distance to the nearest wall (outer walls and the notch faces)."""
+        x, y = X[:, 0], X[:, 1]
+        d = np.minimum(np.minimum(x, self.width - x), np.minimum(y, self.height - y))
+        # notch faces: left face x = notch_x for y < notch_y, top face y = notch_y for x > notch_x
+        dl = np.where(y <= self.notch_y, np.abs(self.notch_x - x), np.hypot(self.notch_x - x, y - self.notch_y))
+        dt = np.where(x >= self.notch_x, np.abs(y - self.notch_y), np.hypot(self.notch_x - x, y - self.notch_y))
+        return np.minimum(d, np.minimum(dl, dt))
+
+    def contact(self, X) -> np.ndarray:
+        return self.wall_distance(X) <= self.contact_tol
+
+    def measure(self, X, rng):
+        hit = self.contact(X)
+        flip = rng.random(X.shape[0]) < self.p_false
+        return (hit ^ flip).astype(float)[:, None]
+
+    def log_likelihood(self, z, X):
+        return binary_loglik(float(z[0]), self.contact(X), self.p_false)
+
+    def _field(self, X):
+        return geo.disc_distance(X, self.obstacle, self.obstacle_r)
+
+    def barrier(self, X):
+        return np.hypot(X[:, 0] - self.obstacle_x, X[:, 1] - self.obstacle_y) - self.obstacle_r
+
+    def barrier_grad(self, X):
+        return self._field(X).grad
+
+    def barrier_hess(self, X):
+        return self._field(X).hess
+
+    def barrier_all(self, X):
+        return self._field(X)
+
+    def in_goal(self, X):
+        return self.goal_margin(X) > 0
+
+    def goal_margin(self, X):
+        return geo.disc_margin(X, self.goal_center, self.goal_radius)
+
+    def in_unsafe(self, X):
+        return self.barrier(X) < 0
+
+    def constrain(self, X):
+        """Walls stop the robot: clip into the room, then push out of the notch."""
+        X = np.clip(X, [0.0, 0.0], [self.width, self.height])
+        x, y = X[:, 0], X[:, 1]
+        inside = (x > self.notch_x) & (y < self.notch_y)
+        if inside.any():
+            pen_x = x - self.notch_x           # push left by this much
+            pen_y = self.notch_y - y           # or push up by this much
+            left = inside & (pen_x <= pen_y)
+            up = inside & ~left
+            X = X.copy()
+            X[left, 0] = self.notch_x
+            X[up, 1] = self.notch_y
+        return X
+
+    def sample_initial(self, N, rng):
+        return uniform_box(N, [self.init_x0, self.init_y0], [self.init_x1, self.init_y1], rng)
+
+    def initial_state(self, rng):
+        return self.sample_initial(1, rng)[0]

@@ -1,0 +1,109 @@
+"""Example 1 of the paper: a 1-D robot with a binary sensing region (Fig. UQ).
+
+``dx = u dt + 0.3 dW``, the robot moves right at u = 0.1 (the reference saturates at the input
+bound 0.1), a perfect binary sensor reads ``z = 1`` iff ``|x| <= 0.1``, ``x0 ~ U(-1, 1)``,
+N = 2000 particles, R_0.1 with 95 % confidence (delta_l = 0.05).
+
+Example 1 has no reach-avoid task; to fit the contract we add (documented choices): a goal
+interval [0.5, 1.1] (centre 0.8) to the right, an avoid set x >= 2 with h = 2 - x, 10 Hz
+measurements, dt = 0.01, horizon 8 s, and by default the true initial state x0 = -0.5 so that
+the robot enters the sensing region at about 4 s as in the figure (``x0_true = nan`` draws it
+from the initial belief instead).  A perfect sensor can contradict every particle; the
+belief then skips the update and counts a recovery (see `beliefcert.belief`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ._common import arr, const, uniform_box
+
+
+@dataclass(frozen=True, eq=False)
+class Toy1D:
+    name: str = "toy1d"
+    n: int = 1
+    m: int = 1
+    dt: float = 0.01
+    meas_period: float = 0.1
+    ig_period: float = 0.1
+    horizon: float = 8.0
+    n_particles: int = 2000
+    process_noise: float = 0.3
+    sensing_half_width: float = 0.1
+    speed: float = 0.1
+    goal_lo: float = 0.5
+    goal_hi: float = 1.1
+    unsafe_at: float = 2.0
+    eps: float = 0.1
+    delta_l: float = 0.05
+    delta_a_bar: float = 0.05
+    ref_gain: float = 10.0
+    x0_true: float = -0.5
+    u_low: np.ndarray = field(default_factory=lambda: arr(-0.1))
+    u_high: np.ndarray = field(default_factory=lambda: arr(0.1))
+    bounds: np.ndarray = field(default_factory=lambda: const([[-2.5, 2.5]]))
+    loc_dims: tuple = (0,)
+    goal_center: np.ndarray = field(default_factory=lambda: arr(0.8))
+    ig_actions: np.ndarray = field(default_factory=lambda: const([[-0.1], [0.0], [0.1]]))
+
+    def __post_init__(self):
+        s = self.speed
+        object.__setattr__(self, "u_low", arr(-s))
+        object.__setattr__(self, "u_high", arr(s))
+        object.__setattr__(self, "goal_center", arr(0.5 * (self.goal_lo + self.goal_hi)))
+        object.__setattr__(self, "ig_actions", const([[-s], [0.0], [s]]))
+
+    @property
+    def sigma(self):
+        return np.array([[self.process_noise]])
+
+    @property
+    def G(self):
+        return np.eye(1)
+
+    def drift(self, X):
+        return np.zeros_like(X)
+
+    def input_matrix(self, X):
+        return np.ones((X.shape[0], 1, 1))
+
+    def sensed(self, X):
+        return np.abs(X[:, 0]) <= self.sensing_half_width
+
+    def measure(self, X, rng):
+        return self.sensed(X).astype(float)[:, None]
+
+    def log_likelihood(self, z, X):
+        return np.where(self.sensed(X) == (float(z[0]) > 0.5), 0.0, -np.inf)
+
+    def barrier(self, X):
+        return self.unsafe_at - X[:, 0]
+
+    def barrier_grad(self, X):
+        return -np.ones_like(X)
+
+    def barrier_hess(self, X):
+        return np.zeros((X.shape[0], 1, 1))
+
+    def goal_margin(self, X):
+        return np.minimum(X[:, 0] - self.goal_lo, self.goal_hi - X[:, 0])
+
+    def in_goal(self, X):
+        return self.goal_margin(X) > 0
+
+    def in_unsafe(self, X):
+        return X[:, 0] >= self.unsafe_at
+
+    def constrain(self, X):
+        return X
+
+    def sample_initial(self, N, rng):
+        return uniform_box(N, [-1.0], [1.0], rng)
+
+    def initial_state(self, rng):
+        if math.isnan(self.x0_true):
+            return self.sample_initial(1, rng)[0]
+        return np.array([self.x0_true])

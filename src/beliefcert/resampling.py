@@ -1,0 +1,55 @@
+"""Resampling schemes as pure functions of weights and a generator.
+
+`systematic` is the low-variance resampler of Thrun et al. (Probabilistic Robotics, Table 4.4)
+that the paper uses ("we perform low-variance resampling"): one uniform offset, N evenly spaced
+pointers into the cumulative weights.  It is unbiased: the expected number of copies of
+particle i is exactly N w_i, and the realised count is floor(N w_i) or ceil(N w_i).
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True)
+def _systematic_kernel(w: np.ndarray, u0: float, out: np.ndarray) -> None:
+    N = w.shape[0]
+    M = out.shape[0]
+    total = 0.0
+    for i in range(N):
+        total += w[i]
+    step = total / M
+    pos = u0 * step
+    c = w[0]
+    j = 0
+    for i in range(M):
+        while pos > c and j < N - 1:
+            j += 1
+            c += w[j]
+        out[i] = j
+        pos += step
+
+
+def systematic(weights: np.ndarray, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
+    """Indices of a systematic (low-variance) resample of ``n`` (default len(weights)) draws.
+
+    ``weights`` need not be normalised; they must be non-negative with a positive sum.
+    """
+    w = np.ascontiguousarray(weights, dtype=np.float64)
+    M = w.shape[0] if n is None else int(n)
+    out = np.empty(M, dtype=np.int64)
+    _systematic_kernel(w, float(rng.random()), out)
+    return out
+
+
+def multinomial(weights: np.ndarray, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
+    """Indices of i.i.d. draws proportional to the weights (reference scheme for tests)."""
+    w = np.asarray(weights, dtype=float)
+    M = w.shape[0] if n is None else int(n)
+    return rng.choice(w.shape[0], size=M, p=w / w.sum())
+
+
+def normalized_weights(loglik: np.ndarray) -> np.ndarray:
+    """exp(loglik - max) normalised; the caller handles the all -inf case."""
+    w = np.exp(loglik - loglik.max())
+    return w / w.sum()

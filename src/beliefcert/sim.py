@@ -1,0 +1,192 @@
+"""Multi-rate closed-loop simulation of one episode (the data flow of DESIGN.md).
+
+Time is owned here.  With fine step ``dt`` (the safety-filter rate), at fine step k:
+
+1. every ``ig_period``: ``u_ref = reference(mean)``; ``u_ig = ig.act(belief, u_ref, t)``
+   (the nominal input is held between IG updates);
+2. every step: ``u = filter.certify(belief, u_ig).u`` (or u_ig without a filter);
+3. the true state takes an Euler-Maruyama step of the SDE under u (its own noise), the
+   belief propagates every particle under the same u;
+4. every ``meas_period``: a measurement of the true state updates the belief; the episode
+   ends as soon as the belief is in the belief goal set S_b, or at the timeout.
+
+Scoring (Section "Evaluation"): *reached* = the true state is in S_g at the end; *avoided* =
+the true state was never in S_a at any fine step; *success* = both; *path length* = length of
+the polyline through the true positions at the measurement instants (the path length of an SDE
+sample path itself grows without bound as dt -> 0, so it is measured at the sensor rate).  Four independent generator streams (true motion, measurement noise,
+belief, controller) are spawned from the episode seed, so a seed fixes the whole episode.
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .belief import ParticleBelief
+from .control import registry
+from .control.reference import reference_input
+from .control.types import ControlStack, Decision
+from .errors import InvalidParameterError
+from .problem import ReachAvoidProblem, em_step, rate_steps
+
+
+@dataclass(frozen=True)
+class EpisodeMetrics:
+    seed: int
+    reached: bool
+    avoided: bool
+    success: bool
+    path_length: float
+    duration: float              #: simulated time at the end [s]
+    terminated: str              #: "goal" (belief entered S_b) or "timeout"
+    n_measurements: int
+    n_recoveries: int            #: impossible measurements (update skipped)
+    n_infeasible: int            #: safety-filter QPs that were infeasible
+    n_filter_modified: int       #: fine steps where the filter changed the input
+    wall_time: float             #: seconds of computation
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Trajectory:
+    """Time series at the measurement rate plus the true path at the fine rate."""
+
+    problem: ReachAvoidProblem
+    controller: str
+    t: np.ndarray                #: (K,) times of the records (0 and each measurement)
+    true_state: np.ndarray       #: (K, n)
+    mean: np.ndarray             #: (K, n)
+    std: np.ndarray              #: (K, n) empirical standard deviation of the particles
+    R_eps: np.ndarray            #: (K,)
+    u: np.ndarray                #: (K, m) input applied just before each record
+    W: np.ndarray                #: (K,) W_b(b) reported by the IG layer (NaN if none)
+    mode: list                   #: (K,) IG mode
+    t_fine: np.ndarray           #: (T,) fine time grid
+    x_fine: np.ndarray           #: (T, n) true state at the fine rate
+    particles: list              #: snapshots (subsampled particles) at each record, or []
+    filter_status: dict          #: counts of SafeAction statuses
+    metrics: EpisodeMetrics
+
+    def to_json(self) -> dict:
+        return {
+            "env": self.problem.name,
+            "controller": self.controller,
+            "metrics": self.metrics.to_dict(),
+            "filter_status": dict(self.filter_status),
+            "t": self.t.tolist(),
+            "true_state": self.true_state.tolist(),
+            "mean": self.mean.tolist(),
+            "std": self.std.tolist(),
+            "R_eps": [None if not math.isfinite(r) else r for r in self.R_eps.tolist()],
+            "u": self.u.tolist(),
+            "W": [None if not math.isfinite(w) else w for w in self.W.tolist()],
+            "mode": list(self.mode),
+        }
+
+
+def episode_streams(seed: int) -> tuple[np.random.Generator, ...]:
+    """(true motion, measurement, belief, controller) generators of an episode seed."""
+    return tuple(np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(4))
+
+
+def simulate(problem: ReachAvoidProblem, controller: ControlStack | str = "ref", *,
+             seed: int = 0, n_particles: int | None = None, record_particles: int = 0,
+             controller_options: dict | None = None, initial_state: np.ndarray | None = None,
+             initial_particles: np.ndarray | None = None) -> Trajectory:
+    """Run one closed-loop episode and return its `Trajectory` (with `EpisodeMetrics`).
+
+    ``record_particles`` > 0 stores that many particles per record for plots/animations.
+    ``initial_state`` / ``initial_particles`` override the problem's samplers.
+    """
+    if isinstance(controller, str):
+        stack = registry.make(controller, problem, **(controller_options or {}))
+    else:
+        stack = controller
+    wall0 = time.perf_counter()
+    r_true, r_meas, r_belief, r_ctrl = episode_streams(seed)
+    dt = problem.dt
+    k_meas = rate_steps(problem.meas_period, dt, "meas_period")
+    k_ig = rate_steps(stack.ig_period or problem.ig_period, dt, "ig_period")
+    n_steps = int(round(problem.horizon / dt))
+
+    x = problem.initial_state(r_true) if initial_state is None else np.asarray(initial_state, float)
+    if x.shape != (problem.n,) or not np.isfinite(x).all():
+        raise InvalidParameterError(f"initial state must be a finite ({problem.n},) array")
+    track = stack.filter is not None
+    if initial_particles is None:
+        belief = ParticleBelief.initial(problem, r_belief, n_particles, track_history=track)
+    else:
+        belief = ParticleBelief(problem, initial_particles, r_belief, track_history=track)
+    stack.reset(problem, r_ctrl)
+
+    rec_t, rec_x, rec_mean, rec_std, rec_R, rec_u, rec_W, rec_mode, snaps = [], [], [], [], [], [], [], [], []
+    status = Counter()
+    n_infeasible = n_modified = 0
+    xs = np.empty((n_steps + 1, problem.n))
+    xs[0] = x
+    loc = list(problem.loc_dims)
+    unsafe = bool(problem.in_unsafe(x[None])[0])
+    path = 0.0
+    decision = Decision(np.zeros(problem.m))
+    u = np.zeros(problem.m)
+
+    def record(t: float) -> None:
+        rec_t.append(t)
+        rec_x.append(x.copy())
+        rec_mean.append(belief.mean)
+        rec_std.append(belief.X.std(axis=0))
+        rec_R.append(belief.uncertainty())
+        rec_u.append(u.copy())
+        rec_W.append(decision.value)
+        rec_mode.append(decision.mode)
+        if record_particles:
+            step = max(1, belief.N // record_particles)
+            snaps.append(belief.X[::step][:record_particles].copy())
+
+    record(0.0)
+    terminated = "goal" if belief.in_goal_set() else "timeout"
+    k = 0
+    while terminated != "goal" and k < n_steps:
+        t = k * dt
+        if k % k_ig == 0:
+            u_ref = reference_input(problem, belief.mean)
+            decision = stack.ig.act(belief, u_ref, t) if stack.ig is not None else Decision(u_ref)
+        u_nom = np.asarray(decision.u, dtype=float)
+        if stack.filter is not None:
+            action = stack.filter.certify(belief, u_nom)
+            u = np.asarray(action.u, dtype=float)
+            status[action.status] += 1
+            n_infeasible += action.status == "infeasible"
+            n_modified += bool(action.modified)
+        else:
+            u = np.clip(u_nom, problem.u_low, problem.u_high)
+        x = em_step(problem, x[None], u, dt, r_true)[0]
+        unsafe = unsafe or bool(problem.in_unsafe(x[None])[0])
+        belief.propagate(u, dt)
+        k += 1
+        xs[k] = x
+        if k % k_meas == 0:
+            z = problem.measure(x[None], r_meas)[0]
+            belief.update(z)
+            path += float(np.linalg.norm(x[loc] - rec_x[-1][loc]))
+            record(k * dt)
+            if belief.in_goal_set():
+                terminated = "goal"
+
+    reached = bool(problem.in_goal(x[None])[0])
+    metrics = EpisodeMetrics(
+        seed=int(seed), reached=reached, avoided=not unsafe, success=reached and not unsafe,
+        path_length=path, duration=k * dt, terminated=terminated,
+        n_measurements=belief.n_updates, n_recoveries=belief.n_recoveries,
+        n_infeasible=int(n_infeasible), n_filter_modified=int(n_modified),
+        wall_time=time.perf_counter() - wall0)
+    return Trajectory(
+        problem=problem, controller=stack.name, t=np.array(rec_t), true_state=np.array(rec_x),
+        mean=np.array(rec_mean), std=np.array(rec_std), R_eps=np.array(rec_R), u=np.array(rec_u),
+        W=np.array(rec_W, dtype=float), mode=rec_mode, t_fine=np.arange(k + 1) * dt,
+        x_fine=xs[: k + 1].copy(), particles=snaps, filter_status=dict(status), metrics=metrics)
