@@ -64,7 +64,8 @@ class ParticleBelief:
         self.X = X
         self.rng = rng
         self.track_history = track_history
-        self.xi = problem.barrier(X) if track_history else np.full(X.shape[0], np.inf)
+        self._h = problem.barrier(X) if track_history else None   # h at the current particles
+        self.xi = self._h.copy() if track_history else np.full(X.shape[0], np.inf)
         self.n_updates = 0
         self.n_recoveries = 0
 
@@ -89,6 +90,7 @@ class ParticleBelief:
         """An independent copy (same particles and history), optionally with another rng."""
         b = ParticleBelief.__new__(ParticleBelief)
         b.problem, b.X, b.xi = self.problem, self.X.copy(), self.xi.copy()
+        b._h = None if self._h is None else self._h.copy()
         b.rng = self.rng if rng is None else rng
         b.track_history = self.track_history
         b.n_updates, b.n_recoveries = self.n_updates, self.n_recoveries
@@ -102,7 +104,8 @@ class ParticleBelief:
         dt = self.problem.dt if dt is None else float(dt)
         self.X = em_step(self.problem, self.X, u, dt, self.rng)
         if self.track_history:
-            np.minimum(self.xi, self.problem.barrier(self.X), out=self.xi)
+            self._h = self.problem.barrier(self.X)
+            np.minimum(self.xi, self._h, out=self.xi)
 
     def update(self, z) -> UpdateInfo:
         """Bayes weighting by p(z | x) in log space, then systematic resampling (Eq. Bayes)."""
@@ -116,15 +119,17 @@ class ParticleBelief:
         if lmax == -math.inf:
             self.n_recoveries += 1
             if self.track_history:
-                self.xi = self.problem.barrier(self.X)
+                self.xi = self._h.copy()
             return UpdateInfo(ess=0.0, recovered=True, log_evidence=-math.inf)
         w = np.exp(ll - lmax)
         sw = float(w.sum())
         ess = sw * sw / float(np.dot(w, w))
         idx = resampling.systematic(w, self.rng)
-        self.X = self.X[idx]
+        self.X = np.take(self.X, idx, axis=0)
         if self.track_history:
-            self.xi = self.problem.barrier(self.X)
+            # xi restarts at h of the resampled particles: h was computed at propagation
+            self._h = np.take(self._h, idx)
+            self.xi = self._h.copy()
         return UpdateInfo(ess=ess, recovered=False,
                           log_evidence=lmax + math.log(sw / w.shape[0]))
 

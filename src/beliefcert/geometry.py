@@ -116,3 +116,35 @@ def box_margin(P: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 def disc_margin(P: np.ndarray, center: np.ndarray, radius: float) -> np.ndarray:
     """r - ||p - c||: positive inside the disc."""
     return radius - np.linalg.norm(P - center, axis=1)
+
+
+# ----------------------------------------------------------------------------------------
+# Polynomial (C^2) smooth min / max: no transcendental functions, exact min/max outside a
+# blending band |a - b| < k.  With d = a - b, hh = max(k - |d|, 0) / k:
+#     smin(a, b) = (a + b)/2 - psi(d),   psi(d) = |d|/2 + (k/6) hh^3   (<= min(a, b))
+#     psi'(d) = sign(d) (1 - hh^2)/2,    psi''(d) = hh / k
+# The conservative smooth max is  smax(a, b) = -smin(-a, -b) - k/6  (<= max(a, b)).
+# ----------------------------------------------------------------------------------------
+def poly_smooth_min(a: Field, b: Field, k: float) -> Field:
+    d = a.h - b.h
+    ad = np.abs(d)
+    hh = np.maximum(k - ad, 0.0) / k
+    psi = 0.5 * ad + (k / 6.0) * hh ** 3
+    psi1 = np.sign(d) * 0.5 * (1.0 - hh ** 2)
+    psi2 = hh / k
+    gd = a.grad - b.grad
+    h = 0.5 * (a.h + b.h) - psi
+    grad = 0.5 * (a.grad + b.grad) - psi1[:, None] * gd
+    hess = (0.5 * (a.hess + b.hess) - psi1[:, None, None] * (a.hess - b.hess)
+            - psi2[:, None, None] * gd[:, :, None] * gd[:, None, :])
+    return Field(h, grad, hess)
+
+
+def _neg(f: Field) -> Field:
+    return Field(-f.h, -f.grad, -f.hess)
+
+
+def poly_smooth_max(a: Field, b: Field, k: float) -> Field:
+    """Conservative polynomial smooth max (never above the exact max)."""
+    f = _neg(poly_smooth_min(_neg(a), _neg(b), k))
+    return Field(f.h - k / 6.0, f.grad, f.hess)

@@ -81,8 +81,15 @@ def em_step(problem: ReachAvoidProblem, X: np.ndarray, u: np.ndarray, dt: float,
     ``X_{k+1} = X_k + (f(X_k) + g(X_k) u) dt + sqrt(dt) W sigma^T`` with independent standard
     normal ``W`` per particle (Eq. BeliefDynamics: the particles are decoupled).  Only the q
     noise channels of ``sigma`` are sampled, which is what bounds the cost of this step.
+
+    A problem may provide a fused, compiled ``fused_step(X, u, dt, Z)`` taking the standard
+    normals ``Z`` of shape (N, q) (same numbers, same result, fewer passes over memory); the
+    space platform does, since 8000 particles at 50 Hz is its operating point.
     """
     sig = problem.sigma
+    fused = getattr(problem, "fused_step", None)
+    if fused is not None:
+        return fused(X, u, dt, rng.standard_normal((X.shape[0], sig.shape[1])))
     noise = rng.standard_normal((X.shape[0], sig.shape[1])) @ (sig.T * math.sqrt(dt))
     Xn = X + (problem.drift(X) + input_effect(problem, X, u)) * dt + noise
     return problem.constrain(Xn)

@@ -60,7 +60,11 @@ __all__ = ["QPSolution", "solve_safety_qp"]
 FEAS_TOL = 1e-12
 #: a row counts as active when |A_i u - b_i| <= ACTIVE_TOL * ||A_i|| * (1 + |u|_inf).
 ACTIVE_TOL = 1e-9
-#: a row with ||A_i|| <= ZERO_ROW_TOL * max_j ||A_j|| (or exactly 0) is a "zero row".
+#: row i is a "zero row" when ||A_i|| * R <= ZERO_ROW_TOL * |b_i| (this includes A_i = 0),
+#: R = ||max(|lo|, |hi|)||_2 the radius of the box: its line lies more than 1e13 box radii
+#: away, so over the box it is exactly either always satisfied (b_i > 0) or never (b_i < 0).
+#: The test is per row and invariant to rescaling a row, unlike a threshold relative to
+#: the largest row norm (rows of the RCBF scale like 1/h^2 and may span many decades).
 ZERO_ROW_TOL = 1e-13
 #: two unit normals with |sin(angle)| below this are treated as parallel (no vertex).
 PARALLEL_TOL = 1e-14
@@ -78,6 +82,7 @@ _NONFINITE = 4      # NaN or inf in the input
 _BAD_BOX = 5        # lo > hi somewhere
 
 _BIG = 1.7976931348623157e308
+_EXP_MASK = 0x7FF0000000000000   # exponent bits of a float64: all set for NaN and inf
 
 
 @dataclass(frozen=True)
@@ -121,22 +126,43 @@ def _check_vectors(u_nom, lo, hi):
 
 
 @numba.njit(cache=True)
-def _final_pass(A, b, inv, x0, x1, m2):
-    """Raw max residual and number of active rows at (x0, x1) (x1 ignored when m2 is False)."""
-    p = A.shape[0]
-    rmax = 0.0
-    active = 0
-    act = ACTIVE_TOL * (1.0 + max(abs(x0), abs(x1)))
-    for i in range(p):
-        if m2:
-            r = A[i, 0] * x0 + A[i, 1] * x1 - b[i]
-        else:
-            r = A[i, 0] * x0 - b[i]
-        if r > rmax:
-            rmax = r
-        if inv[i] > 0.0 and abs(r) * inv[i] <= act:
-            active += 1
-    return rmax, active
+def _any_nonfinite(x):
+    """True if the contiguous 1-D float64 array x holds NaN or inf (exponent bits all set)."""
+    bits = x.view(np.int64)
+    bad = False
+    for i in range(bits.shape[0]):
+        bad |= (bits[i] & _EXP_MASK) == _EXP_MASK
+    return bad
+
+
+@numba.njit(cache=True)
+def _box_radius(lo, hi):
+    r2 = 0.0
+    for k in range(lo.shape[0]):
+        v = max(abs(lo[k]), abs(hi[k]))
+        r2 += v * v
+    return math.sqrt(r2)
+
+
+@numba.njit(cache=True)
+def _mark_zero_rows(nrm, b, radius):
+    """Zero rows (nrm_i * radius <= ZERO_ROW_TOL |b_i|) get norm +inf, so
+    the scans never select them and they never count as active.  Also returns the range of
+    the norms (for the over/underflow check) and whether a zero row has b_i < 0."""
+    bad = False
+    lo = np.inf
+    hi = 0.0
+    for i in range(nrm.shape[0]):
+        n = nrm[i]
+        if n < lo:
+            lo = n
+        if n > hi:
+            hi = n
+        if n * radius <= ZERO_ROW_TOL * abs(b[i]):
+            nrm[i] = np.inf
+            if b[i] < 0.0:
+                bad = True
+    return bad, lo, hi
 
 
 @numba.njit(cache=True)
@@ -145,42 +171,32 @@ def _qp1_kernel(A, b, u_nom, lo, hi):
     code = _check_vectors(u_nom, lo, hi)
     if code != _OPTIMAL:
         return 0.0, code, 0, 0.0
-    p = A.shape[0]
-    chk = 0.0
-    amax = 0.0
-    for i in range(p):
-        a = A[i, 0]
-        chk += (a - a) + (b[i] - b[i])
-        if abs(a) > amax:
-            amax = abs(a)
-    if chk != 0.0:
+    a = A.reshape(-1)
+    p = a.shape[0]
+    if _any_nonfinite(a) or _any_nonfinite(b):
         return 0.0, _NONFINITE, 0, 0.0
-    thr = ZERO_ROW_TOL * amax
-    inv = np.empty(p)
+    radius = _box_radius(lo, hi)
     upper_rows = np.inf     # rows a > 0:  u <= b/a
     lower_rows = -np.inf    # rows a < 0:  u >= b/a
     zero_bad = False
     for i in range(p):
-        a = A[i, 0]
-        if abs(a) <= thr or a == 0.0:
-            inv[i] = 0.0
+        ai = a[i]
+        if abs(ai) * radius <= ZERO_ROW_TOL * abs(b[i]):
             if b[i] < 0.0:
                 zero_bad = True
             continue
-        inv[i] = 1.0 / abs(a)
-        q = b[i] / a
-        if a > 0.0:
+        q = b[i] / ai
+        if ai > 0.0:
             if q < upper_rows:
                 upper_rows = q
         elif q > lower_rows:
             lower_rows = q
     lower = max(lo[0], lower_rows)
     upper = min(hi[0], upper_rows)
-    tol = 2.0 * FEAS_TOL * (1.0 + max(abs(lower), abs(upper)))
     if lower <= upper:
         u = min(max(u_nom[0], lower), upper)
         code = _OPTIMAL
-    elif lower - upper <= tol:
+    elif lower - upper <= 2.0 * FEAS_TOL * (1.0 + max(abs(lower), abs(upper))):
         u = 0.5 * (lower + upper)
         code = _OPTIMAL
     else:
@@ -195,20 +211,24 @@ def _qp1_kernel(A, b, u_nom, lo, hi):
         code = _INFEASIBLE
     if zero_bad and code == _OPTIMAL:
         code = _ZERO_ROW_BAD
-    rmax, active = _final_pass(A, b, inv, u, 0.0, False)
-    if zero_bad:
-        for i in range(p):
-            if inv[i] == 0.0 and -b[i] > rmax:
-                rmax = -b[i]
+    rmax = 0.0
+    active = 0
+    act = ACTIVE_TOL * (1.0 + abs(u))
+    for i in range(p):
+        r = a[i] * u - b[i]
+        if r > rmax:
+            rmax = r
+        if abs(a[i]) * radius > ZERO_ROW_TOL * abs(b[i]) and abs(r) <= act * abs(a[i]):
+            active += 1
     return u, code, active, rmax
 
 
 @numba.njit(cache=True)
-def _row(A, b, inv, p, k, lo, hi):
+def _row(Af, b, nrm, p, k, lo, hi):
     """Normalised row k as (a0, a1, c) with a.u <= c; k >= p are the 4 box rows."""
     if k < p:
-        w = inv[k]
-        return A[k, 0] * w, A[k, 1] * w, b[k] * w
+        n = nrm[k]
+        return Af[2 * k] / n, Af[2 * k + 1] / n, b[k] / n
     j = k - p
     if j == 0:
         return 1.0, 0.0, hi[0]
@@ -276,44 +296,43 @@ def _sub_qp(wa0, wa1, wc, nw, un0, un1):
 
 
 @numba.njit(cache=True)
+def _scan2(Af, b, nrm, x0, x1, vtol):
+    """Most violated row at x: max_i (A_i x - b_i)/||A_i|| if above vtol > 0, else (vtol, -1).
+
+    Compares r_i > v * ||A_i|| instead of dividing every residual (divisions are slow and
+    only needed when the running maximum improves); zero rows carry norm +inf.
+    """
+    vb = vtol
+    jb = -1
+    for i in range(b.shape[0]):
+        r = Af[2 * i] * x0 + Af[2 * i + 1] * x1 - b[i]
+        if r > vb * nrm[i]:
+            vb = r / nrm[i]
+            jb = i
+    return vb, jb
+
+
+@numba.njit(cache=True)
 def _qp2_kernel(A, b, u_nom, lo, hi, max_iter):
     """m = 2 working-set cutting-plane method.  Returns (u0, u1, code, active, max_viol, iters)."""
     code = _check_vectors(u_nom, lo, hi)
     if code != _OPTIMAL:
         return 0.0, 0.0, code, 0, 0.0, 0
-    p = A.shape[0]
-    # pass 1: finiteness, row norms, largest norm
-    inv = np.empty(p)
-    chk = 0.0
-    nmax = 0.0
-    for i in range(p):
-        a0 = A[i, 0]
-        a1 = A[i, 1]
-        chk += (a0 - a0) + (a1 - a1) + (b[i] - b[i])
-        n = math.sqrt(a0 * a0 + a1 * a1)
-        inv[i] = n
-        if n > nmax:
-            nmax = n
-    if chk != 0.0:
+    Af = A.reshape(-1)        # flat indexing is ~2x faster than A[i, k] here
+    p = b.shape[0]
+    if _any_nonfinite(Af) or _any_nonfinite(b):
         return 0.0, 0.0, _NONFINITE, 0, 0.0, 0
-    if nmax > 1e150 or (nmax < 1e-150 and nmax > 0.0):   # squares over/underflowed
-        nmax = 0.0
-        for i in range(p):
-            n = math.hypot(A[i, 0], A[i, 1])
-            inv[i] = n
-            if n > nmax:
-                nmax = n
-    # pass 2: inverse norms; zero rows get 0 and are ignored by the scans
-    thr = ZERO_ROW_TOL * nmax
-    zero_bad = False
+    nrm = np.empty(p)
     for i in range(p):
-        n = inv[i]
-        if n <= thr or n == 0.0:
-            inv[i] = 0.0
-            if b[i] < 0.0:
-                zero_bad = True
-        else:
-            inv[i] = 1.0 / n
+        a0 = Af[2 * i]
+        a1 = Af[2 * i + 1]
+        nrm[i] = math.sqrt(a0 * a0 + a1 * a1)
+    radius = _box_radius(lo, hi)
+    zero_bad, nmin, nmax = _mark_zero_rows(nrm, b, radius)
+    if nmax > 1e150 or (nmin < 1e-150 and nmin != 0.0):   # squares may over/underflow
+        for i in range(p):
+            nrm[i] = math.hypot(Af[2 * i], Af[2 * i + 1])
+        zero_bad, nmin, nmax = _mark_zero_rows(nrm, b, radius)
 
     un0 = u_nom[0]
     un1 = u_nom[1]
@@ -342,41 +361,35 @@ def _qp2_kernel(A, b, u_nom, lo, hi, max_iter):
         widx[nw] = p + 3
         nw += 1
     for k in range(nw):
-        wa0[k], wa1[k], wc[k] = _row(A, b, inv, p, widx[k], lo, hi)
+        wa0[k], wa1[k], wc[k] = _row(Af, b, nrm, p, widx[k], lo, hi)
 
     code = _HAND_OVER
     it = 0
     while it < max_iter:
         it += 1
-        # scan: most violated row in normalised distance
-        vbest = -np.inf
-        jbest = -1
-        for i in range(p):
-            v = (A[i, 0] * x0 + A[i, 1] * x1 - b[i]) * inv[i]
-            if v > vbest:
-                vbest = v
-                jbest = i
+        # most violated row (normalised distance), box rows last
+        vb, jb = _scan2(Af, b, nrm, x0, x1, 2.0 * FEAS_TOL * (1.0 + max(abs(x0), abs(x1))))
         v = x0 - hi[0]
-        if v > vbest:
-            vbest = v
-            jbest = p
+        if v > vb:
+            vb = v
+            jb = p
         v = lo[0] - x0
-        if v > vbest:
-            vbest = v
-            jbest = p + 1
+        if v > vb:
+            vb = v
+            jb = p + 1
         v = x1 - hi[1]
-        if v > vbest:
-            vbest = v
-            jbest = p + 2
+        if v > vb:
+            vb = v
+            jb = p + 2
         v = lo[1] - x1
-        if v > vbest:
-            vbest = v
-            jbest = p + 3
-        if vbest <= 2.0 * FEAS_TOL * (1.0 + max(abs(x0), abs(x1))):
+        if v > vb:
+            vb = v
+            jb = p + 3
+        if jb < 0:
             code = _OPTIMAL
             break
-        widx[nw] = jbest
-        wa0[nw], wa1[nw], wc[nw] = _row(A, b, inv, p, jbest, lo, hi)
+        widx[nw] = jb
+        wa0[nw], wa1[nw], wc[nw] = _row(Af, b, nrm, p, jb, lo, hi)
         nw += 1
         found, y0, y1, mask = _sub_qp(wa0, wa1, wc, nw, un0, un1)
         if not found:
@@ -398,14 +411,16 @@ def _qp2_kernel(A, b, u_nom, lo, hi, max_iter):
         nw = k
     if code == _OPTIMAL and zero_bad:
         code = _ZERO_ROW_BAD
-    if code == _OPTIMAL and nw == 0:     # u_nom was feasible: return it exactly
-        x0 = un0
-        x1 = un1
-    rmax, active = _final_pass(A, b, inv, x0, x1, True)
-    if zero_bad:
-        for i in range(p):
-            if inv[i] == 0.0 and -b[i] > rmax:
-                rmax = -b[i]
+    # raw max residual and active count at the returned point
+    rmax = 0.0
+    active = 0
+    act = ACTIVE_TOL * (1.0 + max(abs(x0), abs(x1)))
+    for i in range(p):
+        r = Af[2 * i] * x0 + Af[2 * i + 1] * x1 - b[i]
+        if r > rmax:
+            rmax = r
+        if abs(r) <= act * nrm[i] and nrm[i] < np.inf:
+            active += 1
     return x0, x1, code, active, rmax, it
 
 
@@ -422,7 +437,22 @@ def _as_vector(name: str, value, m: int) -> np.ndarray:
     return v if v.flags.c_contiguous else np.ascontiguousarray(v)
 
 
+_F64 = np.dtype(np.float64)
+
+
 def _prepare(A, b, u_nom, lo, hi):
+    """Validate shapes and convert to contiguous float64 arrays (finiteness: in the kernels)."""
+    # fast path: float64 arrays of the right shapes and layout pass through untouched
+    if (type(A) is np.ndarray and type(b) is np.ndarray and type(u_nom) is np.ndarray
+            and type(lo) is np.ndarray and type(hi) is np.ndarray
+            and A.dtype is _F64 and b.dtype is _F64 and u_nom.dtype is _F64
+            and lo.dtype is _F64 and hi.dtype is _F64
+            and A.ndim == 2 and b.ndim == 1 and u_nom.ndim == 1
+            and A.shape[0] == b.shape[0] and u_nom.shape[0] == A.shape[1] >= 1
+            and lo.shape == u_nom.shape and hi.shape == u_nom.shape
+            and A.flags.c_contiguous and b.flags.c_contiguous and u_nom.flags.c_contiguous
+            and lo.flags.c_contiguous and hi.flags.c_contiguous):
+        return A, b, u_nom, lo, hi
     u_nom = np.asarray(u_nom, dtype=np.float64)
     if u_nom.ndim == 0:
         u_nom = u_nom.reshape(1)
@@ -434,16 +464,20 @@ def _prepare(A, b, u_nom, lo, hi):
         A = A.reshape(0, m)
     if A.ndim != 2 or A.shape[1] != m:
         raise InvalidParameterError(f"A must have shape (p, {m}) to match u_nom, got {A.shape}")
-    if not A.flags.c_contiguous:
-        A = np.ascontiguousarray(A)
     b = np.asarray(b, dtype=np.float64)
     if b.ndim != 1 or b.shape[0] != A.shape[0]:
         raise InvalidParameterError(f"b must have shape ({A.shape[0]},) to match A, got {b.shape}")
-    if not b.flags.c_contiguous:
-        b = np.ascontiguousarray(b)
-    if not u_nom.flags.c_contiguous:
-        u_nom = np.ascontiguousarray(u_nom)
-    return A, b, u_nom, _as_vector("lo", lo, m), _as_vector("hi", hi, m)
+    return (np.ascontiguousarray(A), np.ascontiguousarray(b), np.ascontiguousarray(u_nom),
+            _as_vector("lo", lo, m), _as_vector("hi", hi, m))
+
+
+def _make(u, status, active, max_violation, modified) -> QPSolution:
+    """Fast constructor of the frozen `QPSolution` (fills ``__dict__`` directly, ~1 us less
+    than the generated ``__init__`` with its five ``object.__setattr__`` calls)."""
+    sol = object.__new__(QPSolution)
+    sol.__dict__.update(u=u, status=status, active=active, max_violation=max_violation,
+                        modified=modified)
+    return sol
 
 
 def _raise_input_error(code, A, b, u_nom, lo, hi):
@@ -456,24 +490,32 @@ def _raise_input_error(code, A, b, u_nom, lo, hi):
         f"lo > hi in component(s) {bad.tolist()}: lo={lo[bad].tolist()}, hi={hi[bad].tolist()}")
 
 
-def _metrics(A, b, u):
+def _zero_rows(A, b, lo, hi):
+    """(row norms, zero-row mask) by the ZERO_ROW_TOL rule (numpy version of the kernels)."""
+    norms = np.sqrt(np.einsum("ij,ij->i", A, A))
+    radius = float(np.linalg.norm(np.maximum(np.abs(lo), np.abs(hi))))
+    with np.errstate(over="ignore"):
+        zero = norms * radius <= ZERO_ROW_TOL * np.abs(b)
+    return norms, zero
+
+
+def _metrics(A, b, u, lo, hi):
     """(active, max_violation) at u by the definitions of `QPSolution` (numpy version)."""
     if A.shape[0] == 0:
         return 0, 0.0
     r = A @ u - b
-    norms = np.sqrt(np.einsum("ij,ij->i", A, A))
-    nz = norms > ZERO_ROW_TOL * norms.max()
+    norms, zero = _zero_rows(A, b, lo, hi)
     act = np.abs(r) <= ACTIVE_TOL * norms * (1.0 + np.abs(u).max())
-    return int(np.count_nonzero(act & nz)), float(max(0.0, r.max()))
+    return int(np.count_nonzero(act & ~zero)), float(max(0.0, r.max()))
 
 
-def _normalised_rows(A, b):
+def _normalised_rows(A, b, lo, hi):
     """Row-normalised (A_hat, b_hat) of the non-zero rows and whether a zero row has b < 0."""
     if A.shape[0] == 0:
         return A, b, False
-    norms = np.sqrt(np.einsum("ij,ij->i", A, A))
-    nz = (norms > ZERO_ROW_TOL * norms.max()) & (norms > 0.0)
-    zero_bad = bool(np.any(~nz & (b < 0.0)))
+    norms, zero = _zero_rows(A, b, lo, hi)
+    zero_bad = bool(np.any(zero & (b < 0.0)))
+    nz = ~zero
     n = norms[nz]
     return A[nz] / n[:, None], b[nz] / n, zero_bad
 
@@ -526,7 +568,7 @@ def _project(Ah, bh, u_nom, lo, hi):
 
 def _fallback(A, b, u_nom, lo, hi):
     """The infeasible-case input (see `solve_safety_qp`).  Returns (u, really_infeasible)."""
-    Ah, bh, zero_bad = _normalised_rows(A, b)
+    Ah, bh, zero_bad = _normalised_rows(A, b, lo, hi)
     if Ah.shape[0] == 0:
         return np.clip(u_nom, lo, hi), True
     t_star, u_lp = _least_violation(Ah, bh, lo, hi)
@@ -547,7 +589,7 @@ def _solve_general(A, b, u_nom, lo, hi):
         _raise_input_error(_NONFINITE, A, b, u_nom, lo, hi)
     if np.any(lo > hi):
         _raise_input_error(_BAD_BOX, A, b, u_nom, lo, hi)
-    Ah, bh, zero_bad = _normalised_rows(A, b)
+    Ah, bh, zero_bad = _normalised_rows(A, b, lo, hi)
     x, flag = _daqp(Ah, bh, u_nom, lo, hi)
     if flag in (1, 2):          # DAQP_EXIT_OPTIMAL, DAQP_EXIT_SOFT_OPTIMAL
         return x, ("infeasible" if zero_bad else "optimal")
@@ -558,9 +600,8 @@ def _solve_general(A, b, u_nom, lo, hi):
     raise BeliefCertError(f"daqp failed on the safety QP with exit flag {flag}")
 
 
-def _solution(A, b, u, u_nom, status, active=None, max_violation=None):
-    if active is None:
-        active, max_violation = _metrics(A, b, u)
+def _solution(A, b, u, u_nom, lo, hi, status):
+    active, max_violation = _metrics(A, b, u, lo, hi)
     return QPSolution(u=u, status=status, active=int(active),
                       max_violation=float(max(0.0, max_violation)),
                       modified=bool(np.any(u != u_nom)))
@@ -606,22 +647,20 @@ def solve_safety_qp(A, b, u_nom, lo, hi) -> QPSolution:
     if m == 2:
         u0, u1, code, active, rmax, _ = _qp2_kernel(A, b, u_nom, lo, hi, MAX_ITER_2D)
         if code == _OPTIMAL or code == _ZERO_ROW_BAD:
-            u = np.array([u0, u1])
-            status = "optimal" if code == _OPTIMAL else "infeasible"
-            return QPSolution(u, status, active, rmax, bool(u0 != u_nom[0] or u1 != u_nom[1]))
+            return _make(np.array([u0, u1]), "optimal" if code == _OPTIMAL else "infeasible",
+                         active, rmax, bool(u0 != u_nom[0] or u1 != u_nom[1]))
         if code >= _NONFINITE:
             _raise_input_error(code, A, b, u_nom, lo, hi)
         if code == _INFEASIBLE:
             u, infeasible = _fallback(A, b, u_nom, lo, hi)
-            return _solution(A, b, u, u_nom, "infeasible" if infeasible else "optimal")
+            return _solution(A, b, u, u_nom, lo, hi, "infeasible" if infeasible else "optimal")
         u, status = _solve_general(A, b, u_nom, lo, hi)      # _HAND_OVER
-        return _solution(A, b, u, u_nom, status)
+        return _solution(A, b, u, u_nom, lo, hi, status)
     if m == 1:
         u1d, code, active, rmax = _qp1_kernel(A, b, u_nom, lo, hi)
         if code >= _NONFINITE:
             _raise_input_error(code, A, b, u_nom, lo, hi)
-        u = np.array([u1d])
-        status = "optimal" if code == _OPTIMAL else "infeasible"
-        return QPSolution(u, status, active, rmax, bool(u1d != u_nom[0]))
+        return _make(np.array([u1d]), "optimal" if code == _OPTIMAL else "infeasible",
+                     active, rmax, bool(u1d != u_nom[0]))
     u, status = _solve_general(A, b, u_nom, lo, hi)
-    return _solution(A, b, u, u_nom, status)
+    return _solution(A, b, u, u_nom, lo, hi, status)

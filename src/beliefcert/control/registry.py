@@ -26,21 +26,30 @@ class Option:
 
 @dataclass(frozen=True)
 class ControllerSpec:
+    """A registered controller.  ``options=None`` means: read the factory's ``options``
+    attribute (a dict of `Option`) when first needed, so option tables live beside the code."""
+
     name: str
     target: str                      #: "module:function" of the factory
     summary: str
-    options: dict = field(default_factory=dict)
+    declared: dict | None = None
 
     def factory(self) -> Callable[..., ControlStack]:
         module, func = self.target.split(":")
         return getattr(importlib.import_module(module), func)
+
+    @property
+    def options(self) -> dict:
+        if self.declared is not None:
+            return self.declared
+        return dict(getattr(self.factory(), "options", {}))
 
 
 _REGISTRY: dict[str, ControllerSpec] = {}
 
 
 def register(name: str, target: str, summary: str, options: dict | None = None) -> None:
-    _REGISTRY[name] = ControllerSpec(name, target, summary, dict(options or {}))
+    _REGISTRY[name] = ControllerSpec(name, target, summary, None if options is None else dict(options))
 
 
 def names() -> list[str]:
@@ -55,15 +64,15 @@ def spec(name: str) -> ControllerSpec:
 
 def resolve_options(name: str, **options) -> dict:
     """Defaults merged with validated user options (None values mean 'use the default')."""
-    s = spec(name)
-    out = {k: o.default for k, o in s.options.items()}
+    table = spec(name).options
+    out = {k: o.default for k, o in table.items()}
     for key, value in options.items():
         if value is None:
             continue
-        if key not in s.options:
-            valid = ", ".join(sorted(s.options)) or "(none)"
+        if key not in table:
+            valid = ", ".join(sorted(table)) or "(none)"
             raise InvalidParameterError(f"controller {name!r} has no option {key!r}; valid: {valid}")
-        opt = s.options[key]
+        opt = table[key]
         try:
             value = opt.type(value)
         except (TypeError, ValueError) as exc:
@@ -91,4 +100,16 @@ def make_ref(problem) -> ControlStack:
 
 
 register("ref", "beliefcert.control.registry:make_ref",
-         "reference controller on the belief mean only (no information gathering, no filter)")
+         "reference controller on the belief mean only (no information gathering, no filter)", {})
+register("ref+bcbf", "beliefcert.control.barrier:make_ref_bcbf",
+         "reference controller behind the BCBF horizon safety filter (Algorithm 1)")
+register("ref+bclf", "beliefcert.control.lyapunov:make_ref_bclf",
+         "reference + minimum-deviation BCLF information gathering (Eq. LyapControl), no filter")
+register("ours", "beliefcert.control.lyapunov:make_ours",
+         "the full architecture: reference + BCLF + BCBF at their own rates")
+register("sc", "beliefcert.control.lyapunov:make_sc",
+         "switching controller: max-information policy until R_eps <= 0, then reference (+BCBF)")
+register("cpomcpow", "beliefcert.planners.cpomcpow:make_cpomcpow",
+         "constrained POMCPOW with dual ascent (Jamgochian et al. 2023)")
+register("cpft-dpw", "beliefcert.planners.cpft_dpw:make_cpft_dpw",
+         "constrained particle filter tree with double progressive widening (Jamgochian et al. 2023)")

@@ -21,14 +21,18 @@ Velocity-dependent barrier (relative degree): with an acceleration input, a posi
 barrier has no input in its derivative.  We use the *look-ahead* barrier
 ``h(x) = smin(h_p(p), h_p(p + tau v))`` where ``h_p`` is the smooth position barrier of the
 avoid boxes (smooth max over the faces of each box, smooth min over boxes) and ``tau`` a
-look-ahead time; ``dh/dv = tau * w * grad h_p(p + tau v)`` gives the input authority, and since
+look-ahead time.  The smooth operators are the polynomial C^2 ones of `beliefcert.geometry`
+(blending width ``blend``; both never exceed the exact min/max, so the avoid set is
+over-approximated) because they need no exp/log: the barrier runs at 50 Hz on 8000 particles; ``dh/dv = tau * w * grad h_p(p + tau v)`` gives the input authority, and since
 ``smin <= min``, ``h <= h_p(p) <= exact signed distance``: {h >= 0} is inside the safe set.
 With |u| <= a_max, braking from speed s needs s^2 / (2 a_max) <= tau s for s <= 2 a_max tau.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from .. import geometry as geo
@@ -47,6 +51,175 @@ _SCENARIOS = {
         init=(0.3, 3.0, 1.5, 2.3),
     ),
 }
+
+_BOXES = {k: np.array(v["avoid"], dtype=float) for k, v in _SCENARIOS.items()}
+
+
+@numba.njit(cache=True)
+def _fused_step(X, u0, u1, dt, Z, sv, width, height):
+    """Euler-Maruyama step of the double integrator + inelastic walls, one pass (Eq. SDE)."""
+    N = X.shape[0]
+    out = np.empty_like(X)
+    sq = math.sqrt(dt)
+    for i in range(N):
+        px = X[i, 0] + X[i, 2] * dt
+        py = X[i, 1] + X[i, 3] * dt
+        vx = X[i, 2] + u0 * dt + sv * sq * Z[i, 0]
+        vy = X[i, 3] + u1 * dt + sv * sq * Z[i, 1]
+        if px < 0.0:
+            px = 0.0
+            if vx < 0.0:
+                vx = 0.0
+        elif px > width:
+            px = width
+            if vx > 0.0:
+                vx = 0.0
+        if py < 0.0:
+            py = 0.0
+            if vy < 0.0:
+                vy = 0.0
+        elif py > height:
+            py = height
+            if vy > 0.0:
+                vy = 0.0
+        out[i, 0] = px
+        out[i, 1] = py
+        out[i, 2] = vx
+        out[i, 3] = vy
+    return out
+
+
+# --------------------------------------------------------------------------- compiled barrier
+# A 2-D field is the 6-tuple (h, g0, g1, H00, H01, H11).  The operators are the polynomial
+# C^2 smooth min / max of `beliefcert.geometry` (poly_smooth_min / poly_smooth_max), which
+# need no transcendental functions; `SpacePlatform._field` is the numpy reference.
+@numba.njit(cache=True, inline="always")
+def _smin2(a, b, k):
+    d = a[0] - b[0]
+    ad = abs(d)
+    if ad >= k:
+        return a if d < 0.0 else b
+    hh = (k - ad) / k
+    sg = 1.0 if d > 0.0 else (-1.0 if d < 0.0 else 0.0)
+    p1 = sg * 0.5 * (1.0 - hh * hh)
+    p2 = hh / k
+    gd0, gd1 = a[1] - b[1], a[2] - b[2]
+    return (0.5 * (a[0] + b[0]) - (0.5 * ad + k / 6.0 * hh * hh * hh),
+            0.5 * (a[1] + b[1]) - p1 * gd0,
+            0.5 * (a[2] + b[2]) - p1 * gd1,
+            0.5 * (a[3] + b[3]) - p1 * (a[3] - b[3]) - p2 * gd0 * gd0,
+            0.5 * (a[4] + b[4]) - p1 * (a[4] - b[4]) - p2 * gd0 * gd1,
+            0.5 * (a[5] + b[5]) - p1 * (a[5] - b[5]) - p2 * gd1 * gd1)
+
+
+@numba.njit(cache=True, inline="always")
+def _neg2(a):
+    return (-a[0], -a[1], -a[2], -a[3], -a[4], -a[5])
+
+
+@numba.njit(cache=True, inline="always")
+def _smax2(a, b, k):
+    f = _neg2(_smin2(_neg2(a), _neg2(b), k))
+    return (f[0] - k / 6.0, f[1], f[2], f[3], f[4], f[5])
+
+
+@numba.njit(cache=True, inline="always")
+def _position_field(px, py, boxes, k):
+    out = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    for j in range(boxes.shape[0]):
+        f0 = (boxes[j, 0] - px, -1.0, 0.0, 0.0, 0.0, 0.0)
+        f1 = (px - boxes[j, 1], 1.0, 0.0, 0.0, 0.0, 0.0)
+        f2 = (boxes[j, 2] - py, 0.0, -1.0, 0.0, 0.0, 0.0)
+        f3 = (py - boxes[j, 3], 0.0, 1.0, 0.0, 0.0, 0.0)
+        fb = _smax2(_smax2(f0, f1, k), _smax2(f2, f3, k), k)
+        out = fb if j == 0 else _smin2(out, fb, k)
+    return out
+
+
+@numba.njit(cache=True, inline="always")
+def _smin1(a, b, k):
+    """Value-only `_smin2` (plain floats: about twice as fast as the tuple version)."""
+    ad = abs(a - b)
+    if ad >= k:
+        return min(a, b)
+    hh = (k - ad) / k
+    return 0.5 * (a + b) - (0.5 * ad + k / 6.0 * hh * hh * hh)
+
+
+@numba.njit(cache=True, inline="always")
+def _smax1(a, b, k):
+    return -_smin1(-a, -b, k) - k / 6.0
+
+
+@numba.njit(cache=True, inline="always")
+def _position_h(px, py, boxes, k):
+    out = 0.0
+    for j in range(boxes.shape[0]):
+        fb = _smax1(_smax1(boxes[j, 0] - px, px - boxes[j, 1], k),
+                    _smax1(boxes[j, 2] - py, py - boxes[j, 3], k), k)
+        out = fb if j == 0 else _smin1(out, fb, k)
+    return out
+
+
+@numba.njit(cache=True)
+def _barrier_h_kernel(X, boxes, k, tau, H):
+    for i in range(X.shape[0]):
+        a = _position_h(X[i, 0], X[i, 1], boxes, k)
+        b = _position_h(X[i, 0] + tau * X[i, 2], X[i, 1] + tau * X[i, 3], boxes, k)
+        H[i] = _smin1(a, b, k)
+
+
+@numba.njit(cache=True)
+def _barrier_kernel(X, boxes, k, tau, want_derivs, H, G, HH):
+    """h (and optionally grad, Hessian) of smin(h_p(p), h_p(p + tau v)) for every particle."""
+    N = X.shape[0]
+    for i in range(N):
+        a = _position_field(X[i, 0], X[i, 1], boxes, k)
+        b = _position_field(X[i, 0] + tau * X[i, 2], X[i, 1] + tau * X[i, 3], boxes, k)
+        d = a[0] - b[0]
+        ad = abs(d)
+        if ad >= k:
+            hh = 0.0
+            p1 = 0.5 if d > 0.0 else -0.5
+            p2 = 0.0
+        else:
+            hh = (k - ad) / k
+            sg = 1.0 if d > 0.0 else (-1.0 if d < 0.0 else 0.0)
+            p1 = sg * 0.5 * (1.0 - hh * hh)
+            p2 = hh / k
+        H[i] = 0.5 * (a[0] + b[0]) - (0.5 * ad + k / 6.0 * hh * hh * hh)
+        if not want_derivs:
+            continue
+        # lifted fields: now = grad (a1, a2, 0, 0); ahead = (b1, b2, tau b1, tau b2)
+        ga = (a[1], a[2], 0.0, 0.0)
+        gb = (b[1], b[2], tau * b[1], tau * b[2])
+        for r in range(4):
+            G[i, r] = 0.5 * (ga[r] + gb[r]) - p1 * (ga[r] - gb[r])
+        Ha = ((a[3], a[4]), (a[4], a[5]))
+        Hb = ((b[3], b[4]), (b[4], b[5]))
+        for r in range(4):
+            for c in range(4):
+                har = Ha[r][c] if (r < 2 and c < 2) else 0.0
+                sr = 1.0 if r < 2 else tau
+                sc = 1.0 if c < 2 else tau
+                hbr = sr * sc * Hb[r % 2][c % 2]
+                gd_r = ga[r] - gb[r]
+                gd_c = ga[c] - gb[c]
+                HH[i, r, c] = 0.5 * (har + hbr) - p1 * (har - hbr) - p2 * gd_r * gd_c
+
+
+@numba.njit(cache=True)
+def _loglik_kernel(X, bump, vx, vy, tol, width, height, lp_true, lp_false, s):
+    N = X.shape[0]
+    out = np.empty(N)
+    c = -math.log(s)
+    for i in range(N):
+        hit = X[i, 0] <= tol or X[i, 0] >= width - tol or X[i, 1] >= height - tol
+        ll = lp_true if hit == bump else lp_false
+        rx = (vx - X[i, 2]) / s
+        ry = (vy - X[i, 3]) / s
+        out[i] = ll - 0.5 * (rx * rx + ry * ry) + 2.0 * c
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -69,7 +242,7 @@ class SpacePlatform:
     p_false: float = 0.01
     a_max: float = 0.2                  #: acceleration bound per axis [m/s^2]
     lookahead: float = 2.0              #: tau of the look-ahead barrier [s]
-    smooth_k: float = 30.0
+    blend: float = 0.1                  #: blending width k of the polynomial smooth min/max [m]
     eps: float = 0.12
     delta_l: float = 0.01
     delta_a_bar: float = 0.01
@@ -115,6 +288,11 @@ class SpacePlatform:
     def input_matrix(self, X):
         return np.broadcast_to(self.G, (X.shape[0], 4, 2)).copy()
 
+    def fused_step(self, X, u, dt, Z):
+        """Compiled Euler-Maruyama step + walls (same result as the generic path)."""
+        return _fused_step(X, float(u[0]), float(u[1]), float(dt), Z, float(self.velocity_noise),
+                           float(self.width), float(self.height))
+
     def constrain(self, X):
         """Inelastic walls: clip the position, zero the velocity component into the wall."""
         p = X[:, 0:2]
@@ -142,29 +320,23 @@ class SpacePlatform:
         return np.column_stack([hit.astype(float), v])
 
     def log_likelihood(self, z, X):
-        ll = binary_loglik(float(z[0]), self.bump(X), self.p_false)
-        ll = ll + gaussian_loglik(z[1], X[:, 2], self.mocap_noise)
-        return ll + gaussian_loglik(z[2], X[:, 3], self.mocap_noise)
+        """Bump (wrong w.p. p_false) times Gaussian motion-capture velocity likelihood."""
+        lp_false = math.log(self.p_false) if self.p_false > 0 else -math.inf
+        return _loglik_kernel(np.ascontiguousarray(X, dtype=float), bool(z[0] > 0.5), float(z[1]),
+                              float(z[2]), float(self.contact_tol), float(self.width),
+                              float(self.height), math.log1p(-self.p_false), lp_false,
+                              float(self.mocap_noise))
 
     # -------------------------------------------------------------- sets
     def _position_field(self, P):
-        k = self.smooth_k
-        boxes = []
+        k = self.blend
+        out = None
         for x0, x1, y0, y1 in _SCENARIOS[self.scenario]["avoid"]:
-            faces = [geo.affine(P, np.array([-1.0, 0.0]), x0), geo.affine(P, np.array([1.0, 0.0]), -x1),
-                     geo.affine(P, np.array([0.0, -1.0]), y0), geo.affine(P, np.array([0.0, 1.0]), -y1)]
-            boxes.append(geo.smooth_max(faces, k))
-        return boxes[0] if len(boxes) == 1 else geo.smooth_min(boxes, k)
-
-    def _position_h(self, P):
-        k = self.smooth_k
-        hs = []
-        for x0, x1, y0, y1 in _SCENARIOS[self.scenario]["avoid"]:
-            F = np.stack([x0 - P[:, 0], P[:, 0] - x1, y0 - P[:, 1], P[:, 1] - y1], axis=1)
-            hs.append(np.logaddexp.reduce(k * F, axis=1) / k - np.log(4.0) / k)
-        if len(hs) == 1:
-            return hs[0]
-        return -np.logaddexp.reduce(-k * np.stack(hs, axis=1), axis=1) / k
+            f0, f1 = geo.affine(P, np.array([-1.0, 0.0]), x0), geo.affine(P, np.array([1.0, 0.0]), -x1)
+            f2, f3 = geo.affine(P, np.array([0.0, -1.0]), y0), geo.affine(P, np.array([0.0, 1.0]), -y1)
+            fb = geo.poly_smooth_max(geo.poly_smooth_max(f0, f1, k), geo.poly_smooth_max(f2, f3, k), k)
+            out = fb if out is None else geo.poly_smooth_min(out, fb, k)
+        return out
 
     def _field(self, X):
         P, V = X[:, 0:2], X[:, 2:4]
@@ -177,22 +349,38 @@ class SpacePlatform:
         J[0, 0] = J[1, 1] = 1.0
         J[0, 2] = J[1, 3] = tau
         ahead = geo.Field(ahead_p.h, ahead_p.grad @ J, np.einsum("ai,nab,bj->nij", J, ahead_p.hess, J))
-        return geo.smooth_min([now, ahead], self.smooth_k)
+        return geo.poly_smooth_min(now, ahead, self.blend)
+
+    def _compiled(self, X, derivs: bool):
+        X = np.ascontiguousarray(X, dtype=float)
+        N = X.shape[0]
+        boxes = self._boxes
+        h = np.empty(N)
+        g = np.empty((N, 4) if derivs else (0, 4))
+        H = np.empty((N, 4, 4) if derivs else (0, 4, 4))
+        _barrier_kernel(X, boxes, float(self.blend), float(self.lookahead), derivs, h, g, H)
+        return geo.Field(h, g, H)
 
     def barrier(self, X):
-        k = self.smooth_k
-        a = self._position_h(X[:, 0:2])
-        b = self._position_h(X[:, 0:2] + self.lookahead * X[:, 2:4])
-        return -np.logaddexp(-k * a, -k * b) / k
+        """h(x) = smin(h_p(p), h_p(p + tau v)), compiled (`_field` is the numpy reference)."""
+        X = np.ascontiguousarray(X, dtype=float)
+        h = np.empty(X.shape[0])
+        _barrier_h_kernel(X, self._boxes, float(self.blend), float(self.lookahead), h)
+        return h
+
+    @property
+    def _boxes(self) -> np.ndarray:
+        return _BOXES[self.scenario]
 
     def barrier_grad(self, X):
-        return self._field(X).grad
+        return self._compiled(X, True).grad
 
     def barrier_hess(self, X):
-        return self._field(X).hess
+        return self._compiled(X, True).hess
 
     def barrier_all(self, X):
-        return self._field(X)
+        """(h, grad, hess) in one compiled pass (used by the safety filter)."""
+        return self._compiled(X, True)
 
     def in_unsafe(self, X):
         out = np.zeros(X.shape[0], dtype=bool)

@@ -1,0 +1,74 @@
+"""Foundation benchmarks: particle-filter step on the space platform, Lightdark evaluation.
+
+Run with ``beliefcert bench --only pf_step evaluate_lightdark``.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from beliefcert import ParticleBelief, evaluate, make, resampling
+from beliefcert.bench import measure
+
+
+def _space_belief(N: int, track_history: bool):
+    p = make("space")
+    rng = np.random.default_rng(0)
+    b = ParticleBelief.initial(p, rng, N, track_history=track_history)
+    z = p.measure(p.initial_state(rng)[None], rng)[0]
+    return p, b, z
+
+
+def pf_step_space_N8000() -> dict:
+    """One fine propagation step + one measurement update with resampling, N = 8000.
+
+    Measured with the history state on (what the BCBF needs) and off; as the obvious
+    alternative, resampling with numpy searchsorted instead of the compiled kernel."""
+    p, b, z = _space_belief(8000, True)
+    u = np.array([0.1, -0.05])
+
+    def step():
+        b.propagate(u)
+        b.update(z)
+
+    rec = measure(step, repeat=300, warmup=20)
+    _, b2, _ = _space_belief(8000, False)
+
+    def step_nohist():
+        b2.propagate(u)
+        b2.update(z)
+
+    rec["median_s_without_history"] = measure(step_nohist, repeat=300, warmup=20)["median_s"]
+    w = np.random.default_rng(1).random(8000)
+    rng = np.random.default_rng(2)
+
+    def numpy_systematic():
+        c = np.cumsum(w)
+        c /= c[-1]
+        return np.searchsorted(c, (rng.random() + np.arange(8000)) / 8000)
+
+    ours = measure(lambda: resampling.systematic(w, rng), repeat=500, warmup=20)["median_s"]
+    alt = measure(numpy_systematic, repeat=500, warmup=20)["median_s"]
+    rec.update(name="pf_step_space_N8000", N=8000, goal_s=1e-3,
+               resample_median_s=ours, resample_numpy_searchsorted_s=alt,
+               resample_ratio_numpy_vs_ours=alt / ours)
+    return rec
+
+
+def evaluate_lightdark_ref_100() -> dict:
+    """100 episodes of `ref` on Lightdark with 2 workers (and 1 worker for the ratio)."""
+    t0 = time.perf_counter()
+    res = evaluate("lightdark", "ref", episodes=100, seed=0, workers=2)
+    t2 = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    evaluate("lightdark", "ref", episodes=20, seed=0, workers=1)
+    t1 = (time.perf_counter() - t0) * 5
+    return {"name": "evaluate_lightdark_ref_100", "median_s": t2, "repeats": 1, "goal_s": 30.0,
+            "workers": 2, "estimated_1_worker_s": t1, "reach": res.reach, "avoid": res.avoid}
+
+
+BENCHMARKS = {
+    "pf_step_space_N8000": pf_step_space_N8000,
+    "evaluate_lightdark_ref_100": evaluate_lightdark_ref_100,
+}

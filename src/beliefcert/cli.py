@@ -1,0 +1,238 @@
+"""Command line: ``beliefcert list | simulate | evaluate | bench | demo`` (and more).
+
+Thin over the library: every command builds typed objects and calls one library function.
+Unknown names and invalid values exit with status 2 and a message listing what is valid.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .errors import BeliefCertError
+
+EPILOG = """examples:
+  beliefcert list
+  beliefcert simulate --env toy1d --controller ref --plot toy.png
+  beliefcert simulate --env bumper --controller ours --plot run.png --animate run.gif
+  beliefcert evaluate --env lightdark --controller ours --episodes 100 --workers 2 --json out.json
+  beliefcert bench --only pf_step
+"""
+
+
+# ------------------------------------------------------------------------ helpers
+def _kv(items: list[str] | None, what: str) -> dict:
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise BeliefCertError(f"{what} must look like KEY=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        out[k.strip().replace("-", "_")] = v.strip()
+    return out
+
+
+def _controller_options(args) -> dict:
+    opts = _kv(args.opt, "--opt")
+    for flag in ("bclf", "eta", "c", "dt", "queries", "depth", "delta_a_bar", "model"):
+        value = getattr(args, flag, None)
+        if value is not None:
+            opts[flag] = value
+    return opts
+
+
+def _add_env_ctrl(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--env", required=True, help="environment name (see `beliefcert list`)")
+    p.add_argument("--controller", default="ref", help="controller name (default: ref; see `beliefcert list`)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--particles", type=int, default=None, metavar="N",
+                   help="number of particles (default: the environment's)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override an environment parameter, e.g. --set horizon=5 (repeatable)")
+    g = p.add_argument_group("controller options (each controller accepts a subset; "
+                             "`beliefcert list` shows which)")
+    g.add_argument("--bclf", choices=("finite", "asymptotic"), help="BCLF decrease condition")
+    g.add_argument("--eta", type=float, help="finite-time BCLF coefficient eta (Def. FTBCLF)")
+    g.add_argument("--c", type=float, help="asymptotic BCLF coefficient c in (0, 1) (Def. BCLF)")
+    g.add_argument("--delta-a-bar", dest="delta_a_bar", type=float,
+                   help="per-interval avoid risk of the BCBF (default: the environment's)")
+    g.add_argument("--model", help="BCLF checkpoint (default: the shipped models/<env>.pt)")
+    g.add_argument("--dt", type=float, help="planning time step of the MCTS baselines [s]")
+    g.add_argument("--queries", type=int, help="tree queries / iterations per planning call")
+    g.add_argument("--depth", type=int, help="maximum tree depth")
+    g.add_argument("--opt", action="append", metavar="KEY=VALUE", help="any other controller option")
+
+
+def _problem(args):
+    from . import problems
+
+    return problems.make(args.env, **_kv(args.set, "--set"))
+
+
+# ------------------------------------------------------------------------ commands
+def cmd_list(args) -> int:
+    from . import problems
+    from .control import registry
+
+    print("environments:")
+    for name, summary in problems.summaries().items():
+        print(f"  {name:<12} {summary}")
+    print("\ncontrollers:")
+    for name in registry.names():
+        s = registry.spec(name)
+        try:
+            opts = ", ".join(sorted(s.options)) or "-"
+        except ImportError as exc:  # a controller whose optional dependency is missing
+            opts = f"(unavailable: {exc})"
+        print(f"  {name:<10} {s.summary}\n  {'':<10} options: {opts}")
+    return 0
+
+
+def cmd_simulate(args) -> int:
+    from .sim import simulate
+
+    problem = _problem(args)
+    record = args.record_particles if (args.plot or args.animate) else 0
+    traj = simulate(problem, args.controller, seed=args.seed, n_particles=args.particles,
+                    controller_options=_controller_options(args), record_particles=record)
+    m = traj.metrics
+    print(f"{problem.name} / {traj.controller} seed={args.seed}: reached={m.reached} avoided={m.avoided} "
+          f"success={m.success} path={m.path_length:.2f} duration={m.duration:.2f}s ({m.terminated}) "
+          f"recoveries={m.n_recoveries} infeasible={m.n_infeasible} wall={m.wall_time:.2f}s")
+    if args.json:
+        _write(args.json, json.dumps(traj.to_json(), indent=1))
+    if args.plot:
+        from .plots import plot_episode
+
+        plot_episode(traj, args.plot)
+        print(f"wrote {args.plot}")
+    if args.animate:
+        from .plots import animate_episode
+
+        animate_episode(traj, args.animate)
+        print(f"wrote {args.animate}")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from .evaluate import evaluate
+
+    res = evaluate(args.env, args.controller, episodes=args.episodes, seed=args.seed,
+                   workers=args.workers, n_particles=args.particles,
+                   options=_controller_options(args), env_overrides=_kv(args.set, "--set"),
+                   progress=not args.quiet)
+    out = res.to_json()
+    pl, sd = out["path_length_mean"], out["path_length_std"]
+    pl_text = "n/a" if pl is None else f"{pl:.2f} +- {sd:.2f}"
+    print(f"{args.env} / {args.controller}: episodes={res.episodes} reach={res.reach:.3f} "
+          f"avoid={res.avoid:.3f} success={res.success:.3f} path_length(successful)={pl_text}")
+    if args.json:
+        _write(args.json, json.dumps(out, indent=1))
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from . import bench
+
+    bench.run(args.only, args.json)
+    if args.json:
+        print(f"wrote {args.json}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    """The main job on its defaults: Fig. UQ and a small evaluation of each controller."""
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    from .evaluate import evaluate
+    from .plots import plot_episode
+    from .sim import simulate
+    from . import problems
+
+    traj = simulate(problems.make("toy1d"), "ref", seed=0, record_particles=200)
+    plot_episode(traj, str(out / "toy1d_uq.png"))
+    print(f"wrote {out / 'toy1d_uq.png'} (Fig. UQ: R_0.1 and the empirical std over time)")
+    rows = []
+    for env in ("lightdark", "antenna"):
+        for ctrl in args.controllers.split(","):
+            res = evaluate(env, ctrl, episodes=args.episodes, seed=0, workers=args.workers, progress=True)
+            rows.append((env, ctrl, res.reach, res.avoid, res.success))
+            traj = simulate(problems.make(env), ctrl, seed=1, record_particles=300)
+            plot_episode(traj, str(out / f"{env}_{ctrl.replace('+', '_')}.png"))
+    print(f"\n{'env':<10} {'controller':<10} {'reach':>6} {'avoid':>6} {'success':>8}   ({args.episodes} episodes)")
+    for env, ctrl, r, a, s in rows:
+        print(f"{env:<10} {ctrl:<10} {r:6.2f} {a:6.2f} {s:8.2f}")
+    print(f"plots in {out}/")
+    return 0
+
+
+def _write(path: str, text: str) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(text)
+    print(f"wrote {path}")
+
+
+# ------------------------------------------------------------------------ parser
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="beliefcert",
+        description="Certificate-based belief-space control for reach-avoid POMDPs "
+                    "(particle-filter belief, conformal R_eps, BCLF information gathering, "
+                    "BCBF safety filter, constrained-MCTS baselines).",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    p = sub.add_parser("list", help="list environments and controllers (with their options)")
+    p.set_defaults(func=cmd_list)
+
+    p = sub.add_parser("simulate", help="run one episode; optional plot, animation and JSON",
+                       description="Run one closed-loop episode. The JSON holds the episode metrics "
+                                   "and the time series t, true_state, mean, R_eps, u.")
+    _add_env_ctrl(p)
+    p.add_argument("--plot", metavar="FILE.png", help="figure: true path, particles, sets, R_eps over time")
+    p.add_argument("--animate", metavar="FILE.gif", help="animation of the belief")
+    p.add_argument("--json", metavar="FILE", help="write metrics and time series as JSON")
+    p.add_argument("--record-particles", type=int, default=300, metavar="K",
+                   help="particles kept per record for plots/animations (default 300)")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("evaluate", help="Monte Carlo evaluation over many episodes",
+                       description="Run K episodes with seeds from SeedSequence(seed).spawn(K); "
+                                   "identical results for any --workers.")
+    _add_env_ctrl(p)
+    p.add_argument("--episodes", type=int, default=100, metavar="K", help="number of episodes (default 100)")
+    p.add_argument("--workers", type=int, default=1, metavar="W", help="worker processes (default 1)")
+    p.add_argument("--json", metavar="FILE", help="write the summary and per-episode results")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("bench", help="run the benchmarks (benchmarks/bench_*.py)")
+    p.add_argument("--only", nargs="+", metavar="NAME", help="only these benchmarks (name or prefix)")
+    p.add_argument("--json", metavar="FILE", help="write the records as a JSON list")
+    p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("demo", help="the main job on its defaults (what `make demo` runs)")
+    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    p.add_argument("--episodes", type=int, default=20, help="episodes per evaluation (default 20)")
+    p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    p.add_argument("--controllers", default="ref", help="comma-separated controllers (default ref)")
+    p.set_defaults(func=cmd_demo)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except BeliefCertError as exc:
+        print(f"beliefcert: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,123 @@
+"""Q-networks of the learned BCLF (Fig. CLFArch, Section "Learning a Belief CLF").
+
+`SetQNet` is the permutation-invariant architecture of the paper: a shared per-particle
+encoder ``e_psi`` (MLP, hidden 32-32, latent 8), the element-wise maximum over particles
+``o_bar = max_i e_psi(x^(i))`` and a Q head ``g_theta`` (MLP, three hidden layers of 256;
+128 for Lightdark) with one output per discrete input.  Because the only operation across
+particles is a maximum, the output does not depend on the order (or the number of copies) of
+the particles, so a network trained on subsets of 128 particles can act on all 8000.
+
+`MLPQNet` is the plain MLP of the two-particle analysis (Section "Analysis of Theoretical
+Properties": two hidden layers of 256, no encoder).
+
+Both are described by a plain ``arch`` dict (stored in checkpoints) and rebuilt with
+`build_qnet`.  The layer layout of every MLP is exactly stable-baselines3's ``create_mlp``
+(Linear, ReLU, ..., Linear), so the weights of a trained SB3 policy map one to one.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+
+def mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
+    """Linear-ReLU-...-Linear, the layout of SB3 ``create_mlp`` (no output activation)."""
+    layers: list[nn.Module] = []
+    d = int(in_dim)
+    for h in hidden:
+        layers += [nn.Linear(d, int(h)), nn.ReLU()]
+        d = int(h)
+    layers.append(nn.Linear(d, int(out_dim)))
+    return nn.Sequential(*layers)
+
+
+class SetQNet(nn.Module):
+    """Q(b, .) for a particle set b of shape (..., N, d): encoder, max over N, head."""
+
+    def __init__(self, in_dim: int, n_actions: int, enc_hidden: Sequence[int] = (32, 32),
+                 latent: int = 8, head_hidden: Sequence[int] = (256, 256, 256)):
+        super().__init__()
+        self.encoder = mlp(in_dim, enc_hidden, latent)
+        self.head = mlp(latent, head_hidden, n_actions)
+
+    def embed(self, x: torch.Tensor) -> torch.Tensor:
+        """The belief embedding o_bar = max_i e_psi(x^(i)), shape (..., latent)."""
+        return self.encoder(x).amax(dim=-2)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.embed(x))
+
+
+class MLPQNet(nn.Module):
+    """Q(b, .) for a flat belief vector (the two-particle analysis)."""
+
+    def __init__(self, in_dim: int, n_actions: int, hidden: Sequence[int] = (256, 256)):
+        super().__init__()
+        self.head = mlp(in_dim, hidden, n_actions)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(x)
+
+
+def set_arch(in_dim: int, n_actions: int, head_hidden: Sequence[int] = (256, 256, 256),
+             enc_hidden: Sequence[int] = (32, 32), latent: int = 8) -> dict:
+    """The plain-type description of a `SetQNet` (what a checkpoint stores)."""
+    return {"kind": "set", "in_dim": int(in_dim), "n_actions": int(n_actions),
+            "enc_hidden": [int(h) for h in enc_hidden], "latent": int(latent),
+            "head_hidden": [int(h) for h in head_hidden]}
+
+
+def mlp_arch(in_dim: int, n_actions: int, hidden: Sequence[int] = (256, 256)) -> dict:
+    return {"kind": "mlp", "in_dim": int(in_dim), "n_actions": int(n_actions),
+            "hidden": [int(h) for h in hidden]}
+
+
+def build_qnet(arch: dict) -> nn.Module:
+    """Rebuild a Q-network from its ``arch`` dict (raises KeyError/ValueError if malformed)."""
+    kind = arch["kind"]
+    if kind == "set":
+        return SetQNet(arch["in_dim"], arch["n_actions"], arch["enc_hidden"], arch["latent"],
+                       arch["head_hidden"])
+    if kind == "mlp":
+        return MLPQNet(arch["in_dim"], arch["n_actions"], arch["hidden"])
+    raise ValueError(f"unknown network kind {kind!r}")
+
+
+def sb3_state_to_qnet(sb3_state: dict, arch: dict) -> dict:
+    """Map the state_dict of an SB3 ``QNetwork`` (``policy.q_net``) onto our module's keys.
+
+    SB3 keys: ``features_extractor.encoder.*`` (our set encoder inside the custom features
+    extractor) and ``q_net.*`` (the head built by ``create_mlp`` from ``net_arch``).
+    """
+    out = {}
+    for k, v in sb3_state.items():
+        if k.startswith("features_extractor.encoder."):
+            out["encoder." + k[len("features_extractor.encoder."):]] = v
+        elif k.startswith("q_net."):
+            out["head." + k[len("q_net."):]] = v
+    if arch["kind"] == "mlp":
+        out = {k: v for k, v in out.items() if k.startswith("head.")}
+    return out
+
+
+class Normaliser:
+    """Affine map of the workspace box ``bounds`` (n, 2) onto [-1, 1]^n (per coordinate)."""
+
+    def __init__(self, bounds):
+        b = np.asarray(bounds, dtype=float).reshape(-1, 2)
+        self.lo = b[:, 0].copy()
+        self.half = 0.5 * (b[:, 1] - b[:, 0])
+        if np.any(self.half <= 0):
+            raise ValueError("normalisation bounds need hi > lo in every coordinate")
+        self.center = self.lo + self.half
+        self.scale = (1.0 / self.half).astype(np.float32)
+        self.shift = (-self.center / self.half).astype(np.float32)
+
+    def __call__(self, X: np.ndarray) -> np.ndarray:
+        """float32 (N, n) normalised particles."""
+        out = np.asarray(X, dtype=np.float32) * self.scale
+        out += self.shift
+        return out
