@@ -17,6 +17,7 @@ EPILOG = """examples:
   beliefcert simulate --env toy1d --controller ref --plot toy.png
   beliefcert simulate --env bumper --controller ours --plot run.png --animate run.gif
   beliefcert evaluate --env lightdark --controller ours --episodes 100 --workers 2 --json out.json
+  beliefcert reproduce table-comparison --workers 2
   beliefcert bench --only pf_step
 """
 
@@ -140,6 +141,24 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def cmd_reproduce(args) -> int:
+    from .experiments import names
+    from .experiments.runner import reproduce
+
+    if args.name == "list":
+        print("\n".join(names()))
+        return 0
+    kw = {} if args.name.startswith("fig") else {"episodes": args.episodes, "workers": args.workers,
+                                                  "seed": args.seed}
+    res = reproduce(args.name, args.out, **kw)
+    if "rows" in res:
+        from .experiments.runner import markdown
+
+        print(markdown(res))
+    print(f"results in {args.out}/")
+    return 0
+
+
 def cmd_demo(args) -> int:
     """The main job on its defaults: Fig. UQ and a small evaluation of each controller."""
     out = Path(args.out)
@@ -211,6 +230,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--only", nargs="+", metavar="NAME", help="only these benchmarks (name or prefix)")
     p.add_argument("--json", metavar="FILE", help="write the records as a JSON list")
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("reproduce", help="regenerate a table or figure of the paper",
+                       description="Run a named experiment (`beliefcert reproduce list` lists them) "
+                                   "and write JSON, a Markdown table and plots to --out.")
+    p.add_argument("name", help="experiment name, or 'list'")
+    p.add_argument("--episodes", type=int, default=None, help="episodes per cell (default: the paper's 100)")
+    p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed (default 0)")
+    p.add_argument("--out", default="out/reproduce", help="output folder (default out/reproduce)")
+    p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser("demo", help="the main job on its defaults (what `make demo` runs)")
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")

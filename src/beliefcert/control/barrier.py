@@ -59,6 +59,7 @@ import math
 from dataclasses import dataclass
 from typing import Callable
 
+import numba
 import numpy as np
 
 from ..conformal import conformal_rank
@@ -124,90 +125,127 @@ def _as_alpha(alpha) -> Callable[[np.ndarray], np.ndarray]:
 
 
 # ------------------------------------------------------------------ rows of Eq. ConformalQP
+@numba.njit(cache=True)
+def _rows_kernel(h, grad, hess, f, gG_in, G, sig, sa, sb, sv, gamma, aval, aneg, scaled, A, b):
+    """One pass over the particles: the RCBF rows (recovery rows where h <= 0).
+
+    ``gG_in`` (k, m) is grad h^T g(x) when g depends on x, else empty and ``G`` (n, m) is used;
+    ``sig`` (n, q) = sigma; ``(sa, sb, sv)`` the non-zero entries of sigma sigma^T; ``aval`` /
+    ``aneg`` = alpha_3(h) / alpha_3(|h|) when alpha_3 is a general callable, else empty and
+    alpha_3(h) = gamma h.  Returns the number of rows with h <= 0.  All arguments positional.
+    """
+    k, n = grad.shape
+    m = A.shape[1]
+    q = sig.shape[1]
+    lin = aval.shape[0] == 0
+    var_g = gG_in.shape[0] > 0
+    n_unsafe = 0
+    for i in range(k):
+        hi = h[i]
+        gf = 0.0
+        for j in range(n):
+            gf += grad[i, j] * f[i, j]
+        s2 = 0.0
+        for c in range(q):
+            t = 0.0
+            for j in range(n):
+                t += grad[i, j] * sig[j, c]
+            s2 += t * t
+        tr = 0.0
+        for e in range(sa.shape[0]):
+            tr += sv[e] * hess[i, sa[e], sb[e]]
+        if hi > 0.0:
+            a_h = gamma * hi if lin else aval[i]
+            if scaled:
+                sc = 1.0
+                b[i] = hi * hi * a_h + gf - s2 / hi + 0.5 * tr
+            else:
+                sc = 1.0 / (hi * hi)
+                b[i] = a_h + (gf - s2 / hi + 0.5 * tr) * sc
+        else:
+            n_unsafe += 1
+            a_n = -gamma * hi if lin else aneg[i]
+            sc = 1.0
+            b[i] = gf + 0.5 * tr - a_n
+        for c in range(m):
+            if var_g:
+                t = gG_in[i, c]
+            else:
+                t = 0.0
+                for j in range(n):
+                    t += grad[i, j] * G[j, c]
+            A[i, c] = -t * sc
+    return n_unsafe
+
+
 class _Dynamics:
-    """Constants of the problem the rows need (cached once per filter)."""
+    """Constants of the problem the rows need, cached once per filter."""
 
     def __init__(self, problem):
         self.problem = problem
-        self.G = None if problem.G is None else np.ascontiguousarray(problem.G, dtype=float)
-        sigma = np.asarray(problem.sigma, dtype=float)
+        n, m = int(problem.n), int(problem.m)
+        self.m = m
+        self.G = (np.zeros((n, m)) if problem.G is None
+                  else np.ascontiguousarray(problem.G, dtype=float))
+        self.var_g = problem.G is None
+        sigma = np.ascontiguousarray(problem.sigma, dtype=float)
         self.sigma = sigma
         S = sigma @ sigma.T
         a, b = np.nonzero(S)
-        if a.size <= problem.n:          # sparse sigma sigma^T: a few fancy-indexed columns
-            self.S_idx = (a, b)
-            self.S_val = S[a, b]
-            self.S = None
-        else:
-            self.S_idx = self.S_val = None
-            self.S = S
-        cols = np.flatnonzero(np.any(sigma != 0.0, axis=1))
-        self.sig_rows = cols             # state coordinates the noise enters
-        self.sigma_r = np.ascontiguousarray(sigma[cols])
+        self.sa, self.sb = a.astype(np.int64), b.astype(np.int64)
+        self.sv = np.ascontiguousarray(S[a, b])
         self.has_field = callable(getattr(problem, "barrier_all", None))
 
     def field(self, X):
+        """(h, grad h, hess h) of the problem's barrier, in one pass where it has one."""
         p = self.problem
         if self.has_field:
-            return p.barrier_all(X)
-        return p.barrier(X), p.barrier_grad(X), p.barrier_hess(X)
+            h, g, H = p.barrier_all(X)
+        else:
+            h, g, H = p.barrier(X), p.barrier_grad(X), p.barrier_hess(X)
+        return (np.ascontiguousarray(h, dtype=float), np.ascontiguousarray(g, dtype=float),
+                np.ascontiguousarray(H, dtype=float))
 
-    def terms(self, X, grad, hess):
-        """(grad h^T G (N, m), grad h . f (N,), |sigma^T grad h|^2 (N,), tr(sigma^T hess sigma) (N,))."""
+    def rows(self, X, h, grad, hess, alpha, scaled: bool):
+        """(A, b, n_unsafe): the RCBF rows of Eq. ConformalQP for the particles X."""
         p = self.problem
-        if self.G is not None:
-            gG = grad @ self.G
+        k = h.shape[0]
+        f = np.ascontiguousarray(p.drift(X), dtype=float)
+        if self.var_g:
+            gG = np.ascontiguousarray(np.einsum("ni,nij->nj", grad, p.input_matrix(X)))
         else:
-            gG = np.einsum("ni,nij->nj", grad, p.input_matrix(X))
-        gf = np.einsum("ni,ni->n", grad, p.drift(X))
-        sg = grad[:, self.sig_rows] @ self.sigma_r
-        s2 = np.einsum("nq,nq->n", sg, sg)
-        if self.S is None:
-            a, b = self.S_idx
-            tr = hess[:, a, b] @ self.S_val
+            gG = _EMPTY2
+        if isinstance(alpha, linear_alpha):
+            gamma, aval, aneg = alpha.gamma, _EMPTY1, _EMPTY1
         else:
-            tr = np.einsum("nab,ab->n", hess, self.S)
-        return gG, gf, s2, tr
+            gamma = 0.0
+            aval = np.ascontiguousarray(np.broadcast_to(alpha(np.maximum(h, 0.0)), (k,)), dtype=float)
+            aneg = np.ascontiguousarray(np.broadcast_to(alpha(np.abs(h)), (k,)), dtype=float)
+        A = np.empty((k, self.m))
+        b = np.empty(k)
+        n_unsafe = _rows_kernel(h, grad, hess, f, gG, self.G, self.sigma, self.sa, self.sb, self.sv,
+                                float(gamma), aval, aneg, bool(scaled), A, b)
+        return A, b, int(n_unsafe)
 
 
-def _rows(dyn: _Dynamics, X, h, grad, hess, alpha, scaled: bool):
-    """(A, b, safe) of the RCBF rows; recovery rows where h <= 0 (see module docstring)."""
-    gG, gf, s2, tr = dyn.terms(X, grad, hess)
-    A = -gG
-    safe = h > 0.0
-    if safe.all():
-        if scaled:       # h^2 * (Def. RCBF condition): -gG u <= h^2 a(h) + gf - s2/h + tr/2
-            b = h * h * alpha(h) + gf - s2 / h + 0.5 * tr
-        else:            # Def. RCBF as written: dB G u <= a(h) - dB f - 1/2 tr(sigma^T d2B sigma)
-            inv2 = 1.0 / (h * h)
-            A = A * inv2[:, None]
-            b = alpha(h) + gf * inv2 - s2 * inv2 / h + 0.5 * tr * inv2
-        return A, b, safe
-    hs = np.where(safe, h, 1.0)
-    rec = gf + 0.5 * tr - alpha(np.abs(h))            # recovery: -gG u <= gf + tr/2 - a(-h)
-    if scaled:
-        b = np.where(safe, hs * hs * alpha(hs) + gf - s2 / hs + 0.5 * tr, rec)
-    else:
-        inv2 = np.where(safe, 1.0 / (hs * hs), 1.0)
-        A = A * inv2[:, None]
-        b = np.where(safe, alpha(hs) + (gf - s2 / hs + 0.5 * tr) * inv2, rec)
-    return A, b, safe
+_EMPTY1 = np.empty(0)
+_EMPTY2 = np.empty((0, 0))
 
 
 def rcbf_rows(problem, X, *, alpha=DEFAULT_GAMMA, scaled: bool = True):
     """Stochastic RCBF rows ``A u <= b`` of Eq. ConformalQP for the particles ``X`` (N, n).
 
     ``scaled=False``: the condition of Def. RCBF exactly as written, with ``B = 1/h``:
-    ``A = dB/dx G``, ``b = alpha_3(h) - dB/dx f - 1/2 tr(sigma^T d2B/dx2 sigma)``.
+    ``A = dB/dx g``, ``b = alpha_3(h) - dB/dx f - 1/2 tr(sigma^T d2B/dx2 sigma)``.
     ``scaled=True`` (what the filter uses): both sides multiplied by ``h^2 > 0`` (the same
     half-plane; entries stay O(1) as h -> 0).  Rows of particles with ``h <= 0`` are the
-    recovery rows ``-grad h^T G u <= grad h . f + 1/2 tr(sigma^T hess h sigma) - alpha_3(-h)``
+    recovery rows ``-grad h^T g u <= grad h . f + 1/2 tr(sigma^T hess h sigma) - alpha_3(-h)``
     in both forms.  Returns ``(A (N, m), b (N,), h (N,))``.
     """
     X = np.ascontiguousarray(X, dtype=float)
     dyn = _Dynamics(problem)
     h, grad, hess = dyn.field(X)
-    A, b, _ = _rows(dyn, X, h, grad, hess, _as_alpha(alpha), scaled)
+    A, b, _ = dyn.rows(X, h, grad, hess, _as_alpha(alpha), scaled)
     return A, b, h
 
 
@@ -275,42 +313,41 @@ class BeliefCBF:
         """Nothing to reset: the filter keeps no state between calls."""
 
     # -------------------------------------------------------------- Algorithm 1, lines 3-6
-    def _scores(self, belief) -> np.ndarray:
-        xi = belief.xi
+    def _history(self, belief) -> np.ndarray:
+        """xi (the scores are rho = -xi); pointwise h(x_t) if the belief keeps no history."""
         if not getattr(belief, "track_history", True):
-            # no history: pointwise scores -h(x_t) (the guarantee is then pointwise in time)
-            xi = self.problem.barrier(belief.X)
-        rho = np.negative(xi)
-        if np.isnan(rho).any():
+            return np.asarray(self.problem.barrier(belief.X), dtype=float)
+        xi = np.asarray(belief.xi, dtype=float)
+        if np.isnan(xi).any():
             raise NonFiniteError("the history state xi of the belief holds NaN")
-        return rho
+        return xi
 
-    def select(self, belief) -> tuple[np.ndarray | None, float, int]:
-        """Conformal top-p selection on rho = -xi: ``(mask or None for all, C, p)``."""
-        rho = self._scores(belief)
-        N = rho.shape[0]
+    def select(self, belief) -> tuple[np.ndarray, float, int]:
+        """Conformal top-p selection (Algorithm 1, lines 3-6): ``(index, C, p)``.
+
+        ``rho_i = -xi_i``, ``p = ceil((N+1)(1 - delta_bar_a))``, ``C = rho_(p)`` (+inf when
+        p > N), ``index`` = the particles with ``rho_i <= C`` in increasing order (all of them
+        when C = +inf).  The p-th smallest rho is minus the (N-p+1)-th largest xi, found by
+        partial selection (``np.partition``, O(N)) without negating or sorting.
+        """
+        xi = self._history(belief)
+        N = xi.shape[0]
         p = conformal_rank(N, self.delta_a_bar)
         if p > N:
-            return None, math.inf, p
-        C = float(np.partition(rho, p - 1)[p - 1]) if p < N else float(rho.max())
+            return np.arange(N), math.inf, p
+        x_p = float(np.partition(xi, N - p)[N - p]) if p < N else float(xi.min())
+        C = -x_p
         if C == math.inf:
-            return None, C, p
-        mask = rho <= C
-        return mask, C, p
+            return np.arange(N), C, p
+        return np.flatnonzero(xi >= x_p), C, p
 
     def constraints(self, belief) -> FilterConstraints:
         """The top-p selection and the scaled RCBF rows of Eq. ConformalQP for a belief."""
-        mask, C, p = self.select(belief)
+        index, C, p = self.select(belief)
         X = belief.X
-        if mask is None:
-            index = np.arange(X.shape[0])
-            Xs = X
-        else:
-            index = np.flatnonzero(mask)
-            Xs = X[index]
+        Xs = X if index.shape[0] == X.shape[0] else np.take(X, index, axis=0)
         h, grad, hess = self._dyn.field(Xs)
-        A, b, safe = _rows(self._dyn, Xs, h, grad, hess, self.alpha, True)
-        n_unsafe = int(safe.size - np.count_nonzero(safe))
+        A, b, n_unsafe = self._dyn.rows(Xs, h, grad, hess, self.alpha, True)
         return FilterConstraints(A, b, index, p, C, n_unsafe)
 
     # -------------------------------------------------------------- the verb

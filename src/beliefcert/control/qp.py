@@ -29,14 +29,22 @@ components in every environment of the paper.  The solver is therefore specialis
   the ``p`` rows, i.e. O(p) work, no O(p^2).  If the three-row sub-QP has no feasible
   candidate, those three rows are a certificate that the whole problem is infeasible.
   A (never observed) iteration limit or non-finite iterate hands the problem to daqp.
+  Implementation notes for speed: rows are normalised lazily (the scan compares
+  ``r_i > v * ||A_i||`` and divides only when the running maximum improves), ``A`` is read
+  through a flat view (about 2x faster than ``A[i, k]`` in numba), finiteness is checked on
+  the exponent bits, and nothing of size p is allocated except the row norms.
 * **m >= 3**: the dual active-set solver ``daqp`` on row-normalised data.
 
 Why not a generic solver: ``../shared/notes/measurements.md`` measured this exact problem.
 proxsuite returned "solved" with answers off by 0.4-0.6 at its default tolerance and OSQP hit
 its iteration limit at p = 10k with errors near 1e-2, so first-order / proximal methods are
 unfit for a safety filter; daqp and quadprog are exact (agree to 1e-15) but 2-10x slower than
-the compiled 2-D method (37/58/288 us for daqp vs 6/20/192 us at p = 100/1k/10k, matrices
-built per call), and a Python prefilter around them does not help.
+a compiled 2-D method (37/58/288 us for daqp vs 6/20/192 us at p = 100/1k/10k for the numba
+prototype, matrices built per call), and a Python prefilter around them does not help.  This
+implementation, on the 2-core development VM (``benchmarks/bench_qp.py``, solve only, RCBF
+rows of a disc obstacle): 8 / 15 / 78 us at p = 100 / 1k / 10k against 29 / 57 / 310 us for
+daqp, with answers equal to 1e-12; the whole filter tick including building the rows is
+38 / 61 / 219 us against 60 / 104 / 455 us.
 
 Infeasibility (the condition of Theorem BCBFQP fails) is an expected outcome, returned as
 ``status="infeasible"`` with a documented fallback input, never raised.  See
@@ -569,8 +577,8 @@ def _project(Ah, bh, u_nom, lo, hi):
 def _fallback(A, b, u_nom, lo, hi):
     """The infeasible-case input (see `solve_safety_qp`).  Returns (u, really_infeasible)."""
     Ah, bh, zero_bad = _normalised_rows(A, b, lo, hi)
-    if Ah.shape[0] == 0:
-        return np.clip(u_nom, lo, hi), True
+    if Ah.shape[0] == 0:                 # only zero rows: the box alone is the feasible set
+        return np.clip(u_nom, lo, hi), zero_bad
     t_star, u_lp = _least_violation(Ah, bh, lo, hi)
     scale = 1.0 + float(max(np.abs(lo).max(), np.abs(hi).max()))
     if t_star <= 2.0 * FEAS_TOL * scale:

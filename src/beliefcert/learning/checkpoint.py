@@ -78,7 +78,7 @@ def save_checkpoint(path, net, *, env: str, arch: dict, actions, bounds, gamma: 
         "bounds": np.asarray(bounds, dtype=float).tolist(),
         "gamma": float(gamma), "obs_particles": int(obs_particles),
         "train_particles": None if train_particles is None else int(train_particles),
-        "library_version": beliefcert.__version__, "torch_version": torch.__version__,
+        "library_version": str(beliefcert.__version__), "torch_version": str(torch.__version__),
         "training": _plain(training or {}),
     }
     if extra:
@@ -177,8 +177,10 @@ def _plain(obj):
         return float(obj)
     if isinstance(obj, (np.bool_,)):
         return bool(obj)
-    if obj is None or isinstance(obj, (bool, int, str)):
+    if obj is None or type(obj) in (bool, int, str):
         return obj
+    if isinstance(obj, (bool, int)):
+        return int(obj)
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else str(obj)
     return str(obj)

@@ -1,0 +1,112 @@
+"""Named experiment configurations: one per table or figure of the paper's evaluation.
+
+``beliefcert reproduce NAME`` runs one (see `runner`).  Each `Table` is a list of `Cell`s,
+each cell one `evaluate` call; the result is written as JSON and as a Markdown table.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One evaluated (environment, controller, options) combination."""
+
+    env: str
+    controller: str
+    label: str                                  #: column label in the table
+    options: dict = field(default_factory=dict)
+    env_overrides: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Table:
+    name: str
+    title: str
+    cells: tuple
+    episodes: int = 100
+    paper: dict = field(default_factory=dict)   #: (env, label) -> (reach, avoid, success) of the paper
+
+
+@dataclass(frozen=True)
+class Figure:
+    name: str
+    title: str
+    env: str
+    controller: str
+    seed: int = 0
+    options: dict = field(default_factory=dict)
+    env_overrides: dict = field(default_factory=dict)
+
+
+_MCTS = [("cpomcpow", "CPOMCPOW"), ("cpft-dpw", "CPFT-DPW")]
+
+
+def _comparison_cells(env: str) -> list[Cell]:
+    cells = []
+    dts = (1.0, 0.1) if env == "lightdark" else (0.1,)
+    for ctrl, label in _MCTS:
+        for dt in dts:
+            cells.append(Cell(env, ctrl, f"{label} (dt={dt:g})", {"dt": dt}))
+    for ctrl, label in (("ref", "u_ref"), ("ref+bcbf", "u_ref+BCBF"), ("ref+bclf", "u_ref+BCLF"),
+                        ("ours", "Ours")):
+        cells.append(Cell(env, ctrl, label))
+    return cells
+
+
+PAPER_COMPARISON = {
+    ("lightdark", "CPOMCPOW (dt=1)"): (0.72, 0.69, 0.40), ("lightdark", "CPOMCPOW (dt=0.1)"): (0.52, 0.86, 0.47),
+    ("lightdark", "CPFT-DPW (dt=1)"): (0.90, 0.35, 0.35), ("lightdark", "CPFT-DPW (dt=0.1)"): (0.66, 0.79, 0.56),
+    ("lightdark", "u_ref"): (0.51, 1.0, 0.51), ("lightdark", "u_ref+BCBF"): (0.51, 1.0, 0.51),
+    ("lightdark", "u_ref+BCLF"): (1.0, 0.03, 0.03), ("lightdark", "Ours"): (0.99, 1.0, 0.99),
+    ("antenna", "CPOMCPOW (dt=0.1)"): (0.0, 1.0, 0.0), ("antenna", "CPFT-DPW (dt=0.1)"): (0.0, 0.99, 0.0),
+    ("antenna", "u_ref"): (0.53, 0.37, 0.33), ("antenna", "u_ref+BCBF"): (0.05, 0.98, 0.05),
+    ("antenna", "u_ref+BCLF"): (0.97, 0.41, 0.40), ("antenna", "Ours"): (0.95, 0.98, 0.95),
+}
+
+PAPER_BUMPER = {  # Table PLA_singlecol_PL: reach, avoid, path length mean
+    ("bumper", "SC"): (0.95, 0.97, 7.54),
+    ("bumper", "c=0.9"): (0.80, 0.97, 7.38), ("bumper", "c=0.95"): (0.77, 0.97, 7.32),
+    ("bumper", "c=0.99"): (0.89, 0.87, 4.43), ("bumper", "c=0.9999"): (0.74, 0.91, 3.65),
+    ("bumper", "eta=2"): (0.96, 0.97, 7.19), ("bumper", "eta=1"): (0.96, 0.97, 7.12),
+    ("bumper", "eta=0.4"): (0.97, 0.88, 4.22), ("bumper", "eta=0.1"): (0.82, 0.89, 3.07),
+}
+
+
+def _bumper_cells() -> list[Cell]:
+    cells = [Cell("bumper", "sc", "SC")]
+    for c in (0.9, 0.95, 0.99, 0.9999):
+        cells.append(Cell("bumper", "ours", f"c={c:g}", {"bclf": "asymptotic", "c": c}))
+    for eta in (2.0, 1.0, 0.4, 0.1):
+        cells.append(Cell("bumper", "ours", f"eta={eta:g}", {"bclf": "finite", "eta": eta}))
+    return cells
+
+
+TABLES: dict[str, Table] = {
+    "table-comparison": Table(
+        "table-comparison", "Table comparison_detailed: reach / avoid / success over 100 episodes",
+        tuple(_comparison_cells("lightdark") + _comparison_cells("antenna")), paper=PAPER_COMPARISON),
+    "table-comparison-ours": Table(
+        "table-comparison-ours", "Table comparison_detailed, our four architecture variants only",
+        tuple(c for c in _comparison_cells("lightdark") + _comparison_cells("antenna")
+              if c.controller in ("ref", "ref+bcbf", "ref+bclf", "ours")), paper=PAPER_COMPARISON),
+    "table-bumper": Table(
+        "table-bumper", "Table PLA_singlecol_PL: Lyapunov coefficients and SC on Constrained Bumper",
+        tuple(_bumper_cells()), paper=PAPER_BUMPER),
+}
+
+FIGURES: dict[str, Figure] = {
+    # seed 25: the first seed in 0..29 whose first detection happens at about 4 s, as in the
+    # paper's single realisation (with sigma = 0.3 the first detection time varies widely)
+    "fig-uq": Figure("fig-uq", "Fig. UQ: R_0.1 and empirical std on the toy example", "toy1d", "ref", seed=25),
+    "fig-antenna": Figure("fig-antenna", "Fig. AntennaSim: one Antenna run of the full architecture",
+                          "antenna", "ours", seed=1),
+    "fig-bumper": Figure("fig-bumper", "Fig. ComparisonSC: full architecture on Bumper", "bumper", "ours", seed=1),
+    "fig-bumper-sc": Figure("fig-bumper-sc", "Fig. ComparisonSC: switching controller on Bumper", "bumper", "sc", seed=1),
+    "fig-space": Figure("fig-space", "Fig. SpaceExperiment: corridor scenario", "space", "ours", seed=0),
+    "fig-space-goal": Figure("fig-space-goal", "Fig. FirstPage: goal/avoid scenario", "space-goal", "ours", seed=0),
+}
+
+
+def names() -> list[str]:
+    return sorted(TABLES) + sorted(FIGURES)

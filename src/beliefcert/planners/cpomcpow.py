@@ -1,0 +1,218 @@
+"""Constrained POMCPOW (CPOMCPOW; Jamgochian, Corso & Kochenderfer, ICAPS 2023).
+
+POMCPOW (Sunberg & Kochenderfer 2018) with a cost value Qc next to the reward value Q in
+every action node, UCB on ``Q - lambda Qc`` and dual ascent on lambda after every simulation
+(see `beliefcert.planners.tree`).  One simulation from a state s sampled from the root belief:
+
+1. pick a with UCB (the full discrete action set; no action widening);
+2. generate ``s' ~ T(s, a)``, ``z ~ Z(s')``, ``r, c = R(s, a, s'), C(s, a, s')``; a terminal
+   transition (the stop action, the Antenna goal) ends the simulation with ``(r, c)``;
+3. observation progressive widening: while ``#children(ha) <= k_o N(ha)^alpha_o`` the
+   observation z opens a new child ``hao`` whose weighted particle belief starts with
+   ``(s', p(z | s'))``; the simulation then ends with the leaf estimate at s';
+4. otherwise an existing child is chosen (uniformly: each continuous observation is counted
+   once), ``(s', p(z_hao | s'))`` is appended to its belief, a state is resampled from the
+   node's weights, the reward and cost are recomputed for it and the search descends.
+
+Values back up as discounted (reward, cost) returns; the final action is drawn uniformly
+among the root actions whose ``Q - lambda Qc`` is within ``final_tol`` (0.1) of the best.
+Node beliefs are linked lists in one preallocated particle pool; nothing is a Python object.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numba
+import numpy as np
+
+from ..control.registry import Option
+from .generative import GenerativeModel, loglik, observe, propagate, transition
+from .policy import COMMON_OPTIONS, make_stack
+from .tree import (LEAF_CODES, PlanInfo, SearchConfig, dual_update, effective_depth, leaf_value,
+                   root_best, tolerant_choice, ucb_select)
+
+
+@numba.njit(cache=True)
+def _init_node(h, A, node_N, node_phead, node_wsum, node_next,
+               an_N, an_Q, an_Qc, an_C, an_nchild, an_head):
+    node_N[h] = 0
+    node_phead[h] = -1
+    node_wsum[h] = 0.0
+    node_next[h] = -1
+    for a in range(h * A, h * A + A):
+        an_N[a] = 0
+        an_Q[a] = 0.0
+        an_Qc[a] = 0.0
+        an_C[a] = 0.0
+        an_nchild[a] = 0
+        an_head[a] = -1
+
+
+@numba.njit(cache=True)
+def _run(kind, P, U, stop, rootX, rng, nq, depth, c_ucb, k_obs, a_obs, step, tau, lam_max,
+         gamma, leaf, lam, cnt, node_N, node_z, node_phead, node_wsum, node_next,
+         an_N, an_Q, an_Qc, an_C, an_nchild, an_head, p_X, p_w, p_next,
+         path_a, path_r, path_c, s, sp, s2, z, b1, b2, b3):
+    """``nq`` simulations; the tree persists in the arrays (cnt = [nodes, particles, sims])."""
+    A = U.shape[0]
+    Nr = rootX.shape[0]
+    n = rootX.shape[1]
+    if cnt[0] == 0:
+        _init_node(0, A, node_N, node_phead, node_wsum, node_next,
+                   an_N, an_Q, an_Qc, an_C, an_nchild, an_head)
+        cnt[0] = 1
+    for _ in range(nq):
+        j = rng.integers(0, Nr)
+        for i in range(n):
+            s[i] = rootX[j, i]
+        h = 0
+        L = 0
+        tail_r = 0.0
+        tail_c = 0.0
+        while L < depth:
+            base = h * A
+            a = ucb_select(an_N, an_Q, an_Qc, base, A, node_N[h], lam, c_ucb)
+            aid = base + a
+            path_a[L] = aid
+            propagate(kind, P, U, s, a, rng, sp)
+            r, c, term = transition(kind, P, U, s, a, sp)
+            if term:
+                path_r[L] = r
+                path_c[L] = c
+                L += 1
+                break
+            observe(kind, P, sp, rng, z)
+            nc = an_nchild[aid]
+            if nc <= k_obs * an_N[aid] ** a_obs:
+                o = cnt[0]
+                cnt[0] += 1
+                _init_node(o, A, node_N, node_phead, node_wsum, node_next,
+                           an_N, an_Q, an_Qc, an_C, an_nchild, an_head)
+                for i in range(z.shape[0]):
+                    node_z[o, i] = z[i]
+                node_next[o] = an_head[aid]
+                an_head[aid] = o
+                an_nchild[aid] = nc + 1
+                w = math.exp(loglik(kind, P, z, sp))
+                pid = cnt[1]
+                cnt[1] += 1
+                for i in range(n):
+                    p_X[pid, i] = sp[i]
+                p_w[pid] = w
+                p_next[pid] = -1
+                node_phead[o] = pid
+                node_wsum[o] = w
+                path_r[L] = r
+                path_c[L] = c
+                L += 1
+                tail_r, tail_c = leaf_value(kind, P, U, stop, sp, depth - L, gamma, leaf,
+                                            rng, b1, b2, b3)
+                break
+            # an existing observation child, uniformly
+            k = rng.integers(0, nc)
+            o = an_head[aid]
+            for _k in range(k):
+                o = node_next[o]
+            w = math.exp(loglik(kind, P, node_z[o], sp))
+            pid = cnt[1]
+            cnt[1] += 1
+            for i in range(n):
+                p_X[pid, i] = sp[i]
+            p_w[pid] = w
+            p_next[pid] = node_phead[o]
+            node_phead[o] = pid
+            node_wsum[o] += w
+            # resample a state of the node's weighted belief
+            u = rng.random() * node_wsum[o]
+            q = node_phead[o]
+            acc = p_w[q]
+            while acc < u and p_next[q] >= 0:
+                q = p_next[q]
+                acc += p_w[q]
+            if node_wsum[o] <= 0.0:          # every weight underflowed: uniform choice
+                q = pid
+            for i in range(n):
+                s2[i] = p_X[q, i]
+            r, c, term = transition(kind, P, U, s, a, s2)
+            path_r[L] = r
+            path_c[L] = c
+            L += 1
+            for i in range(n):
+                s[i] = s2[i]
+            h = o
+        # back up the discounted (reward, cost) returns
+        gr = tail_r
+        gc = tail_c
+        for i in range(L - 1, -1, -1):
+            aid = path_a[i]
+            gr = path_r[i] + gamma * gr
+            gc = path_c[i] + gamma * gc
+            an_N[aid] += 1
+            m = an_N[aid]
+            an_Q[aid] += (gr - an_Q[aid]) / m
+            an_Qc[aid] += (gc - an_Qc[aid]) / m
+            an_C[aid] += (path_c[i] - an_C[aid]) / m
+            node_N[aid // A] += 1
+        b = root_best(an_N, an_Q, an_Qc, A, lam)
+        lam = dual_update(lam, step, an_Qc[b], tau, lam_max)
+        cnt[2] += 1
+    return lam
+
+
+def plan_cpomcpow(model: GenerativeModel, particles: np.ndarray, rng: np.random.Generator,
+                  config: SearchConfig, tau: float | None = None) -> PlanInfo:
+    """One CPOMCPOW planning call from the equally weighted root particles (N, n)."""
+    t0 = time.perf_counter()
+    X = np.ascontiguousarray(particles, dtype=np.float64).reshape(-1, model.n)
+    tau = model.budget if tau is None else float(tau)
+    depth = effective_depth(config.depth, model.gamma)
+    lam_max = model.lambda_max(tau)
+    A, n, Qn = model.n_actions, model.n, int(config.queries)
+    cap = Qn + 1
+    node_N = np.empty(cap, np.int64)
+    node_z = np.empty((cap, model.dz))
+    node_phead = np.empty(cap, np.int64)
+    node_wsum = np.empty(cap)
+    node_next = np.empty(cap, np.int64)
+    an_N = np.empty(cap * A, np.int64)
+    an_Q, an_Qc, an_C = np.empty(cap * A), np.empty(cap * A), np.empty(cap * A)
+    an_nchild, an_head = np.empty(cap * A, np.int64), np.empty(cap * A, np.int64)
+    pcap = Qn * depth + 1
+    p_X, p_w, p_next = np.empty((pcap, n)), np.empty(pcap), np.empty(pcap, np.int64)
+    path_a = np.empty(depth + 1, np.int64)
+    path_r, path_c = np.empty(depth + 1), np.empty(depth + 1)
+    s, sp, s2, b1, b2, b3 = (np.empty(n) for _ in range(6))
+    z = np.empty(model.dz)
+    cnt = np.zeros(3, np.int64)
+    lam = 0.0
+    leaf = LEAF_CODES[config.leaf]
+    chunk = Qn if config.time_limit <= 0 else max(1, min(Qn, 256))
+    trace = []
+    while cnt[2] < Qn:
+        nq = int(min(chunk, Qn - cnt[2]))
+        lam = _run(model.kind, model.params, model.actions, model.stop, X, rng, nq, depth,
+                   float(config.c), float(config.k_obs), float(config.alpha_obs),
+                   float(config.dual_step), tau, lam_max, model.gamma, leaf, lam, cnt,
+                   node_N, node_z, node_phead, node_wsum, node_next,
+                   an_N, an_Q, an_Qc, an_C, an_nchild, an_head, p_X, p_w, p_next,
+                   path_a, path_r, path_c, s, sp, s2, z, b1, b2, b3)
+        trace.append(lam)
+        if config.time_limit > 0 and time.perf_counter() - t0 >= config.time_limit:
+            break
+    action = int(tolerant_choice(an_N, an_Q, an_Qc, A, lam, float(config.final_tol), rng))
+    return PlanInfo(action=action, lam=float(lam), lam_max=lam_max, tau=tau, queries=int(cnt[2]),
+                    n_nodes=int(cnt[0]), depth=depth, elapsed=time.perf_counter() - t0,
+                    N=an_N[:A].copy(), Q=an_Q[:A].copy(), Qc=an_Qc[:A].copy(),
+                    C=an_C[:A].copy(), lam_trace=np.array(trace))
+
+
+def make_cpomcpow(problem, **options):
+    """ControlStack running CPOMCPOW every ``dt`` seconds on the outer particle filter."""
+    return make_stack("cpomcpow", plan_cpomcpow, problem, options, make_cpomcpow.options)
+
+
+make_cpomcpow.options = {
+    **COMMON_OPTIONS,
+    "final_tol": Option(float, 0.1, "final action: uniform among root scores within this of the best"),
+}

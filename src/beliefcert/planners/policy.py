@@ -1,0 +1,153 @@
+"""The planners as information-gathering layers of a `ControlStack` (registry entries).
+
+`TreePlanner` adapts a planning function ``plan(model, particles, rng, config, tau) ->
+PlanInfo`` to the `InfoPolicy` protocol: every ``dt`` seconds the simulator calls ``act``
+with the outer particle filter; the planner searches from its particles, returns the chosen
+action as the held input, and spends the cost budget
+``tau <- max(0, (tau - C(a)) / gamma) + eps``.  Choosing *stop* ends an MCTS episode; since
+the simulator owns the episode, the planner then holds u = 0 until the simulator ends it
+(timeout, or the belief entering S_b).  Randomness comes only from the generator passed to
+`reset` (the episode's controller stream), so a seed fixes every action; a wall-clock
+``time_limit`` trades that reproducibility for a bounded planning time.
+
+Per-environment defaults (the paper's comparison, Jamgochian et al. hyperparameters) are in
+`PAPER_SETTINGS`; options left at ``None`` resolve from it.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..control.registry import Option
+from ..control.types import ControlStack, Decision
+from ..errors import InvalidParameterError
+from .generative import GenerativeModel, generative_model
+from .tree import SearchConfig, update_budget
+
+#: environment -> the paper's hyperparameters (queries = CPOMCPOW tree queries and CPFT-DPW
+#: iterations; depth = max depth); everything else is shared (c 90, k 5, alpha 1/15, ...)
+PAPER_SETTINGS = {
+    "lightdark": {"queries": 10_000, "depth": 10, "n_particles": 1_000},
+    "antenna": {"queries": 1_000, "depth": 20, "n_particles": 10_000},
+}
+DEFAULT_DT = 0.1   #: the planning step of the authors' scripts (the paper also runs dt = 1)
+
+
+def _flag(value) -> bool:
+    if isinstance(value, str):
+        v = value.strip().lower()
+        if v in ("1", "true", "yes", "on"):
+            return True
+        if v in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(value)
+    return bool(value)
+
+
+COMMON_OPTIONS = {
+    "dt": Option(float, DEFAULT_DT, "planning time step [s] (the paper compares 1 and 0.1); "
+                 "the planner re-plans every dt, the outer filter still updates at the sensor rate"),
+    "queries": Option(int, None, "simulations per planning call (default: paper, 1e4 Lightdark / 1e3 Antenna)"),
+    "depth": Option(int, None, "max tree depth (default: paper, 10 Lightdark / 20 Antenna)"),
+    "c": Option(float, 90.0, "UCB exploration constant"),
+    "k_obs": Option(float, 5.0, "progressive widening k: a new child while #children <= k n^alpha"),
+    "alpha_obs": Option(float, 1.0 / 15, "progressive widening alpha"),
+    "dual_step": Option(float, 0.5, "constant dual-ascent step size on lambda"),
+    "budget": Option(float, None, "expected discounted cost budget tau_0 (default 0.5 Lightdark / 0 Antenna)"),
+    "budget_eps": Option(float, 1e-3, "eps added to the budget after every real step"),
+    "gamma": Option(float, None, "discount per planning step (default 0.95 Lightdark / 0.99 Antenna)"),
+    "cost": Option(str, "indicator", "cost per step: indicator of S_a, or depth inside S_a",
+                   choices=("indicator", "depth")),
+    "leaf": Option(str, "auto", "leaf estimator (auto: the anchors' choice per environment)",
+                   choices=("auto", "zero", "true-cost", "heuristic", "random")),
+    "stop": Option(_flag, True, "offer the terminal stop action where the environment has one"),
+    "time_limit": Option(float, 0.0, "wall-clock budget per planning call [s]; 0 = none"),
+}
+
+
+class TreePlanner:
+    """`InfoPolicy` wrapper of a constrained tree-search planning function."""
+
+    def __init__(self, name: str, plan, model: GenerativeModel, config: SearchConfig, *,
+                 budget_eps: float = 1e-3, build=None):
+        self.name = name
+        self.plan = plan
+        self.model = model
+        self.config = config
+        self.budget_eps = float(budget_eps)
+        self._build = build            #: problem -> GenerativeModel (for reset on another problem)
+        self._problem = None
+        self.rng: np.random.Generator | None = None
+        self.tau = model.budget
+        self.stopped = False
+        self.last: object = None       #: PlanInfo of the latest call
+        self.trace: list = []          #: (t, action, lam, tau, queries, elapsed) per call
+
+    def reset(self, problem, rng: np.random.Generator) -> None:
+        if self._build is not None and self._problem is not None and problem is not self._problem:
+            self.model = self._build(problem)
+        self._problem = problem
+        self.rng = rng
+        self.tau = self.model.budget
+        self.stopped = False
+        self.last = None
+        self.trace = []
+
+    def act(self, belief, u_ref: np.ndarray, t: float) -> Decision:
+        m = self.model
+        if self.stopped:
+            return Decision(np.zeros(m.actions.shape[1]), mode="stopped")
+        if self.rng is None:
+            raise InvalidParameterError(f"{self.name}: call reset(problem, rng) before act")
+        info = self.plan(m, belief.X, self.rng, self.config, self.tau)
+        a = info.action
+        self.trace.append((float(t), a, info.lam, self.tau, info.queries, info.elapsed))
+        self.tau = update_budget(self.tau, float(info.C[a]), m.gamma, self.budget_eps)
+        self.last = info
+        if a == m.stop:
+            self.stopped = True
+            return Decision(np.zeros(m.actions.shape[1]), mode="stop")
+        return Decision(m.actions[a].astype(float).copy(), mode="plan")
+
+
+def search_config(name: str, model: GenerativeModel, problem_name: str, opts: dict) -> SearchConfig:
+    paper = PAPER_SETTINGS.get(problem_name, {"queries": 1_000, "depth": 10})
+    leaf = opts.get("leaf", "auto")
+    if leaf in (None, "auto"):
+        leaf = (model.default_leaf or {}).get(name, "zero")
+    fields = dict(
+        queries=int(opts["queries"] if opts.get("queries") is not None else paper["queries"]),
+        depth=int(opts["depth"] if opts.get("depth") is not None else paper["depth"]),
+        c=float(opts.get("c", 90.0)), k_obs=float(opts.get("k_obs", 5.0)),
+        alpha_obs=float(opts.get("alpha_obs", 1.0 / 15)),
+        dual_step=float(opts.get("dual_step", 0.5)), leaf=leaf,
+        time_limit=float(opts.get("time_limit", 0.0)))
+    if "final_tol" in opts:
+        fields["final_tol"] = float(opts["final_tol"])
+    if "n_belief" in opts:
+        fields["n_belief"] = int(opts["n_belief"])
+    return SearchConfig(**fields)
+
+
+def make_stack(name: str, plan, problem, options: dict, table: dict) -> ControlStack:
+    """The ControlStack of a planner with the given (possibly partial) options."""
+    unknown = set(options) - set(table)
+    if unknown:
+        raise InvalidParameterError(
+            f"controller {name!r} has no option {sorted(unknown)[0]!r}; valid: {', '.join(sorted(table))}")
+    opts = {k: o.default for k, o in table.items()}
+    opts.update({k: v for k, v in options.items() if v is not None})
+    opts["stop"] = _flag(opts["stop"])
+    dt = float(opts["dt"])
+
+    def build(p):
+        return generative_model(p, dt, cost=opts["cost"], stop=opts["stop"],
+                                gamma=opts.get("gamma"), budget=opts.get("budget"))
+
+    model = build(problem)
+    config = search_config(name, model, problem.name, opts)
+    planner = TreePlanner(name, plan, model, config, budget_eps=float(opts["budget_eps"]),
+                          build=build)
+    return ControlStack(name=name, ig=planner, filter=None, ig_period=dt, options=opts)

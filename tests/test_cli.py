@@ -1,0 +1,73 @@
+"""Smoke tests of every CLI command (in-process, through `beliefcert.cli.main`)."""
+import json
+
+import pytest
+
+from beliefcert.cli import main
+
+
+def test_list(capsys):
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    for name in ("lightdark", "antenna", "bumper", "space", "toy1d", "ref", "ours", "cpomcpow"):
+        assert name in out
+
+
+def test_help_explains_commands(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    for cmd in ("list", "simulate", "evaluate", "bench", "demo"):
+        assert cmd in out
+
+
+def test_simulate_writes_plot_animation_and_json(tmp_path):
+    png, gif, js = tmp_path / "a.png", tmp_path / "a.gif", tmp_path / "a.json"
+    assert main(["simulate", "--env", "toy1d", "--controller", "ref", "--seed", "1", "--plot", str(png),
+                 "--animate", str(gif), "--json", str(js), "--set", "horizon=2"]) == 0
+    assert png.stat().st_size > 10_000 and gif.stat().st_size > 10_000
+    data = json.loads(js.read_text())
+    for key in ("t", "true_state", "mean", "R_eps", "u", "metrics"):
+        assert key in data
+    assert len(data["t"]) == len(data["R_eps"]) == len(data["u"])
+
+
+def test_simulate_2d_plot(tmp_path):
+    png = tmp_path / "b.png"
+    assert main(["simulate", "--env", "bumper", "--plot", str(png), "--set", "horizon=1"]) == 0
+    assert png.stat().st_size > 10_000
+
+
+def test_evaluate_json(tmp_path, capsys):
+    js = tmp_path / "e.json"
+    assert main(["evaluate", "--env", "lightdark", "--controller", "ref", "--episodes", "3",
+                 "--set", "horizon=1", "--json", str(js), "--quiet"]) == 0
+    data = json.loads(js.read_text())
+    for key in ("env", "controller", "episodes", "seed", "reach", "avoid", "success",
+                "path_length_mean", "path_length_std", "per_episode"):
+        assert key in data
+    assert data["episodes"] == 3 and len(data["per_episode"]) == 3
+    for key in ("seed", "reached", "avoided", "success", "path_length", "duration"):
+        assert key in data["per_episode"][0]
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["simulate", "--env", "nope"], "valid: antenna"),
+    (["simulate", "--env", "lightdark", "--controller", "nope"], "valid:"),
+    (["simulate", "--env", "lightdark", "--set", "delta_l=2"], "delta_l"),
+    (["simulate", "--env", "lightdark", "--particles", "20"], "too few"),
+    (["simulate", "--env", "lightdark", "--set", "bogus=1"], "unknown parameter"),
+    (["evaluate", "--env", "lightdark", "--episodes", "0"], "episodes"),
+    (["bench", "--only", "nope"], "unknown benchmark"),
+])
+def test_bad_input_exits_2_with_message(argv, needle, capsys):
+    assert main(argv) == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_bench_runs_one_benchmark(tmp_path):
+    js = tmp_path / "b.json"
+    assert main(["bench", "--only", "pf_step_space_N8000", "--json", str(js)]) == 0
+    recs = json.loads(js.read_text())
+    assert recs[0]["name"] == "pf_step_space_N8000" and recs[0]["median_s"] > 0
