@@ -168,7 +168,10 @@ def cmd_demo(args) -> int:
     from .sim import simulate
     from . import problems
 
-    traj = simulate(problems.make("toy1d"), "ref", seed=0, record_particles=200)
+    from .experiments import FIGURES
+
+    uq = FIGURES["fig-uq"]
+    traj = simulate(problems.make(uq.env), uq.controller, seed=uq.seed, record_particles=200)
     plot_episode(traj, str(out / "toy1d_uq.png"))
     print(f"wrote {out / 'toy1d_uq.png'} (Fig. UQ: R_0.1 and the empirical std over time)")
     rows = []

@@ -1,0 +1,290 @@
+"""Information gathering with a learned belief CLF (Section "Belief Space Lyapunov Control").
+
+The BCLF is the negative optimal value of the belief MDP of `beliefcert.learning.belief_env`:
+``W_b(b) = -max_u Q(b, u)`` (Theorems BCLF_value / FBCLF_value and the remark after them).
+The Bellman equation gives the expected next value *without propagating the belief*::
+
+    E{W_b(F(b, u))} = (r(b, u) - Q(b, u)) / gamma,    r(b, u) = -1 - R_eps(b)   (Eq. reward)
+
+and with it the decrease conditions, checked for every discrete input u:
+
+* asymptotic (Def. BCLF):   E{W_b(F(b, u))} <= c W_b(b),               c in (0, 1);
+* finite-time (Def. FTBCLF): E{W_b(F(b, u))} - W_b(b) <= -min(W_b(b), eta),  eta > 0.
+
+Controllers (all act on *all* particles; the max-pooled network is permutation invariant):
+
+* `BCLFController` - the minimum-deviation law Eq. LyapControl: the constraint applies only
+  when R_eps(b) > 0 (then: the admissible input closest to u_ref, or the steepest-descent input
+  when none is admissible); when R_eps(b) <= 0 it returns u_ref.  Plus the conflict monitor of
+  Section "Using the BCLF to resolve conflict": if W_b has not decreased for ``conflict_time``
+  seconds, it applies the direction of maximum decrease until W_b decreases again.
+* `SwitchingController` - SC of Section AblationCoeff:
+  ``u = argmax_u E{V*(F(b,u))}`` while R_eps(b) > 0, u_ref afterwards.
+
+Continuous u_ref and a discrete Q.  Q is learned only at the K discrete inputs.  We extend it
+piecewise-constantly to the input box: an input u "is" its nearest discrete input.  Hence u_ref
+itself is admissible (and returned unchanged, zero deviation) iff its nearest discrete input
+satisfies the decrease condition; otherwise the answer is the admissible *discrete* input
+closest to u_ref (the representative whose Q is known, not a boundary point of its cell).
+
+Why R_eps(b) <= 0 rather than b in S_b for the switch: Eq. LyapControl imposes the constraint
+"if R_eps(b) > 0", and Def. BCLF's goal set is {R_eps <= 0}; S_b adds the goal-position
+condition, which is the reference controller's job (and the simulator ends the episode in S_b).
+
+Registry factories: `make_ref_bclf` ("ref+bclf"), `make_ours` ("ours": + BCBF), `make_sc` ("sc").
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import CheckpointError, InvalidParameterError
+from .registry import Option
+from .types import ControlStack, Decision
+
+CONDITIONS = ("finite", "asymptotic")
+
+
+# --------------------------------------------------------------------------- the conditions
+def expected_next_value(Q: np.ndarray, r: float, gamma: float) -> np.ndarray:
+    """E{W_b(F(b, u))} = (r(b, u) - Q(b, u)) / gamma for every input (Bellman, no propagation)."""
+    return (float(r) - np.asarray(Q, dtype=float)) / float(gamma)
+
+
+def decrease_satisfied(expected_next: np.ndarray, W: float, *, condition: str = "finite",
+                       c: float = 0.95, eta: float = 1.0) -> np.ndarray:
+    """Which inputs satisfy the BCLF decrease condition (Def. BCLF or Def. FTBCLF)."""
+    E = np.asarray(expected_next, dtype=float)
+    if condition == "asymptotic":
+        return E <= float(c) * W
+    if condition == "finite":
+        return E - W <= -min(W, float(eta))
+    raise InvalidParameterError(f"condition must be one of {', '.join(CONDITIONS)}, got {condition!r}")
+
+
+def nearest_action(actions: np.ndarray, u: np.ndarray) -> int:
+    """Index of the discrete input nearest to u (Euclidean)."""
+    d = np.asarray(actions, float) - np.asarray(u, float).reshape(1, -1)
+    return int(np.argmin(np.einsum("ki,ki->k", d, d)))
+
+
+def min_deviation(actions: np.ndarray, admissible: np.ndarray, u_ref: np.ndarray,
+                  expected_next: np.ndarray) -> tuple[np.ndarray, str]:
+    """Eq. LyapControl over the discrete inputs (see the module doc for the continuous u_ref).
+
+    Returns ``(u, mode)``: ``(u_ref, "ig-ref")`` when u_ref's nearest input is admissible, the
+    closest admissible input ``"ig"``, or the steepest-descent input ``"descent"`` when no
+    input satisfies the condition.
+    """
+    actions = np.asarray(actions, float)
+    u_ref = np.asarray(u_ref, float).reshape(actions.shape[1])
+    ok = np.asarray(admissible, bool)
+    if ok[nearest_action(actions, u_ref)]:
+        return u_ref.copy(), "ig-ref"
+    if ok.any():
+        d = np.einsum("ki,ki->k", actions - u_ref, actions - u_ref)
+        d[~ok] = np.inf
+        return actions[int(np.argmin(d))].copy(), "ig"
+    return actions[int(np.argmin(expected_next))].copy(), "descent"
+
+
+# --------------------------------------------------------------------------- the function
+@dataclass(frozen=True)
+class BCLFEval:
+    """The learned BCLF at one belief."""
+
+    Q: np.ndarray              #: (K,) Q(b, u) for every discrete input
+    W: float                   #: W_b(b) = -max_u Q(b, u)
+    R_eps: float               #: R_eps(b)
+    r: float                   #: r(b, u) = -1 - R_eps(b) (independent of u)
+    expected_next: np.ndarray  #: (K,) E{W_b(F(b, u))} = (r - Q) / gamma
+
+
+class LearnedBCLF:
+    """W_b and Q from a `BCLFCheckpoint` with the set network (acts on all particles).
+
+    ``act_particles`` > 0 feeds a random subset of that size instead (the training view);
+    0 (default) uses every particle.  Inference runs under ``torch.inference_mode``.
+    """
+
+    def __init__(self, checkpoint, *, act_particles: int = 0):
+        from ..learning.network import Normaliser
+
+        if checkpoint.arch.get("kind") != "set":
+            raise CheckpointError(f"{checkpoint.path!r} is not a particle-set BCLF "
+                                  f"(network kind {checkpoint.arch.get('kind')!r})")
+        self.checkpoint = checkpoint
+        self.net = checkpoint.net
+        self.actions = np.asarray(checkpoint.actions, float)
+        self.gamma = float(checkpoint.gamma)
+        self.normalise = Normaliser(checkpoint.bounds)
+        self.act_particles = int(act_particles)
+        self.rng = np.random.default_rng(0)
+
+    @classmethod
+    def for_problem(cls, problem, model: str | None = None, **kwargs) -> "LearnedBCLF":
+        """Load ``model`` (default: the shipped models/<env>.pt) and check it fits ``problem``."""
+        return cls(_load_cached(problem, model), **kwargs)
+
+    def q_values(self, X: np.ndarray) -> np.ndarray:
+        """Q(b, .) for the particle set X (N, n), float64 (K,)."""
+        import torch
+
+        X = np.asarray(X)
+        if 0 < self.act_particles < X.shape[0]:
+            X = X[self.rng.choice(X.shape[0], self.act_particles, replace=False)]
+        with torch.inference_mode():
+            q = self.net(torch.from_numpy(self.normalise(X)))
+        return q.numpy().astype(float)
+
+    def value(self, X: np.ndarray) -> float:
+        """W_b(b) = -max_u Q(b, u)."""
+        return -float(self.q_values(X).max())
+
+    def evaluate(self, belief) -> BCLFEval:
+        Q = self.q_values(belief.X)
+        R = float(belief.uncertainty())
+        r = -1.0 - R if math.isfinite(R) else -math.inf
+        return BCLFEval(Q=Q, W=-float(Q.max()), R_eps=R, r=r,
+                        expected_next=expected_next_value(Q, r, self.gamma))
+
+
+# --------------------------------------------------------------------------- controllers
+class BCLFController:
+    """Minimum-deviation information gathering (Eq. LyapControl) + conflict monitor."""
+
+    def __init__(self, bclf: LearnedBCLF, *, condition: str = "finite", eta: float = 1.0,
+                 c: float = 0.95, conflict_time: float = 1.0, conflict_tol: float = 0.02):
+        if condition not in CONDITIONS:
+            raise InvalidParameterError(f"bclf must be one of {', '.join(CONDITIONS)}, got {condition!r}")
+        if not (math.isfinite(eta) and eta > 0):
+            raise InvalidParameterError(f"eta must be a positive number, got {eta!r}")
+        if not (0.0 < c < 1.0):
+            raise InvalidParameterError(f"c must lie in (0, 1), got {c!r}")
+        if not conflict_time >= 0:
+            raise InvalidParameterError(f"conflict_time must be >= 0 (0: off), got {conflict_time!r}")
+        self.bclf, self.condition, self.eta, self.c = bclf, condition, float(eta), float(c)
+        self.conflict_time, self.conflict_tol = float(conflict_time), float(conflict_tol)
+        self._W_ref = self._t_ref = None
+
+    def reset(self, problem, rng: np.random.Generator) -> None:
+        self._W_ref = self._t_ref = None
+        self.bclf.rng = rng
+
+    def admissible(self, ev: BCLFEval) -> np.ndarray:
+        return decrease_satisfied(ev.expected_next, ev.W, condition=self.condition, c=self.c,
+                                  eta=self.eta)
+
+    def act(self, belief, u_ref: np.ndarray, t: float) -> Decision:
+        ev = self.bclf.evaluate(belief)
+        u_ref = np.asarray(u_ref, dtype=float)
+        if ev.R_eps <= 0:                                   # constraint inactive: u_ref
+            self._W_ref = self._t_ref = None
+            return Decision(u_ref.copy(), ev.W, "ref")
+        if self._stuck(ev.W, t):
+            return Decision(self.bclf.actions[int(np.argmin(ev.expected_next))].copy(), ev.W, "conflict")
+        u, mode = min_deviation(self.bclf.actions, self.admissible(ev), u_ref, ev.expected_next)
+        return Decision(u, ev.W, mode)
+
+    def _stuck(self, W: float, t: float) -> bool:
+        """True when W_b has not dropped by a fraction ``conflict_tol`` for ``conflict_time`` s."""
+        if self.conflict_time <= 0:
+            return False
+        if self._t_ref is None or W < self._W_ref - self.conflict_tol * abs(self._W_ref):
+            self._W_ref, self._t_ref = W, t
+            return False
+        return t - self._t_ref >= self.conflict_time - 1e-9
+
+
+class SwitchingController:
+    """SC (Section AblationCoeff): the max-information input while R_eps > 0, then u_ref."""
+
+    def __init__(self, bclf: LearnedBCLF):
+        self.bclf = bclf
+
+    def reset(self, problem, rng: np.random.Generator) -> None:
+        self.bclf.rng = rng
+
+    def act(self, belief, u_ref: np.ndarray, t: float) -> Decision:
+        ev = self.bclf.evaluate(belief)
+        if ev.R_eps <= 0:
+            return Decision(np.asarray(u_ref, dtype=float).copy(), ev.W, "ref")
+        # argmax_u E{V*(F(b,u))} = argmin_u E{W_b(F(b,u))} = argmax_u Q(b,u)
+        return Decision(self.bclf.actions[int(np.argmin(ev.expected_next))].copy(), ev.W, "ig")
+
+
+# --------------------------------------------------------------------------- factories
+_CACHE: dict = {}
+
+
+def _load_cached(problem, model: str | None):
+    from ..learning.checkpoint import default_model_path, load_checkpoint
+
+    path = Path(model).expanduser() if model else default_model_path(problem)
+    try:
+        key = (str(path.resolve()), path.stat().st_mtime_ns, problem.name)
+    except OSError:
+        key = None
+    if key is not None and key in _CACHE:
+        return _CACHE[key]
+    ck = load_checkpoint(path, problem)
+    if key is not None:
+        _CACHE[key] = ck
+    return ck
+
+
+_BCLF_OPTIONS = {
+    "bclf": Option(str, "finite", "decrease condition: finite-time (Def. FTBCLF, uses eta) or "
+                   "asymptotic (Def. BCLF, uses c)", choices=CONDITIONS),
+    "eta": Option(float, 1.0, "finite-time coefficient eta > 0 (larger: more information gathering)"),
+    "c": Option(float, 0.95, "asymptotic coefficient c in (0, 1) (smaller: more information gathering)"),
+    "model": Option(str, None, "checkpoint path (default: shipped models/<env>.pt)"),
+    "conflict_time": Option(float, 1.0, "seconds without a W_b decrease before switching to the "
+                            "max-decrease input (Section conflict; 0: off)"),
+    "conflict_tol": Option(float, 0.02, "relative W_b drop that counts as progress for the monitor"),
+    "act_particles": Option(int, 0, "particles fed to the BCLF per decision (0: all)"),
+}
+_FILTER_OPTIONS = {
+    "delta_a_bar": Option(float, None, "per-interval avoid risk of the BCBF (default: the problem's)"),
+}
+
+
+def _controller(problem, bclf, eta, c, model, conflict_time, conflict_tol, act_particles):
+    f = LearnedBCLF.for_problem(problem, model, act_particles=act_particles)
+    return BCLFController(f, condition=bclf, eta=eta, c=c, conflict_time=conflict_time,
+                          conflict_tol=conflict_tol)
+
+
+def make_ref_bclf(problem, *, bclf="finite", eta=1.0, c=0.95, model=None, conflict_time=1.0,
+                  conflict_tol=0.02, act_particles=0) -> ControlStack:
+    """ref+bclf: reference + minimum-deviation BCLF information gathering, no safety filter."""
+    ig = _controller(problem, bclf, eta, c, model, conflict_time, conflict_tol, act_particles)
+    return ControlStack(name="ref+bclf", ig=ig, filter=None, ig_period=None)
+
+
+def make_ours(problem, *, bclf="finite", eta=1.0, c=0.95, model=None, conflict_time=1.0,
+              conflict_tol=0.02, act_particles=0, delta_a_bar=None) -> ControlStack:
+    """ours: reference + BCLF (IG period) + BCBF safety filter (every fine step)."""
+    from .barrier import BeliefCBF
+
+    ig = _controller(problem, bclf, eta, c, model, conflict_time, conflict_tol, act_particles)
+    return ControlStack(name="ours", ig=ig, filter=BeliefCBF(problem, delta_a_bar=delta_a_bar),
+                        ig_period=None)
+
+
+def make_sc(problem, *, model=None, act_particles=0, delta_a_bar=None) -> ControlStack:
+    """sc: max-information policy until R_eps <= 0, then the reference; behind the BCBF."""
+    from .barrier import BeliefCBF
+
+    ig = SwitchingController(LearnedBCLF.for_problem(problem, model, act_particles=act_particles))
+    return ControlStack(name="sc", ig=ig, filter=BeliefCBF(problem, delta_a_bar=delta_a_bar),
+                        ig_period=None)
+
+
+make_ref_bclf.options = dict(_BCLF_OPTIONS)
+make_ours.options = {**_BCLF_OPTIONS, **_FILTER_OPTIONS}
+make_sc.options = {"model": _BCLF_OPTIONS["model"], "act_particles": _BCLF_OPTIONS["act_particles"],
+                   **_FILTER_OPTIONS}
