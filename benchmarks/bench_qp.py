@@ -110,6 +110,22 @@ def run(quick: bool = False) -> list[dict]:
     return records
 
 
+def _qp_record(p: int) -> dict:
+    """One `beliefcert bench` record: solve-only latency of ours vs daqp on p CBF rows."""
+    from beliefcert.bench import measure
+
+    X, u_nom = make_particles(p)
+    A, b = build_rows(X)
+    ours = measure(lambda: solve_ours(A, b, u_nom), repeat=300, warmup=3)
+    daqp_s = measure(lambda: solve_daqp(A, b, u_nom), repeat=300, warmup=3)["median_s"]
+    tick = measure(lambda: step_ours(X, u_nom), repeat=200, warmup=3)["median_s"]
+    return dict(ours, name=f"qp_solve_cbf_p{p}", p=p, solver="beliefcert", daqp_median_s=daqp_s,
+                ratio_daqp_vs_ours=daqp_s / ours["median_s"], tick_with_row_build_s=tick)
+
+
+BENCHMARKS = {f"qp_solve_cbf_p{p}": (lambda p=p: _qp_record(p)) for p in (100, 1000, 10000)}
+
+
 def _table(records: list[dict]) -> str:
     rows = ["| p | build rows | ours: tick | daqp: tick | ratio | ours: solve | daqp: solve | ratio |",
             "|---|---|---|---|---|---|---|---|"]

@@ -1,0 +1,340 @@
+"""The two-particle analysis of a learned BCLF (Section "Analysis of Theoretical Properties").
+
+A 1-D robot whose particle-filter belief has only two particles ``b = (x1, x2)``; the true state
+is one of them (each with probability 1/2).  One step (dt = 0.1) moves the robot and both
+particles by ``u dt``; then a perfect binary sensor reads ``z = 1`` iff the true state lies in
+the sensing region ``|x| <= 1``.  If exactly one particle agrees with z, the belief collapses
+onto it; otherwise nothing is learned.  The belief goal set is ``S_b = {|x1 - x2| <= 0.1}``,
+the reward ``r = -1`` outside it and 0 inside (absorbing: a collapsed belief stays collapsed).
+
+Choices the paper leaves open (it states the region |x| <= 1 but also a "+-shaped structure
+in the +-0.1 band around the particle axes", i.e. a 10x smaller geometry): we keep |x| <= 1 and
+scale the rest with it: initial particles uniform on [-10, 10]^2, inputs {-10, 0, 10}
+(one step moves 1.0, half the width of the region, so no particle can jump over it), a
+100-step time limit.  The worst belief then needs 9 steps, W = (1 - 0.99^9)/0.01 = 8.65,
+close to the paper's W_max = 8.73.  Episodes continue ``absorb_steps`` zero-reward steps in
+the goal set before terminating, so the network also learns W_b = 0 *on* S_b (the paper's
+TPR of "W_b <= 0 on S_b" is only meaningful if goal beliefs are seen in training).
+
+Because the true state is one of two particles, the expectation over the next belief is a
+two-point average: `expected_next_exact` computes E{W_b(F(b, u))} exactly, which is what the
+table and the tests compare with the Bellman shortcut (r - Q)/gamma.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+
+@dataclass(frozen=True)
+class TwoParticle:
+    """Constants of the two-particle system."""
+
+    half_width: float = 10.0       #: initial particles uniform on [-half_width, half_width]^2
+    sensing: float = 1.0           #: sensing region |x| <= sensing
+    dt: float = 0.1
+    speed: float = 10.0            #: inputs {-speed, 0, speed}
+    goal_tol: float = 0.1          #: S_b = {|x1 - x2| <= goal_tol}
+    gamma: float = 0.99
+    max_steps: int = 100
+    absorb_steps: int = 5          #: zero-reward steps inside S_b before the episode ends
+
+    @property
+    def actions(self) -> np.ndarray:
+        return np.array([[-self.speed], [0.0], [self.speed]])
+
+
+SPEC = TwoParticle()
+
+
+def in_goal(X: np.ndarray, spec: TwoParticle = SPEC) -> np.ndarray:
+    X = np.asarray(X, float)
+    return np.abs(X[..., 0] - X[..., 1]) <= spec.goal_tol
+
+
+def transition(X: np.ndarray, true_idx: np.ndarray, a: np.ndarray,
+               spec: TwoParticle = SPEC) -> np.ndarray:
+    """F(b, u, w) for a batch: (B, 2) beliefs, (B,) true particle index, (B,) action index."""
+    X = np.asarray(X, float)
+    B = X.shape[0]
+    u = spec.actions[np.asarray(a, int), 0]
+    Xn = X + (u * spec.dt)[:, None]
+    inside = np.abs(Xn) <= spec.sensing
+    z = inside[np.arange(B), np.asarray(true_idx, int)]
+    consistent = inside == z[:, None]
+    collapse = consistent.sum(axis=1) == 1
+    keep = np.argmax(consistent, axis=1)
+    if collapse.any():
+        rows = np.nonzero(collapse)[0]
+        Xn[rows] = Xn[rows, keep[rows]][:, None]
+    return Xn
+
+
+def sample_beliefs(n: int, rng: np.random.Generator, spec: TwoParticle = SPEC) -> np.ndarray:
+    return rng.uniform(-spec.half_width, spec.half_width, (int(n), 2))
+
+
+class TwoParticleEnv(gym.Env):
+    """The two-particle belief MDP (observation: (x1, x2) / half_width, float32)."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, spec: TwoParticle = SPEC):
+        self.spec = spec
+        self.action_space = gym.spaces.Discrete(3)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), dtype=np.float32)
+        self.X = np.zeros(2)
+        self.true_idx = 0
+        self.k = self.k_goal = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        while True:
+            X = sample_beliefs(1, self.np_random, self.spec)[0]
+            if not in_goal(X, self.spec):
+                break
+        self.X, self.true_idx = X, int(self.np_random.integers(2))
+        self.k = self.k_goal = 0
+        return self._obs(), {}
+
+    def step(self, action):
+        was_goal = bool(in_goal(self.X, self.spec))
+        reward = 0.0 if was_goal else -1.0
+        self.X = transition(self.X[None], np.array([self.true_idx]), np.array([int(action)]), self.spec)[0]
+        self.k += 1
+        goal = bool(in_goal(self.X, self.spec))
+        self.k_goal += goal
+        terminated = goal and self.k_goal > self.spec.absorb_steps
+        truncated = not terminated and self.k >= self.spec.max_steps
+        return self._obs(), reward, terminated, truncated, {"localized": goal}
+
+    def _obs(self) -> np.ndarray:
+        return (self.X / self.spec.half_width).astype(np.float32)
+
+
+def training_task(cfg):
+    """The `train.TrainingTask` of the analysis: MLP 2x256, no encoder, gamma 0.99."""
+    from .network import mlp_arch
+    from .train import TrainingTask
+
+    spec = TwoParticle(gamma=cfg.gamma)
+    hidden = (256, 256)
+    return TrainingTask(
+        env="two-particle", make_env=lambda: TwoParticleEnv(spec),
+        arch=mlp_arch(2, 3, hidden), policy_kwargs=dict(net_arch=list(hidden)),
+        actions=spec.actions, bounds=np.array([[-spec.half_width, spec.half_width]] * 2),
+        obs_particles=2, train_particles=2, extra={"two_particle": asdict(spec)})
+
+
+# --------------------------------------------------------------------------- the learned W_b
+class TwoParticleBCLF:
+    """Q and W_b = -max Q of a trained two-particle checkpoint, batched."""
+
+    def __init__(self, checkpoint):
+        if checkpoint.env != "two-particle":
+            from ..errors import CheckpointError
+            raise CheckpointError(f"{checkpoint.path!r} was trained on {checkpoint.env!r}, "
+                                  "not 'two-particle'")
+        self.checkpoint = checkpoint
+        self.spec = TwoParticle(**checkpoint.meta.get("two_particle", {}))
+        self.gamma = float(checkpoint.gamma)
+
+    @classmethod
+    def load(cls, path=None) -> "TwoParticleBCLF":
+        from .checkpoint import default_model_dir, load_checkpoint
+
+        return cls(load_checkpoint(path or default_model_dir() / "two_particle.pt"))
+
+    def q_values(self, X: np.ndarray) -> np.ndarray:
+        import torch
+
+        X = np.asarray(X, float).reshape(-1, 2)
+        with torch.inference_mode():
+            q = self.checkpoint.net(torch.from_numpy((X / self.spec.half_width).astype(np.float32)))
+        return q.numpy().astype(float)
+
+    def value(self, X: np.ndarray) -> np.ndarray:
+        return -self.q_values(X).max(axis=1)
+
+    def reward(self, X: np.ndarray) -> np.ndarray:
+        return np.where(in_goal(X, self.spec), 0.0, -1.0)
+
+    def expected_next_bellman(self, X: np.ndarray) -> np.ndarray:
+        """(r(b, u) - Q(b, u)) / gamma for every input, (B, 3): the check without propagation."""
+        return (self.reward(X)[:, None] - self.q_values(X)) / self.gamma
+
+    def expected_next_exact(self, X: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """E{W_b(F(b, u))} by enumerating the two equally likely true states, (B,)."""
+        X = np.asarray(X, float).reshape(-1, 2)
+        a = np.broadcast_to(np.asarray(a, int), (X.shape[0],))
+        w = [self.value(transition(X, np.full(X.shape[0], i), a, self.spec)) for i in (0, 1)]
+        return 0.5 * (w[0] + w[1])
+
+    def expected_next_mc(self, X: np.ndarray, a: np.ndarray, n: int,
+                         rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Monte Carlo mean and standard error of W_b(F(b, u)) over n sampled true states."""
+        X = np.asarray(X, float).reshape(-1, 2)
+        B = X.shape[0]
+        a = np.broadcast_to(np.asarray(a, int), (B,))
+        idx = rng.integers(2, size=(int(n), B))
+        Xr = np.repeat(X[None], n, axis=0).reshape(-1, 2)
+        W = self.value(transition(Xr, idx.ravel(), np.tile(a, n), self.spec)).reshape(n, B)
+        return W.mean(axis=0), W.std(axis=0, ddof=1) / math.sqrt(n)
+
+
+# --------------------------------------------------------------------------- Table BCLFConditions
+@dataclass(frozen=True)
+class BCLFConditions:
+    """Table BCLFConditions for a trained two-particle BCLF (fractions over sampled beliefs)."""
+
+    n_samples: int
+    n_inside: int                  #: samples in S_b
+    tpr_nonpositive_inside: float  #: W_b <= 0 for b in S_b (TPR)
+    fpr_nonpositive_outside: float  #: W_b <= 0 for b not in S_b (FPR)
+    tpr_positive_outside: float    #: W_b > 0 for b not in S_b (TPR)
+    fpr_positive_inside: float     #: W_b > 0 for b in S_b (FPR)
+    asymptotic_fraction: float     #: E W_b(b_{k+1}) <= c W_b(b_k), b_k not in S_b, greedy u
+    finite_fraction: float         #: Delta W_b <= -min(W_b, eta), b_k not in S_b, greedy u
+    reach_rate: float              #: greedy closed loop reaches S_b within max_steps
+    reach_within_bound: float      #: ... within ceil(W_b(b0) / eta) steps (Thm. FSCLF)
+    mean_steps: float              #: mean hitting time of the runs that reach S_b
+    W_max: float                   #: max W_b over the samples
+    R_max: float                   #: -1
+    gamma: float
+    c: float                       #: coefficient used for the asymptotic row
+    c_min: float                   #: (1/gamma)(1 + R_max / W_max) (Thm. BCLF_value)
+    asymptotic_valid: bool         #: W_max < |R_max| / (1 - gamma)
+    eta: float
+    finite_bound: float            #: (|R_max| - gamma eta) / (1 - gamma) (Thm. FBCLF_value)
+    finite_valid: bool             #: W_max < finite_bound and eta <= |R_max|
+    bellman_mae: float             #: mean |(r - Q(b,u*))/gamma - E W_b(F(b,u*))| outside S_b
+    seed: int
+
+    def rows(self) -> list[tuple[str, str, str]]:
+        f = lambda v: f"{v:.3g}"
+        return [
+            ("W_b(b) <= 0 for b in S_b", f(self.tpr_nonpositive_inside), f(self.fpr_nonpositive_outside)),
+            ("W_b(b) > 0 for b not in S_b", f(self.tpr_positive_outside), f(self.fpr_positive_inside)),
+            (f"E W_b(b_k+1) <= c W_b(b_k), c = {self.c:.3f}", f(self.asymptotic_fraction), "--"),
+            (f"Delta W_b <= -min(W_b, eta), eta = {self.eta:g}", f(self.finite_fraction), "--"),
+            ("Reach S_b", f(self.reach_rate), "--"),
+            ("Reach S_b within ceil(W_b(b0)/eta)", f(self.reach_within_bound), "--"),
+        ]
+
+    def markdown(self) -> str:
+        lines = ["| Condition | TPR | FPR |", "|---|---|---|"]
+        lines += [f"| {a} | {b} | {c} |" for a, b, c in self.rows()]
+        lines.append(f"\nW_max = {self.W_max:.3f}, c_min = {self.c_min:.3f} (valid asymptotic BCLF: "
+                     f"{self.asymptotic_valid}); finite-time bound (|R_max| - gamma eta)/(1 - gamma) = "
+                     f"{self.finite_bound:.1f} for eta = {self.eta:g} (valid: {self.finite_valid}); "
+                     f"{self.n_samples} beliefs ({self.n_inside} in S_b); Bellman MAE {self.bellman_mae:.3f}")
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def bclf_conditions(model=None, *, n: int = 10_000, eta: float = 0.4, c: float | None = None,
+                    seed: int = 0, max_steps: int | None = None) -> BCLFConditions:
+    """Compute Table BCLFConditions over ``n`` beliefs uniform on [-10, 10]^2.
+
+    Conditions use the greedy ("optimal information-gathering") input and the exact two-point
+    expectation of the learned W_b at the next belief; ``c`` defaults to c_min of the trained
+    network.  The closed loop runs every sample with a random true particle.
+    """
+    f = model if isinstance(model, TwoParticleBCLF) else TwoParticleBCLF.load(model)
+    spec = f.spec
+    rng = np.random.default_rng(seed)
+    X = sample_beliefs(n, rng, spec)
+    Q = f.q_values(X)
+    W = -Q.max(axis=1)
+    a_star = Q.argmax(axis=1)
+    inside = in_goal(X, spec)
+    out = ~inside
+    R_max, gamma = -1.0, f.gamma
+    W_max = float(W.max())
+    c_min = (1.0 / gamma) * (1.0 + R_max / W_max) if W_max > 0 else -math.inf
+    c_used = float(c_min if c is None else c)
+    EW = f.expected_next_exact(X, a_star)
+    bell = f.expected_next_bellman(X)[np.arange(X.shape[0]), a_star]
+    asym = EW <= c_used * W
+    fin = EW - W <= -np.minimum(W, eta)
+
+    # closed loop under the greedy policy
+    T = int(max_steps or spec.max_steps)
+    true_idx = rng.integers(2, size=X.shape[0])
+    Xk = X.copy()
+    hit = np.where(inside, 0, -1)
+    for k in range(1, T + 1):
+        active = hit < 0
+        if not active.any():
+            break
+        rows = np.nonzero(active)[0]
+        a = f.q_values(Xk[rows]).argmax(axis=1)
+        Xk[rows] = transition(Xk[rows], true_idx[rows], a, spec)
+        done = in_goal(Xk[rows], spec)
+        hit[rows[done]] = k
+    reached = hit >= 0
+    bound = np.ceil(np.maximum(W, 0.0) / eta)
+    frac = lambda m, sel: float(m[sel].mean()) if sel.any() else math.nan
+    return BCLFConditions(
+        n_samples=int(X.shape[0]), n_inside=int(inside.sum()),
+        tpr_nonpositive_inside=frac(W <= 0, inside), fpr_nonpositive_outside=frac(W <= 0, out),
+        tpr_positive_outside=frac(W > 0, out), fpr_positive_inside=frac(W > 0, inside),
+        asymptotic_fraction=frac(asym, out), finite_fraction=frac(fin, out),
+        reach_rate=float(reached.mean()), reach_within_bound=float((reached & (hit <= bound)).mean()),
+        mean_steps=float(hit[reached].mean()) if reached.any() else math.nan,
+        W_max=W_max, R_max=R_max, gamma=gamma, c=c_used, c_min=float(c_min),
+        asymptotic_valid=bool(W_max < abs(R_max) / (1 - gamma)), eta=float(eta),
+        finite_bound=float((abs(R_max) - gamma * eta) / (1 - gamma)),
+        finite_valid=bool(eta <= abs(R_max) and W_max < (abs(R_max) - gamma * eta) / (1 - gamma)),
+        bellman_mae=frac(np.abs(bell - EW), out), seed=int(seed))
+
+
+def plot_bclf(path, model=None, *, resolution: int = 241) -> Path:
+    """Fig. BCLF: W_b over the (x1, x2) plane, its sub-zero level set (orange) and S_b (red)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    f = model if isinstance(model, TwoParticleBCLF) else TwoParticleBCLF.load(model)
+    L = f.spec.half_width
+    g = np.linspace(-L, L, int(resolution))
+    X1, X2 = np.meshgrid(g, g)
+    W = f.value(np.column_stack([X1.ravel(), X2.ravel()])).reshape(X1.shape)
+    fig, ax = plt.subplots(figsize=(5.2, 4.4))
+    im = ax.imshow(W, origin="lower", extent=(-L, L, -L, L), cmap="viridis", aspect="equal")
+    fig.colorbar(im, ax=ax, label=r"$W_b(b)$")
+    ax.contourf(X1, X2, W, levels=[-1e9, 0.0], colors=["orange"], alpha=0.8)
+    ax.contour(X1, X2, W, levels=[0.0], colors=["orange"], linewidths=1.0)
+    tol = f.spec.goal_tol
+    ax.fill_between(g, g - tol, g + tol, color="red", alpha=0.6, lw=0, label=r"$\mathcal{S}_b$")
+    ax.plot([], [], color="orange", lw=4, label=r"$W_b \leq 0$")
+    ax.set_xlabel(r"$x^{(1)}$")
+    ax.set_ylabel(r"$x^{(2)}$")
+    ax.set_title(f"learned BCLF, two particles (W_max = {W.max():.2f})")
+    ax.legend(loc="upper left", fontsize=8)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def analyze(model=None, *, plot: str | None = None, json_path: str | None = None,
+            n: int = 10_000, eta: float = 0.4, c: float | None = None, seed: int = 0) -> BCLFConditions:
+    """What ``beliefcert analyze two-particle`` runs: the table, optionally the figure / JSON."""
+    f = TwoParticleBCLF.load(model)
+    res = bclf_conditions(f, n=n, eta=eta, c=c, seed=seed)
+    if plot:
+        plot_bclf(plot, f)
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps(res.to_dict(), indent=2))
+    return res
