@@ -119,3 +119,15 @@ def test_space_compiled_likelihood_and_barrier_match_reference():
            + gaussian_loglik(-0.02, X[:, 3], p.mocap_noise))
     assert np.allclose(p.log_likelihood(z, X), ref)
     assert np.allclose(p.barrier(X), p.barrier_all(X).h)
+
+
+def test_space_barrier_with_trace_matches_full_hessian():
+    p = problems.make("space")
+    rng = np.random.default_rng(2)
+    X = np.column_stack([rng.uniform(0, 3.5, 3000), rng.uniform(0, 2.5, 3000),
+                         rng.normal(0, 0.2, (3000, 2))])
+    h, g, T = p.barrier_with_trace(X)
+    f = p.barrier_all(X)
+    S = p.sigma @ p.sigma.T
+    assert np.allclose(h, f.h) and np.allclose(g, f.grad)
+    assert np.allclose(T, np.einsum("ab,nab->n", S, f.hess), atol=1e-12)

@@ -72,7 +72,7 @@ __all__ = ["BeliefCBF", "FilterConstraints", "linear_alpha", "make_ref_bcbf", "m
            "rcbf_rows"]
 
 #: default slope of the class-kappa function alpha_3(h) = gamma h of Def. RCBF
-DEFAULT_GAMMA = 1.0
+DEFAULT_GAMMA = 10.0
 
 
 # ------------------------------------------------------------------ risk allocation
@@ -125,80 +125,127 @@ def _as_alpha(alpha) -> Callable[[np.ndarray], np.ndarray]:
 
 
 # ------------------------------------------------------------------ rows of Eq. ConformalQP
-@numba.njit(cache=True)
-def _rows_kernel(h, grad, hess, f, gG_in, G, sig, sa, sb, sv, gamma, aval, aneg, scaled, A, b):
-    """One pass over the particles: the RCBF rows (recovery rows where h <= 0).
+# The rows are assembled by one compiled pass over the particles.  A kernel with run-time
+# loops over n, m, q spends most of its time in loop overhead (these loops have 1-4
+# iterations); the kernel is therefore generated for the problem's structure -- the
+# dimensions and the sparsity patterns of G, sigma and sigma sigma^T, values passed as arrays
+# -- and compiled once per structure and process (about 0.8 s), which made the rows about
+# 4x faster on the space structure (micro-benchmark, 8000 particles: 35-40 vs 160 us).
+_KERNELS: dict = {}
 
-    ``gG_in`` (k, m) is grad h^T g(x) when g depends on x, else empty and ``G`` (n, m) is used;
-    ``sig`` (n, q) = sigma; ``(sa, sb, sv)`` the non-zero entries of sigma sigma^T; ``aval`` /
-    ``aneg`` = alpha_3(h) / alpha_3(|h|) when alpha_3 is a general callable, else empty and
-    alpha_3(h) = gamma h.  Returns the number of rows with h <= 0.  All arguments positional.
-    """
-    k, n = grad.shape
-    m = A.shape[1]
-    q = sig.shape[1]
-    lin = aval.shape[0] == 0
-    var_g = gG_in.shape[0] > 0
-    n_unsafe = 0
-    for i in range(k):
-        hi = h[i]
-        gf = 0.0
-        for j in range(n):
-            gf += grad[i, j] * f[i, j]
-        s2 = 0.0
-        for c in range(q):
-            t = 0.0
-            for j in range(n):
-                t += grad[i, j] * sig[j, c]
-            s2 += t * t
-        tr = 0.0
-        for e in range(sa.shape[0]):
-            tr += sv[e] * hess[i, sa[e], sb[e]]
-        if hi > 0.0:
-            a_h = gamma * hi if lin else aval[i]
-            if scaled:
-                sc = 1.0
-                b[i] = hi * hi * a_h + gf - s2 / hi + 0.5 * tr
-            else:
-                sc = 1.0 / (hi * hi)
-                b[i] = a_h + (gf - s2 / hi + 0.5 * tr) * sc
-        else:
-            n_unsafe += 1
-            a_n = -gamma * hi if lin else aneg[i]
-            sc = 1.0
-            b[i] = gf + 0.5 * tr - a_n
-        for c in range(m):
-            if var_g:
-                t = gG_in[i, c]
-            else:
-                t = 0.0
-                for j in range(n):
-                    t += grad[i, j] * G[j, c]
-            A[i, c] = -t * sc
-    return n_unsafe
+
+def _sum(terms: list[str]) -> str:
+    return " + ".join(terms) if terms else "0.0"
+
+
+def _kernel_source(n: int, m: int, G_nz, sig_nz, S_nz, var_g: bool, linear: bool,
+                   has_trace: bool = False) -> str:
+    gf = _sum([f"grad[i, {j}] * f[i, {j}]" for j in range(n)])
+    cols = sorted({c for _, c, _ in sig_nz})
+    t_lines = [f"        t{c} = " + _sum([f"grad[i, {j}] * sigv[{e}]" for j, cc, e in sig_nz if cc == c])
+               for c in cols]
+    s2 = _sum([f"t{c} * t{c}" for c in cols])
+    # with `barrier_with_trace` the problem hands over tr(sigma sigma^T hess h) itself (1-D array)
+    tr = "hess[i]" if has_trace else _sum(
+        [f"{'2.0 * ' if a != b_ else ''}Sv[{e}] * hess[i, {a}, {b_}]" for a, b_, e in S_nz])
+    a_h = "gamma * hi" if linear else "aval[i]"
+    a_n = "-gamma * hi" if linear else "aneg[i]"
+    if var_g:
+        a_lines = [f"        A[k, {c}] = -gG[i, {c}] * sc" for c in range(m)]
+    else:
+        a_lines = [f"        A[k, {c}] = -(" + _sum([f"grad[i, {j}] * Gv[{e}]" for j, cc, e in G_nz if cc == c])
+                   + ") * sc" for c in range(m)]
+    body = [
+        "def kernel(xi, thr, h, grad, hess, f, gG, Gv, sigv, Sv, gamma, aval, aneg, scaled, A, b, index):",
+        "    k = 0",
+        "    nu = 0",
+        "    for i in range(h.shape[0]):",
+        "        if xi[i] < thr:",
+        "            continue",
+        "        hi = h[i]",
+        f"        gf = {gf}",
+        *t_lines,
+        f"        s2 = {s2}",
+        f"        tr = {tr}",
+        "        if hi > 0.0:",
+        f"            a_h = {a_h}",
+        "            if scaled:",
+        "                sc = 1.0",
+        "                b[k] = hi * hi * a_h + gf - s2 / hi + 0.5 * tr",
+        "            else:",
+        "                sc = 1.0 / (hi * hi)",
+        "                b[k] = a_h + (gf - s2 / hi + 0.5 * tr) * sc",
+        "        else:",
+        "            nu += 1",
+        "            sc = 1.0",
+        f"            b[k] = gf + 0.5 * tr - ({a_n})",
+        *a_lines,
+        "        index[k] = i",
+        "        k += 1",
+        "    return k, nu",
+    ]
+    return "\n".join(body) + "\n"
+
+
+def _compiled_kernel(key, source: str):
+    kern = _KERNELS.get(key)
+    if kern is None:
+        ns: dict = {}
+        exec(compile(source, f"<beliefcert.control.barrier rows kernel {key!r}>", "exec"), ns)
+        kern = _KERNELS[key] = numba.njit(nogil=True)(ns["kernel"])
+    return kern
 
 
 class _Dynamics:
-    """Constants of the problem the rows need, cached once per filter."""
+    """What the rows need from the problem, cached once per filter, and the rows kernel.
 
-    def __init__(self, problem):
+    Row i (Def. RCBF with B = 1/h, scaled by h^2), for the particles with ``xi_i >= thr``:
+    ``A_i = -grad h^T g``, ``b_i = h^2 alpha_3(h) + grad h . f - |sigma^T grad h|^2 / h +
+    1/2 tr(sigma sigma^T hess h)``; the recovery row where ``h <= 0``.
+    """
+
+    def __init__(self, problem, alpha):
         self.problem = problem
         n, m = int(problem.n), int(problem.m)
         self.m = m
-        self.G = (np.zeros((n, m)) if problem.G is None
-                  else np.ascontiguousarray(problem.G, dtype=float))
         self.var_g = problem.G is None
-        sigma = np.ascontiguousarray(problem.sigma, dtype=float)
-        self.sigma = sigma
+        self.linear = isinstance(alpha, linear_alpha)
+        self.gamma = alpha.gamma if self.linear else 0.0
+        self.alpha = alpha
+        sigma = np.asarray(problem.sigma, dtype=float)
+        if sigma.ndim != 2 or sigma.shape[0] != n:
+            raise InvalidParameterError(f"{problem.name}: sigma must be (n, q), got {sigma.shape}")
+        sj, sc = np.nonzero(sigma)
+        self.sigv = np.ascontiguousarray(sigma[sj, sc])
         S = sigma @ sigma.T
-        a, b = np.nonzero(S)
-        self.sa, self.sb = a.astype(np.int64), b.astype(np.int64)
-        self.sv = np.ascontiguousarray(S[a, b])
+        Sa, Sb = np.nonzero(np.triu(S))
+        self.Sv = np.ascontiguousarray(S[Sa, Sb])
+        if self.var_g:
+            Gj = Gc = np.zeros(0, dtype=int)
+            self.Gv = _EMPTY1
+        else:
+            G = np.asarray(problem.G, dtype=float)
+            Gj, Gc = np.nonzero(G)
+            self.Gv = np.ascontiguousarray(G[Gj, Gc])
+        G_nz = tuple((int(j), int(c), e) for e, (j, c) in enumerate(zip(Gj, Gc)))
+        sig_nz = tuple((int(j), int(c), e) for e, (j, c) in enumerate(zip(sj, sc)))
+        S_nz = tuple((int(a), int(b), e) for e, (a, b) in enumerate(zip(Sa, Sb)))
+        self.has_trace = callable(getattr(problem, "barrier_with_trace", None))
+        key = (n, m, G_nz, sig_nz, S_nz, self.var_g, self.linear, self.has_trace)
+        self.kernel = _compiled_kernel(key, _kernel_source(n, m, G_nz, sig_nz, S_nz,
+                                                           self.var_g, self.linear, self.has_trace))
         self.has_field = callable(getattr(problem, "barrier_all", None))
 
     def field(self, X):
-        """(h, grad h, hess h) of the problem's barrier, in one pass where it has one."""
+        """(h, grad h, hess h) of the problem's barrier, in one pass where it has one.
+
+        Where the problem offers ``barrier_with_trace(X) -> (h, grad, tr(sigma sigma^T hess))``
+        the third entry is that trace (N,), which spares building the (N, n, n) Hessian."""
         p = self.problem
+        if self.has_trace:
+            h, g, T = p.barrier_with_trace(X)
+            return (np.ascontiguousarray(h, dtype=float), np.ascontiguousarray(g, dtype=float),
+                    np.ascontiguousarray(T, dtype=float))
         if self.has_field:
             h, g, H = p.barrier_all(X)
         else:
@@ -206,26 +253,25 @@ class _Dynamics:
         return (np.ascontiguousarray(h, dtype=float), np.ascontiguousarray(g, dtype=float),
                 np.ascontiguousarray(H, dtype=float))
 
-    def rows(self, X, h, grad, hess, alpha, scaled: bool):
-        """(A, b, n_unsafe): the RCBF rows of Eq. ConformalQP for the particles X."""
+    def rows(self, X, xi, thr: float, scaled: bool):
+        """(A, b, index, n_unsafe, h): the rows of the particles of X with ``xi >= thr``."""
         p = self.problem
-        k = h.shape[0]
+        h, grad, hess = self.field(X)
+        N = h.shape[0]
         f = np.ascontiguousarray(p.drift(X), dtype=float)
-        if self.var_g:
-            gG = np.ascontiguousarray(np.einsum("ni,nij->nj", grad, p.input_matrix(X)))
+        gG = (np.ascontiguousarray(np.einsum("ni,nij->nj", grad, p.input_matrix(X)))
+              if self.var_g else _EMPTY2)
+        if self.linear:
+            aval = aneg = _EMPTY1
         else:
-            gG = _EMPTY2
-        if isinstance(alpha, linear_alpha):
-            gamma, aval, aneg = alpha.gamma, _EMPTY1, _EMPTY1
-        else:
-            gamma = 0.0
-            aval = np.ascontiguousarray(np.broadcast_to(alpha(np.maximum(h, 0.0)), (k,)), dtype=float)
-            aneg = np.ascontiguousarray(np.broadcast_to(alpha(np.abs(h)), (k,)), dtype=float)
-        A = np.empty((k, self.m))
-        b = np.empty(k)
-        n_unsafe = _rows_kernel(h, grad, hess, f, gG, self.G, self.sigma, self.sa, self.sb, self.sv,
-                                float(gamma), aval, aneg, bool(scaled), A, b)
-        return A, b, int(n_unsafe)
+            aval = np.ascontiguousarray(np.broadcast_to(self.alpha(np.maximum(h, 0.0)), (N,)), dtype=float)
+            aneg = np.ascontiguousarray(np.broadcast_to(self.alpha(np.abs(h)), (N,)), dtype=float)
+        A = np.empty((N, self.m))
+        b = np.empty(N)
+        index = np.empty(N, dtype=np.int64)
+        k, nu = self.kernel(xi, float(thr), h, grad, hess, f, gG, self.Gv, self.sigv, self.Sv,
+                            float(self.gamma), aval, aneg, bool(scaled), A, b, index)
+        return A[:k], b[:k], index[:k], int(nu), h
 
 
 _EMPTY1 = np.empty(0)
@@ -243,9 +289,9 @@ def rcbf_rows(problem, X, *, alpha=DEFAULT_GAMMA, scaled: bool = True):
     in both forms.  Returns ``(A (N, m), b (N,), h (N,))``.
     """
     X = np.ascontiguousarray(X, dtype=float)
-    dyn = _Dynamics(problem)
-    h, grad, hess = dyn.field(X)
-    A, b, _ = dyn.rows(X, h, grad, hess, _as_alpha(alpha), scaled)
+    dyn = _Dynamics(problem, _as_alpha(alpha))
+    xi = np.zeros(X.shape[0])
+    A, b, _, _, h = dyn.rows(X, xi, -math.inf, scaled)
     return A, b, h
 
 
@@ -277,7 +323,7 @@ class BeliefCBF:
     delta_a, horizon_intervals : alternatively a mission risk over M intervals, converted by
         `mission_risk` (Proposition 1); M defaults to ``round(problem.horizon / meas_period)``.
     alpha : the class-kappa function alpha_3 of Def. RCBF; a number ``gamma`` means
-        ``alpha_3(h) = gamma h`` (`linear_alpha`, default gamma = 1), or any vectorised callable
+        ``alpha_3(h) = gamma h`` (`linear_alpha`, default gamma = 10), or any vectorised callable
         ``h -> alpha_3(h)`` (strictly increasing, alpha_3(0) = 0, defined for h >= 0).
 
     The filter is stateless (no clock, no memory between calls); ``reset`` is a no-op.
@@ -301,7 +347,7 @@ class BeliefCBF:
         self.problem = problem
         self.delta_a_bar = dbar
         self.alpha = _as_alpha(alpha)
-        self._dyn = _Dynamics(problem)
+        self._dyn = _Dynamics(problem, self.alpha)
         self._lo = np.ascontiguousarray(problem.u_low, dtype=float)
         self._hi = np.ascontiguousarray(problem.u_high, dtype=float)
 
@@ -322,33 +368,48 @@ class BeliefCBF:
             raise NonFiniteError("the history state xi of the belief holds NaN")
         return xi
 
-    def select(self, belief) -> tuple[np.ndarray, float, int]:
-        """Conformal top-p selection (Algorithm 1, lines 3-6): ``(index, C, p)``.
+    def _threshold(self, xi: np.ndarray) -> tuple[float, float, int]:
+        """(x_p, C, p): the particles with xi >= x_p are the conformal top-p (Algorithm 1).
 
         ``rho_i = -xi_i``, ``p = ceil((N+1)(1 - delta_bar_a))``, ``C = rho_(p)`` (+inf when
-        p > N), ``index`` = the particles with ``rho_i <= C`` in increasing order (all of them
-        when C = +inf).  The p-th smallest rho is minus the (N-p+1)-th largest xi, found by
-        partial selection (``np.partition``, O(N)) without negating or sorting.
+        p > N: then every particle is selected).  The p-th smallest rho is minus the
+        (N-p+1)-th largest xi, found by partial selection (``np.partition``, O(N)) without
+        negating or sorting.
         """
-        xi = self._history(belief)
         N = xi.shape[0]
         p = conformal_rank(N, self.delta_a_bar)
         if p > N:
-            return np.arange(N), math.inf, p
+            return -math.inf, math.inf, p
         x_p = float(np.partition(xi, N - p)[N - p]) if p < N else float(xi.min())
-        C = -x_p
-        if C == math.inf:
-            return np.arange(N), C, p
+        return x_p, -x_p, p
+
+    def select(self, belief) -> tuple[np.ndarray, float, int]:
+        """Conformal top-p selection (Algorithm 1, lines 3-6): ``(index, C, p)``.
+
+        ``index``: the particles with ``rho_i <= C`` in increasing order (ties at C are all
+        kept; all particles when C = +inf).
+        """
+        xi = self._history(belief)
+        x_p, C, p = self._threshold(xi)
         return np.flatnonzero(xi >= x_p), C, p
 
     def constraints(self, belief) -> FilterConstraints:
-        """The top-p selection and the scaled RCBF rows of Eq. ConformalQP for a belief."""
-        index, C, p = self.select(belief)
+        """The top-p selection and the scaled RCBF rows of Eq. ConformalQP for a belief.
+
+        When most particles are selected (p >= N/2, the usual case) the barrier is evaluated
+        on all N particles and the kernel skips the others, which is cheaper than gathering
+        the selected ones first.
+        """
+        xi = self._history(belief)
+        x_p, C, p = self._threshold(xi)
         X = belief.X
-        Xs = X if index.shape[0] == X.shape[0] else np.take(X, index, axis=0)
-        h, grad, hess = self._dyn.field(Xs)
-        A, b, n_unsafe = self._dyn.rows(Xs, h, grad, hess, self.alpha, True)
-        return FilterConstraints(A, b, index, p, C, n_unsafe)
+        if 2 * p >= X.shape[0]:
+            A, b, index, nu, _ = self._dyn.rows(X, xi, x_p, True)
+        else:
+            sel = np.flatnonzero(xi >= x_p)
+            A, b, index, nu, _ = self._dyn.rows(np.take(X, sel, axis=0), xi[sel], -math.inf, True)
+            index = sel[index]
+        return FilterConstraints(A, b, index, p, C, nu)
 
     # -------------------------------------------------------------- the verb
     def certify(self, belief, u_nominal) -> SafeAction:
@@ -362,8 +423,8 @@ class BeliefCBF:
         sol = solve_safety_qp(con.A, con.b, u_nominal, self._lo, self._hi)
         if sol.status != "optimal" or not con.certified:
             status = "infeasible"
-        elif not sol.modified or np.array_equal(
-                sol.u, np.clip(np.asarray(u_nominal, dtype=float).reshape(-1), self._lo, self._hi)):
+        elif not sol.modified or sol.active == 0:
+            # no particle row active at the optimum: u is the box projection of u_nom
             status = "inactive"
         else:
             status = "optimal"

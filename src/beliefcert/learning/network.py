@@ -44,8 +44,16 @@ class SetQNet(nn.Module):
         self.head = mlp(latent, head_hidden, n_actions)
 
     def embed(self, x: torch.Tensor) -> torch.Tensor:
-        """The belief embedding o_bar = max_i e_psi(x^(i)), shape (..., latent)."""
-        return self.encoder(x).amax(dim=-2)
+        """The belief embedding o_bar = max_i e_psi(x^(i)), shape (..., latent).
+
+        The ReLUs run in place on the fresh outputs of the linear layers (never on ``x``):
+        with 8000 particles, allocating a new (N, 32) tensor per activation costs more than
+        the matrix products (measured 1.1 ms vs 2-5 ms per encoder pass, one thread).  This is
+        autograd-safe: a linear layer's backward does not need its output.
+        """
+        for layer in self.encoder:
+            x = x.relu_() if isinstance(layer, nn.ReLU) else layer(x)
+        return x.amax(dim=-2)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.embed(x))

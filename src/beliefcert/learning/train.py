@@ -62,7 +62,7 @@ CONFIGS: dict[str, TrainConfig] = {
     "antenna": TrainConfig(steps=120_000),
     "bumper": TrainConfig(steps=120_000),
     "space": TrainConfig(steps=100_000, buffer_size=50_000, eval_every=20_000, eval_episodes=4,
-                         target_update_interval=2_000),
+                         target_update_interval=2_000, max_episode_steps=300),
     "two-particle": TrainConfig(steps=60_000, buffer_size=60_000, learning_starts=1_000,
                                 eval_every=10_000, eval_episodes=50, exploration_fraction=0.2,
                                 learning_rate=5e-4, checkpoint_every=0, save_replay=False),

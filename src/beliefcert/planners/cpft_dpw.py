@@ -201,7 +201,8 @@ def _run(kind, P, U, stop, rootX, rng, nq, depth, c_ucb, k_w, a_w, step, tau, la
 
 
 def plan_cpft_dpw(model: GenerativeModel, particles: np.ndarray, rng: np.random.Generator,
-                  config: SearchConfig, tau: float | None = None) -> PlanInfo:
+                  config: SearchConfig, tau: float | None = None, *,
+                  keep_tree: bool = False) -> PlanInfo:
     """One CPFT-DPW planning call from the equally weighted root particles (N, n)."""
     t0 = time.perf_counter()
     X = np.ascontiguousarray(particles, dtype=np.float64).reshape(-1, model.n)
@@ -239,10 +240,14 @@ def plan_cpft_dpw(model: GenerativeModel, particles: np.ndarray, rng: np.random.
         if config.time_limit > 0 and time.perf_counter() - t0 >= config.time_limit:
             break
     best = int(root_best(an_N, an_Q, an_Qc, A, lam))
+    nn = int(cnt[0])
+    tree = dict(an_N=an_N[:nn * A], an_nchild=an_nchild[:nn * A], an_Q=an_Q[:nn * A],
+                an_Qc=an_Qc[:nn * A], node_N=node_N[:nn], node_term=node_term[:nn],
+                b_X=b_X[:nn], b_T=b_T[:nn]) if keep_tree else None
     return PlanInfo(action=max(best, 0), lam=float(lam), lam_max=lam_max, tau=tau,
                     queries=int(cnt[2]), n_nodes=int(cnt[0]), depth=depth,
                     elapsed=time.perf_counter() - t0, N=an_N[:A].copy(), Q=an_Q[:A].copy(),
-                    Qc=an_Qc[:A].copy(), C=an_C[:A].copy(), lam_trace=np.array(trace))
+                    Qc=an_Qc[:A].copy(), C=an_C[:A].copy(), lam_trace=np.array(trace), tree=tree)
 
 
 def make_cpft_dpw(problem, **options):

@@ -15,9 +15,6 @@ Per-environment defaults (the paper's comparison, Jamgochian et al. hyperparamet
 """
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
-
 import numpy as np
 
 from ..control.registry import Option
@@ -35,7 +32,7 @@ PAPER_SETTINGS = {
 DEFAULT_DT = 0.1   #: the planning step of the authors' scripts (the paper also runs dt = 1)
 
 
-def _flag(value) -> bool:
+def flag(value) -> bool:
     if isinstance(value, str):
         v = value.strip().lower()
         if v in ("1", "true", "yes", "on"):
@@ -62,7 +59,7 @@ COMMON_OPTIONS = {
                    choices=("indicator", "depth")),
     "leaf": Option(str, "auto", "leaf estimator (auto: the anchors' choice per environment)",
                    choices=("auto", "zero", "true-cost", "heuristic", "random")),
-    "stop": Option(_flag, True, "offer the terminal stop action where the environment has one"),
+    "stop": Option(flag, True, "offer the terminal stop action where the environment has one"),
     "time_limit": Option(float, 0.0, "wall-clock budget per planning call [s]; 0 = none"),
 }
 
@@ -139,7 +136,7 @@ def make_stack(name: str, plan, problem, options: dict, table: dict) -> ControlS
             f"controller {name!r} has no option {sorted(unknown)[0]!r}; valid: {', '.join(sorted(table))}")
     opts = {k: o.default for k, o in table.items()}
     opts.update({k: v for k, v in options.items() if v is not None})
-    opts["stop"] = _flag(opts["stop"])
+    opts["stop"] = flag(opts["stop"])
     dt = float(opts["dt"])
 
     def build(p):

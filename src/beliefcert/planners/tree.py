@@ -26,7 +26,7 @@ import numba
 import numpy as np
 
 from ..errors import InvalidParameterError
-from .generative import goal_dist, in_goal, mean_next, propagate, state_cost, transition
+from .generative import goal_dist, in_goal, mean_next, propagate, transition
 
 LEAF_CODES = {"zero": 0, "true-cost": 1, "heuristic": 2, "random": 3}
 
@@ -78,6 +78,7 @@ class PlanInfo:
     Qc: np.ndarray = field(repr=False)   #: (A,) cost value estimates
     C: np.ndarray = field(repr=False)    #: (A,) immediate-cost estimates
     lam_trace: np.ndarray | None = field(default=None, repr=False)  #: lambda after each chunk
+    tree: dict | None = field(default=None, repr=False)  #: raw tree arrays (keep_tree=True)
 
     @property
     def scores(self) -> np.ndarray:

@@ -13,7 +13,7 @@ under-estimate the exact max/min, ``h <= h_exact`` and ``{h < 0}`` contains the 
 
 Choices the paper leaves open: 5 Hz measurements (as Lightdark), dt = 0.02, speed 1 m/s per
 axis (the MCTS moves are steps of 0.1 per 0.1 s), eps = 0.1 (the ball must fit the goal disc
-of radius 0.2), delta_l = 0.01, horizon 10 s (as the MCTS runs: 100 steps of 0.1 s), N = 1000, smooth-operator sharpness k = 20.
+of radius 0.2), delta_l = 0.01, horizon 10 s (as the MCTS runs: 100 steps of 0.1 s), N = 1000, smooth-operator sharpness k = 40 (band of over-approximation log(2)/k = 1.7 cm: with k = 20 more than 1 % of the initial particles fell in the band, so the first interval could not be certified).
 """
 from __future__ import annotations
 
@@ -44,7 +44,7 @@ class Antenna:
     goal_x: float = 1.8
     goal_y: float = 0.0
     goal_radius: float = 0.2
-    smooth_k: float = 20.0
+    smooth_k: float = 40.0
     eps: float = 0.1
     delta_l: float = 0.01
     delta_a_bar: float = 0.01

@@ -170,6 +170,35 @@ def _barrier_h_kernel(X, boxes, k, tau, H):
 
 
 @numba.njit(cache=True)
+def _barrier_trace_kernel(X, boxes, k, tau, sv2, H, G, T):
+    """h, grad h and tr(sigma sigma^T hess h) = sv^2 (h_vxvx + h_vyvy) without the Hessian."""
+    for i in range(X.shape[0]):
+        a = _position_field(X[i, 0], X[i, 1], boxes, k)
+        b = _position_field(X[i, 0] + tau * X[i, 2], X[i, 1] + tau * X[i, 3], boxes, k)
+        d = a[0] - b[0]
+        ad = abs(d)
+        if ad >= k:
+            hh = 0.0
+            p1 = 0.5 if d > 0.0 else -0.5
+            p2 = 0.0
+        else:
+            hh = (k - ad) / k
+            sg = 1.0 if d > 0.0 else (-1.0 if d < 0.0 else 0.0)
+            p1 = sg * 0.5 * (1.0 - hh * hh)
+            p2 = hh / k
+        H[i] = 0.5 * (a[0] + b[0]) - (0.5 * ad + k / 6.0 * hh * hh * hh)
+        G[i, 0] = 0.5 * (a[1] + b[1]) - p1 * (a[1] - b[1])
+        G[i, 1] = 0.5 * (a[2] + b[2]) - p1 * (a[2] - b[2])
+        G[i, 2] = 0.5 * tau * b[1] + p1 * tau * b[1]
+        G[i, 3] = 0.5 * tau * b[2] + p1 * tau * b[2]
+        # vv block: now-branch 0, ahead-branch tau^2 Hb; gradient difference -tau b_grad
+        t2 = tau * tau
+        h22 = (0.5 + p1) * t2 * b[3] - p2 * t2 * b[1] * b[1]
+        h33 = (0.5 + p1) * t2 * b[5] - p2 * t2 * b[2] * b[2]
+        T[i] = sv2 * (h22 + h33)
+
+
+@numba.njit(cache=True)
 def _barrier_kernel(X, boxes, k, tau, want_derivs, H, G, HH):
     """h (and optionally grad, Hessian) of smin(h_p(p), h_p(p + tau v)) for every particle."""
     N = X.shape[0]
@@ -379,8 +408,18 @@ class SpacePlatform:
         return self._compiled(X, True).hess
 
     def barrier_all(self, X):
-        """(h, grad, hess) in one compiled pass (used by the safety filter)."""
+        """(h, grad, hess) in one compiled pass."""
         return self._compiled(X, True)
+
+    def barrier_with_trace(self, X):
+        """(h, grad h, tr(sigma sigma^T hess h)) in one compiled pass: all the stochastic RCBF
+        rows need (the noise acts on the velocity only), without the (N, 4, 4) Hessian."""
+        X = np.ascontiguousarray(X, dtype=float)
+        N = X.shape[0]
+        h, g, T = np.empty(N), np.empty((N, 4)), np.empty(N)
+        _barrier_trace_kernel(X, self._boxes, float(self.blend), float(self.lookahead),
+                              float(self.velocity_noise) ** 2, h, g, T)
+        return h, g, T
 
     def in_unsafe(self, X):
         out = np.zeros(X.shape[0], dtype=bool)

@@ -1,0 +1,150 @@
+"""Latency of one BCBF filter call (Algorithm 1) on the space platform, and the cvxpy way.
+
+One call of ``BeliefCBF.certify`` is what runs at 50 Hz: conformal scores and top-p
+selection (rho = -xi), the barrier field of the problem, the RCBF rows (Eq. ConformalQP) and
+the QP.  Each record splits the median into ``field_s`` (the problem's ``barrier_all``, not
+this module's code), ``select_s`` and ``qp_s``, so ``filter_overhead_s = median - field_s``
+is the cost of the filter itself.
+
+The belief is realistic and hard: the corridor scenario with the particles spread over the
+band 0.2-0.8 m in front of the wall (x in [1.2, 1.8]), moving towards it at 6 cm/s, so the
+rows of the nearest particles bind; the filter and the reference controller run for 5 fine
+steps first so that the history state xi is a real running minimum.
+
+``certify_cvxpy_space_N8000`` solves the same QP "the obvious way": a fresh cvxpy
+``Problem`` (no ``Parameter``s: the number of rows p changes at every call, so a
+parametrised problem could not be reused as is) with ``sum_squares(u - u_nom)``,
+``A @ u <= b`` and the box, default solver; selection and rows are ours.  It runs our
+``certify`` in the same process and reports ``ratio_vs_ours`` (cvxpy median / ours) and
+``qp_ratio`` (cvxpy QP alone / our QP alone); ``param_*`` is the same with a parametrised
+(DPP) cvxpy problem of N rows built once, the unselected rows padded as ``0 u <= 1``.
+
+    beliefcert bench --only certify
+    python benchmarks/bench_barrier.py
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from beliefcert import ParticleBelief, make
+from beliefcert.bench import measure
+from beliefcert.control.barrier import BeliefCBF
+from beliefcert.control.qp import solve_safety_qp
+from beliefcert.control.reference import reference_input
+
+
+def space_belief(N: int, seed: int = 0):
+    """(problem, belief, filter, u_nom): N particles in front of the corridor wall, 5 steps in."""
+    P = make("space")
+    rng = np.random.default_rng(seed)
+    X = np.column_stack([rng.uniform(1.2, 1.8, N), rng.uniform(0.4, 2.3, N),
+                         0.06 + 0.005 * rng.standard_normal(N), 0.005 * rng.standard_normal(N)])
+    b = ParticleBelief(P, X, rng)
+    f = BeliefCBF(P)
+    for _ in range(5):
+        b.propagate(f.certify(b, reference_input(P, b.mean)).u)
+    return P, b, f, reference_input(P, b.mean)
+
+
+def _split(P, b, f, u_nom, repeat):
+    """Medians of the parts of one call (field, selection, QP)."""
+    con = f.constraints(b)
+    return {
+        "field_s": measure(lambda: P.barrier_all(b.X), repeat=repeat)["median_s"],
+        "select_s": measure(lambda: f._threshold(b.xi), repeat=repeat)["median_s"],
+        "qp_s": measure(lambda: solve_safety_qp(con.A, con.b, u_nom, P.u_low, P.u_high),
+                        repeat=repeat)["median_s"],
+        "rows": int(con.A.shape[0]),
+    }
+
+
+def _record(name, N, repeat):
+    P, b, f, u_nom = space_belief(N)
+    act = f.certify(b, u_nom)
+    rec = measure(lambda: f.certify(b, u_nom), repeat=repeat, warmup=5)
+    parts = _split(P, b, f, u_nom, max(5, repeat // 2))
+    rec.update(name=name, N=N, p=act.p, status=act.status, active=act.active,
+               bound=act.bound, **parts)
+    rec["filter_overhead_s"] = rec["median_s"] - parts["field_s"]
+    return rec
+
+
+def certify_space_N8000() -> dict:
+    """One certify call, space platform, N = 8000 (goal: <= 1 ms median)."""
+    return _record("certify_space_N8000", 8000, 200)
+
+
+def certify_space_N100000() -> dict:
+    """One certify call, space platform, N = 100,000 (goal: <= 10 ms median)."""
+    return _record("certify_space_N100000", 100_000, 30)
+
+
+def _cvxpy_qp(A, b, u_nom, lo, hi):
+    import cvxpy as cp
+
+    u = cp.Variable(A.shape[1])
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(u - u_nom)), [A @ u <= b, u >= lo, u <= hi])
+    prob.solve()
+    return u.value, prob
+
+
+def _cvxpy_parametrised(N, m, lo, hi):
+    """A DPP-parametrised cvxpy problem with N rows (unselected rows padded as 0 u <= 1)."""
+    import cvxpy as cp
+
+    A, b, un = cp.Parameter((N, m)), cp.Parameter(N), cp.Parameter(m)
+    u = cp.Variable(m)
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(u - un)), [A @ u <= b, u >= lo, u <= hi])
+    Ap, bp = np.zeros((N, m)), np.ones(N)
+
+    def solve(con, u_nom):
+        k = con.A.shape[0]
+        Ap[:k], bp[:k] = con.A, con.b
+        Ap[k:], bp[k:] = 0.0, 1.0
+        A.value, b.value, un.value = Ap, bp, u_nom
+        prob.solve()
+        return u.value
+
+    return solve
+
+
+def certify_cvxpy_space_N8000() -> dict:
+    """The same call with the QP written in cvxpy (rebuilt per call, default solver)."""
+    P, b, f, u_nom = space_belief(8000)
+    lo, hi = np.asarray(P.u_low), np.asarray(P.u_high)
+
+    def cvxpy_certify():
+        con = f.constraints(b)
+        return _cvxpy_qp(con.A, con.b, u_nom, lo, hi)[0]
+
+    u_cvx, prob = _cvxpy_qp(f.constraints(b).A, f.constraints(b).b, u_nom, lo, hi)
+    u_ours = f.certify(b, u_nom).u
+    rec = measure(cvxpy_certify, repeat=15, warmup=2, max_time=20.0)
+    ours = measure(lambda: f.certify(b, u_nom), repeat=200, warmup=5)
+    con = f.constraints(b)
+    qp_cvx = measure(lambda: _cvxpy_qp(con.A, con.b, u_nom, lo, hi), repeat=15, warmup=1)["median_s"]
+    qp_ours = measure(lambda: solve_safety_qp(con.A, con.b, u_nom, lo, hi), repeat=100)["median_s"]
+    solve_p = _cvxpy_parametrised(b.N, 2, lo, hi)
+    param = measure(lambda: solve_p(f.constraints(b), u_nom), repeat=15, warmup=2, max_time=20.0)
+    rec.update(name="certify_cvxpy_space_N8000", N=8000, p=con.p, rows=int(con.A.shape[0]),
+               solver=prob.solver_stats.solver_name, formulation="rebuilt per call, no Parameters",
+               ours_median_s=ours["median_s"], ratio_vs_ours=rec["median_s"] / ours["median_s"],
+               qp_cvxpy_s=qp_cvx, qp_ours_s=qp_ours, qp_ratio=qp_cvx / qp_ours,
+               max_abs_u_diff=float(np.max(np.abs(np.asarray(u_cvx) - u_ours))),
+               param_median_s=param["median_s"], param_ratio_vs_ours=param["median_s"] / ours["median_s"],
+               param_max_abs_u_diff=float(np.max(np.abs(solve_p(con, u_nom) - u_ours))))
+    return rec
+
+
+BENCHMARKS = {
+    "certify_space_N8000": certify_space_N8000,
+    "certify_space_N100000": certify_space_N100000,
+    "certify_cvxpy_space_N8000": certify_cvxpy_space_N8000,
+}
+
+
+if __name__ == "__main__":
+    import json
+
+    for name, fn in BENCHMARKS.items():
+        print(json.dumps(fn(), default=str))
