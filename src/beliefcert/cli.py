@@ -54,7 +54,8 @@ def _add_env_ctrl(p: argparse.ArgumentParser) -> None:
                              "`beliefcert list` shows which)")
     g.add_argument("--bclf", choices=("finite", "asymptotic"), help="BCLF decrease condition")
     g.add_argument("--eta", type=float, help="finite-time BCLF coefficient eta (Def. FTBCLF)")
-    g.add_argument("--c", type=float, help="asymptotic BCLF coefficient c in (0, 1) (Def. BCLF)")
+    g.add_argument("--c", type=float, help="asymptotic BCLF coefficient c in (0, 1) (Def. BCLF) for the BCLF "
+                   "controllers; UCB exploration constant for the MCTS planners")
     g.add_argument("--delta-a-bar", dest="delta_a_bar", type=float,
                    help="per-interval avoid risk of the BCBF (default: the environment's)")
     g.add_argument("--model", help="BCLF checkpoint (default: the shipped models/<env>.pt)")

@@ -45,9 +45,11 @@ _MCTS = [("cpomcpow", "CPOMCPOW"), ("cpft-dpw", "CPFT-DPW")]
 def _comparison_cells(env: str) -> list[Cell]:
     cells = []
     dts = (1.0, 0.1) if env == "lightdark" else (0.1,)
+    # the MCTS outer particle filter: 1e3 particles on Lightdark, 1e4 on Antenna (anchors note)
+    mcts_env = {} if env == "lightdark" else {"n_particles": 10000}
     for ctrl, label in _MCTS:
         for dt in dts:
-            cells.append(Cell(env, ctrl, f"{label} (dt={dt:g})", {"dt": dt}))
+            cells.append(Cell(env, ctrl, f"{label} (dt={dt:g})", {"dt": dt}, mcts_env))
     for ctrl, label in (("ref", "u_ref"), ("ref+bcbf", "u_ref+BCBF"), ("ref+bclf", "u_ref+BCLF"),
                         ("ours", "Ours")):
         cells.append(Cell(env, ctrl, label))

@@ -39,6 +39,7 @@ class TrainConfig:
     train_freq: int = 4                 #: env steps per gradient step
     gradient_steps: int = 1
     target_update_interval: int = 1_000
+    n_steps: int = 1                    #: n-step returns (SB3 n_steps; 1: the plain Bellman target)
     exploration_fraction: float = 0.3   #: fraction of steps over which eps decays 1 -> final
     exploration_final_eps: float = 0.05
     max_grad_norm: float = 10.0
@@ -59,10 +60,16 @@ class TrainConfig:
 #: Named training configs (Section "Simulation Setup": Q head 3x256, 3x128 for Lightdark).
 CONFIGS: dict[str, TrainConfig] = {
     "lightdark": TrainConfig(head_hidden=(128, 128, 128), steps=120_000),
-    "antenna": TrainConfig(steps=120_000),
-    "bumper": TrainConfig(steps=120_000),
+    # long-horizon problems (episodes rarely terminate early): 3-step returns and more frequent
+    # target syncs propagate values ~5x faster per step (1-step targets with a 1000-step sync
+    # contract the value error by only gamma = 0.99 per sync; antenna v1 did not learn in 60k)
+    "antenna": TrainConfig(steps=120_000, n_steps=3, target_update_interval=500,
+                           exploration_fraction=0.15),
+    "bumper": TrainConfig(steps=120_000, n_steps=3, target_update_interval=500,
+                          exploration_fraction=0.15),
     "space": TrainConfig(steps=100_000, buffer_size=50_000, eval_every=20_000, eval_episodes=4,
-                         target_update_interval=2_000, max_episode_steps=300),
+                         n_steps=3, target_update_interval=500, exploration_fraction=0.15,
+                         max_episode_steps=300),
     "two-particle": TrainConfig(steps=60_000, buffer_size=60_000, learning_starts=1_000,
                                 eval_every=10_000, eval_episodes=50, exploration_fraction=0.2,
                                 learning_rate=5e-4, checkpoint_every=0, save_replay=False),
@@ -180,7 +187,7 @@ def train(env: str, steps: int | None = None, seed: int = 0, out: str | os.PathL
             "MlpPolicy", train_env, learning_rate=cfg.learning_rate, buffer_size=cfg.buffer_size,
             learning_starts=cfg.learning_starts, batch_size=cfg.batch_size, gamma=cfg.gamma,
             train_freq=cfg.train_freq, gradient_steps=cfg.gradient_steps,
-            target_update_interval=cfg.target_update_interval,
+            target_update_interval=cfg.target_update_interval, n_steps=cfg.n_steps,
             exploration_fraction=cfg.exploration_fraction,
             exploration_final_eps=cfg.exploration_final_eps, max_grad_norm=cfg.max_grad_norm,
             policy_kwargs=task.policy_kwargs, seed=int(seed), device="cpu", verbose=0)
