@@ -150,7 +150,7 @@ def cmd_reproduce(args) -> int:
         print("\n".join(names()))
         return 0
     kw = {} if args.name.startswith("fig") else {"episodes": args.episodes, "workers": args.workers,
-                                                  "seed": args.seed}
+                                                  "seed": args.seed, "only": args.only}
     res = reproduce(args.name, args.out, **kw)
     if "rows" in res:
         from .experiments.runner import markdown
@@ -243,6 +243,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (default 0)")
     p.add_argument("--out", default="out/reproduce", help="output folder (default out/reproduce)")
+    p.add_argument("--only", nargs="+", metavar="TEXT",
+                   help="only the cells whose env/controller/label contains one of these strings")
     p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser("demo", help="the main job on its defaults (what `make demo` runs)")

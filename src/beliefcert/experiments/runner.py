@@ -13,23 +13,46 @@ def _fmt(x) -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.2f}"
 
 
+def _slug(cell) -> str:
+    raw = f"{cell.env}_{cell.label}"
+    return "".join(ch if ch.isalnum() or ch in "._-" else "_" for ch in raw)
+
+
 def run_table(table: Table, out: Path, *, episodes: int | None = None, workers: int = 1,
-              seed: int = 0, echo=print) -> dict:
+              seed: int = 0, only: list[str] | None = None, echo=print) -> dict:
+    """Evaluate every cell (or those whose label/env/controller contains an ``only`` string).
+
+    Each finished cell is saved under ``out/<table>/cells/``; a rerun with the same episodes,
+    seed and options reuses it, so an interrupted reproduction resumes where it stopped."""
     from ..evaluate import evaluate
 
     episodes = episodes or table.episodes
+    cell_dir = out / table.name / "cells"
+    cell_dir.mkdir(parents=True, exist_ok=True)
     rows = []
     for cell in table.cells:
-        res = evaluate(cell.env, cell.controller, episodes=episodes, seed=seed, workers=workers,
-                       options=cell.options, env_overrides=cell.env_overrides, progress=True)
-        js = res.to_json()
+        if only and not any(o in f"{cell.env} {cell.controller} {cell.label}" for o in only):
+            continue
+        key = {"episodes": episodes, "seed": seed, "options": cell.options,
+               "env_overrides": cell.env_overrides, "controller": cell.controller}
+        path = cell_dir / f"{_slug(cell)}.json"
+        cached = json.loads(path.read_text()) if path.exists() else None
+        if cached is not None and cached.get("key") == json.loads(json.dumps(key)):
+            js = cached["result"]
+            echo(f"  {cell.env:<10} {cell.label:<20} (cached) reach={js['reach']:.2f} "
+                 f"avoid={js['avoid']:.2f} success={js['success']:.2f}")
+        else:
+            res = evaluate(cell.env, cell.controller, episodes=episodes, seed=seed, workers=workers,
+                           options=cell.options, env_overrides=cell.env_overrides, progress=True)
+            js = res.to_json()
+            path.write_text(json.dumps({"key": key, "result": js}, default=str))
+            echo(f"  {cell.env:<10} {cell.label:<20} reach={res.reach:.2f} avoid={res.avoid:.2f} "
+                 f"success={res.success:.2f}")
         rows.append({"env": cell.env, "label": cell.label, "controller": cell.controller,
-                     "options": js["options"], "reach": res.reach, "avoid": res.avoid,
-                     "success": res.success, "path_length_mean": js["path_length_mean"],
+                     "options": js["options"], "reach": js["reach"], "avoid": js["avoid"],
+                     "success": js["success"], "path_length_mean": js["path_length_mean"],
                      "path_length_std": js["path_length_std"], "n_infeasible": js["n_infeasible"],
                      "paper": table.paper.get((cell.env, cell.label))})
-        echo(f"  {cell.env:<10} {cell.label:<20} reach={res.reach:.2f} avoid={res.avoid:.2f} "
-             f"success={res.success:.2f}")
     result = {"name": table.name, "title": table.title, "episodes": episodes, "seed": seed, "rows": rows}
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{table.name}.json").write_text(json.dumps(result, indent=1, default=str))

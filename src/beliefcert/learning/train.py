@@ -16,6 +16,7 @@ import json
 import math
 import os
 import time
+import warnings
 from collections import deque
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -176,7 +177,9 @@ def train(env: str, steps: int | None = None, seed: int = 0, out: str | os.PathL
     train_env.action_space.seed(int(seed))
     record = {"wall_time_s": 0.0, "evaluations": [], "sessions": 0}
     if resume and state_path.exists():
-        model = DQN.load(state_path, env=train_env, device="cpu")
+        with warnings.catch_warnings():   # SB3 warns that n_steps is "ignored": the saved
+            warnings.filterwarnings("ignore", message=".*n_steps.*")   # buffer kwargs carry it
+            model = DQN.load(state_path, env=train_env, device="cpu")
         if replay_path.exists():
             model.load_replay_buffer(replay_path)
         if record_path.exists():

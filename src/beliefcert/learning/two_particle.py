@@ -7,14 +7,20 @@ the sensing region ``|x| <= 1``.  If exactly one particle agrees with z, the bel
 onto it; otherwise nothing is learned.  The belief goal set is ``S_b = {|x1 - x2| <= 0.1}``,
 the reward ``r = -1`` outside it and 0 inside (absorbing: a collapsed belief stays collapsed).
 
-Choices the paper leaves open (it states the region |x| <= 1 but also a "+-shaped structure
-in the +-0.1 band around the particle axes", i.e. a 10x smaller geometry): we keep |x| <= 1 and
-scale the rest with it: initial particles uniform on [-10, 10]^2, inputs {-10, 0, 10}
-(one step moves 1.0, half the width of the region, so no particle can jump over it), a
-100-step time limit.  The worst belief then needs 9 steps, W = (1 - 0.99^9)/0.01 = 8.65,
-close to the paper's W_max = 8.73.  Episodes continue ``absorb_steps`` zero-reward steps in
-the goal set before terminating, so the network also learns W_b = 0 *on* S_b (the paper's
-TPR of "W_b <= 0 on S_b" is only meaningful if goal beliefs are seen in training).
+Choices the paper leaves open.  We keep the stated region |x| <= 1, dt = 0.1 and goal
+tolerance 0.1, and choose the rest so that the paper's own numbers hold: inputs
+{-1, 0, 1} (one step moves 0.1 = the goal tolerance, so the sensing boundary falls between two
+particles more than 0.1 apart on a single pass and every belief outside S_b can be localised;
+with larger steps nearly coincident particles become very hard to separate) and initial particles
+uniform on [-2, 2]^2 (the region plus 1 on each side).  The worst belief then needs 10 steps,
+W = (1 - 0.99^10)/0.01 = 9.56, close to the paper's W_max = 8.73, and beliefs with exactly one
+particle in the region have W = 1 (the paper's "+-shaped" band).  The paper's "+-0.1 band
+around the particle axes" suggests its region was really |x| <= 0.1 on [-1, 1]^2 with the same
+step: ``TwoParticle(sensing=0.1, half_width=1.0)`` is that variant (worst case 9 steps,
+W = 8.65).  Episodes start from uniform samples (some inside S_b) and continue
+``absorb_steps`` zero-reward steps in the goal set before terminating, so the network also
+learns W_b = 0 *on* S_b (the paper's TPR of "W_b <= 0 on S_b" is only meaningful if goal
+beliefs are seen in training).  Time limit 100 steps.
 
 Because the true state is one of two particles, the expectation over the next belief is a
 two-point average: `expected_next_exact` computes E{W_b(F(b, u))} exactly, which is what the
@@ -35,10 +41,10 @@ import numpy as np
 class TwoParticle:
     """Constants of the two-particle system."""
 
-    half_width: float = 10.0       #: initial particles uniform on [-half_width, half_width]^2
+    half_width: float = 2.0        #: initial particles uniform on [-half_width, half_width]^2
     sensing: float = 1.0           #: sensing region |x| <= sensing
     dt: float = 0.1
-    speed: float = 10.0            #: inputs {-speed, 0, speed}
+    speed: float = 1.0             #: inputs {-speed, 0, speed}
     goal_tol: float = 0.1          #: S_b = {|x1 - x2| <= goal_tol}
     gamma: float = 0.99
     max_steps: int = 100
@@ -94,11 +100,8 @@ class TwoParticleEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        while True:
-            X = sample_beliefs(1, self.np_random, self.spec)[0]
-            if not in_goal(X, self.spec):
-                break
-        self.X, self.true_idx = X, int(self.np_random.integers(2))
+        self.X = sample_beliefs(1, self.np_random, self.spec)[0]
+        self.true_idx = int(self.np_random.integers(2))
         self.k = self.k_goal = 0
         return self._obs(), {}
 
@@ -241,7 +244,7 @@ class BCLFConditions:
 
 def bclf_conditions(model=None, *, n: int = 10_000, eta: float = 0.4, c: float | None = None,
                     seed: int = 0, max_steps: int | None = None) -> BCLFConditions:
-    """Compute Table BCLFConditions over ``n`` beliefs uniform on [-10, 10]^2.
+    """Compute Table BCLFConditions over ``n`` beliefs uniform on [-half_width, half_width]^2.
 
     Conditions use the greedy ("optimal information-gathering") input and the exact two-point
     expectation of the learned W_b at the next belief; ``c`` defaults to c_min of the trained
