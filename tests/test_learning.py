@@ -167,15 +167,27 @@ def test_shipped_checkpoint_loads_and_fits(env):
 
 # ------------------------------------------------------------------ two particles
 def test_two_particle_transition_collapses_only_on_information():
+    spec = tp.TwoParticle(speed=10.0)                          # one step moves 1.0
     X = np.array([[0.5, 5.0], [5.0, 6.0], [-3.0, 3.0], [0.2, -0.5]])
     # move right by 1: (1.5, 6) neither inside; (6, 7) neither; (-2, 4) neither; (1.2, 0.5): 2nd inside
-    Xn = tp.transition(X, np.array([0, 0, 0, 1]), np.full(4, 2))
+    Xn = tp.transition(X, np.array([0, 0, 0, 1]), np.full(4, 2), spec)
     assert np.allclose(Xn[:3], X[:3] + 1.0)
     assert np.allclose(Xn[3], [0.5, 0.5])                      # z = 1 -> collapse onto particle 2
-    Xn = tp.transition(X[3:], np.array([0]), np.array([2]))    # true = particle 1 (outside): z = 0
+    Xn = tp.transition(X[3:], np.array([0]), np.array([2]), spec)  # true = particle 1 (outside): z = 0
     assert np.allclose(Xn[0], [1.2, 1.2])
-    Xs = tp.transition(np.array([[0.0, 0.5]]), np.array([0]), np.array([1]))  # both inside: no info
+    Xs = tp.transition(np.array([[0.0, 0.5]]), np.array([0]), np.array([1]), spec)  # both inside: no info
     assert np.allclose(Xs, [[0.0, 0.5]])
+    # the default geometry: steps of 0.1 = the goal tolerance
+    assert tp.SPEC.speed * tp.SPEC.dt == pytest.approx(tp.SPEC.goal_tol)
+    env = tp.TwoParticleEnv()
+    env.reset(seed=0)
+    env.X, env.true_idx = np.array([0.95, 1.1]), 0
+    _, r, term, trunc, info = env.step(1)                      # stay: z = 1 -> collapse
+    assert r == -1.0 and info["localized"] and not term        # absorbing steps follow
+    for _ in range(tp.SPEC.absorb_steps):
+        _, r, term, trunc, info = env.step(0)
+        assert r == 0.0
+    assert term
 
 
 def test_decrease_condition_matches_monte_carlo_for_the_trained_two_particle_bclf():

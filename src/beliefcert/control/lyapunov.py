@@ -156,7 +156,7 @@ class LearnedBCLF:
 class BCLFController:
     """Minimum-deviation information gathering (Eq. LyapControl) + conflict monitor."""
 
-    def __init__(self, bclf: LearnedBCLF, *, condition: str = "finite", eta: float = 1.0,
+    def __init__(self, bclf: LearnedBCLF, *, condition: str = "finite", eta: float = 1.5,
                  c: float = 0.95, conflict_time: float = 1.0, conflict_tol: float = 0.02):
         if condition not in CONDITIONS:
             raise InvalidParameterError(f"bclf must be one of {', '.join(CONDITIONS)}, got {condition!r}")
@@ -239,7 +239,7 @@ def _load_cached(problem, model: str | None):
 _BCLF_OPTIONS = {
     "bclf": Option(str, "finite", "decrease condition: finite-time (Def. FTBCLF, uses eta) or "
                    "asymptotic (Def. BCLF, uses c)", choices=CONDITIONS),
-    "eta": Option(float, 1.0, "finite-time coefficient eta > 0 (larger: more information gathering)"),
+    "eta": Option(float, 1.5, "finite-time coefficient eta > 0 (larger: more information gathering)"),
     "c": Option(float, 0.95, "asymptotic coefficient c in (0, 1) (smaller: more information gathering)"),
     "model": Option(str, None, "checkpoint path (default: shipped models/<env>.pt)"),
     "conflict_time": Option(float, 1.0, "seconds without a W_b decrease before switching to the "
@@ -258,14 +258,14 @@ def _controller(problem, bclf, eta, c, model, conflict_time, conflict_tol, act_p
                           conflict_tol=conflict_tol)
 
 
-def make_ref_bclf(problem, *, bclf="finite", eta=1.0, c=0.95, model=None, conflict_time=1.0,
+def make_ref_bclf(problem, *, bclf="finite", eta=1.5, c=0.95, model=None, conflict_time=1.0,
                   conflict_tol=0.02, act_particles=0) -> ControlStack:
     """ref+bclf: reference + minimum-deviation BCLF information gathering, no safety filter."""
     ig = _controller(problem, bclf, eta, c, model, conflict_time, conflict_tol, act_particles)
     return ControlStack(name="ref+bclf", ig=ig, filter=None, ig_period=None)
 
 
-def make_ours(problem, *, bclf="finite", eta=1.0, c=0.95, model=None, conflict_time=1.0,
+def make_ours(problem, *, bclf="finite", eta=1.5, c=0.95, model=None, conflict_time=1.0,
               conflict_tol=0.02, act_particles=0, delta_a_bar=None) -> ControlStack:
     """ours: reference + BCLF (IG period) + BCBF safety filter (every fine step)."""
     from .barrier import BeliefCBF

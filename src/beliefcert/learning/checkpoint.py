@@ -153,6 +153,14 @@ def check_compatible(ck: BCLFCheckpoint, problem) -> None:
         raise CheckpointError(
             f"{where} has the action set {np.round(ck.actions, 4).tolist()} but {problem.name} "
             f"uses {np.round(acts, 4).tolist()} (retrain after changing ig_actions)")
+    for key in ("eps", "delta_l"):          # they define the BCLF's target set {R_eps <= 0}
+        trained = ck.meta.get(key)
+        if trained is not None and not math.isclose(float(trained), float(getattr(problem, key)),
+                                                     rel_tol=1e-9, abs_tol=1e-12):
+            raise CheckpointError(
+                f"{where} was trained for {key} = {trained:g} but {problem.name} has {key} = "
+                f"{getattr(problem, key):g}; its BCLF targets a different localisation set "
+                f"(retrain, or set the problem parameter {key}={trained:g})")
     if ck.arch["kind"] == "set":
         if ck.arch["in_dim"] != problem.n or ck.bounds.shape != (problem.n, 2):
             raise CheckpointError(f"{where} expects {ck.arch['in_dim']}-D particles; "

@@ -71,7 +71,7 @@ CONFIGS: dict[str, TrainConfig] = {
     "space": TrainConfig(steps=100_000, buffer_size=50_000, eval_every=20_000, eval_episodes=4,
                          n_steps=3, target_update_interval=500, exploration_fraction=0.15,
                          max_episode_steps=300),
-    "two-particle": TrainConfig(steps=60_000, buffer_size=60_000, learning_starts=1_000,
+    "two-particle": TrainConfig(steps=150_000, buffer_size=100_000, learning_starts=1_000,
                                 eval_every=10_000, eval_episodes=50, exploration_fraction=0.2,
                                 learning_rate=5e-4, checkpoint_every=0, save_replay=False),
 }
@@ -102,14 +102,14 @@ class TrainResult:
     evaluations: list         #: [{"step", "return", "length", "localized"}, ...]
 
 
-def belief_task(env: str, cfg: TrainConfig) -> TrainingTask:
+def belief_task(env: str, cfg: TrainConfig, env_overrides: dict | None = None) -> TrainingTask:
     """The BCLF task of a registered environment (`BeliefEnv` + `SetQNet`)."""
     from .. import problems
     from .belief_env import BeliefEnv
     from .network import set_arch
     from .sb3 import SetFeaturesExtractor
 
-    problem = problems.make(env)
+    problem = problems.make(env, **(env_overrides or {}))
     probe = BeliefEnv(problem, n_particles=cfg.train_particles, obs_particles=cfg.obs_particles,
                       max_steps=cfg.max_episode_steps)
     arch = set_arch(problem.n, len(problem.ig_actions), cfg.head_hidden, cfg.enc_hidden, cfg.latent)
@@ -124,14 +124,15 @@ def belief_task(env: str, cfg: TrainConfig) -> TrainingTask:
                            net_arch=list(cfg.head_hidden)),
         actions=np.asarray(problem.ig_actions, float), bounds=np.asarray(problem.bounds, float),
         obs_particles=probe.obs_particles, train_particles=probe.n_particles,
-        extra={"episode_steps": probe.max_steps})
+        extra={"episode_steps": probe.max_steps, "eps": float(problem.eps),
+               "delta_l": float(problem.delta_l), "env_overrides": dict(env_overrides or {})})
 
 
-def _task(env: str, cfg: TrainConfig) -> TrainingTask:
+def _task(env: str, cfg: TrainConfig, env_overrides: dict | None) -> TrainingTask:
     if env == "two-particle":
         from .two_particle import training_task
         return training_task(cfg)
-    return belief_task(env, cfg)
+    return belief_task(env, cfg, env_overrides)
 
 
 def default_work_dir(env: str, seed: int) -> Path:
@@ -141,11 +142,14 @@ def default_work_dir(env: str, seed: int) -> Path:
 def train(env: str, steps: int | None = None, seed: int = 0, out: str | os.PathLike | None = None,
           *, config: TrainConfig | None = None, resume: bool = False,
           work_dir: str | os.PathLike | None = None, progress: bool = True,
-          log: Callable[[str], None] | None = None, **overrides) -> TrainResult:
+          log: Callable[[str], None] | None = None, env_overrides: dict | None = None,
+          **overrides) -> TrainResult:
     """Train the BCLF of ``env`` by DQN and export it to ``out`` (default models/<env>.pt).
 
     ``config`` defaults to ``CONFIGS[env]`` (or `TrainConfig()`); keyword ``overrides`` replace
-    its fields (e.g. ``eval_every=0``).  ``resume=True`` continues the run kept in ``work_dir``
+    its fields (e.g. ``eval_every=0``); ``env_overrides`` are problem parameters (as
+    ``beliefcert.make(env, **env_overrides)``; eps and delta_l are recorded in the checkpoint
+    and checked when it is loaded).  ``resume=True`` continues the run kept in ``work_dir``
     (default ``runs/train-<env>-s<seed>``) up to ``steps`` total.  Progress lines go to
     ``log`` (default print) when ``progress`` is true.
     """
@@ -166,7 +170,7 @@ def train(env: str, steps: int | None = None, seed: int = 0, out: str | os.PathL
         raise InvalidParameterError(f"steps must be >= 1, got {cfg.steps}")
     say = (log or (lambda s: print(s, flush=True))) if progress else (lambda s: None)
     torch.set_num_threads(max(1, int(cfg.threads)))
-    task = _task(env, cfg)
+    task = _task(env, cfg, env_overrides)
     out = Path(out) if out is not None else default_model_dir() / f"{env}.pt"
     work = Path(work_dir) if work_dir is not None else default_work_dir(env, seed)
     work.mkdir(parents=True, exist_ok=True)
