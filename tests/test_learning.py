@@ -183,11 +183,10 @@ def test_two_particle_transition_collapses_only_on_information():
     env.reset(seed=0)
     env.X, env.true_idx = np.array([0.95, 1.1]), 0
     _, r, term, trunc, info = env.step(1)                      # stay: z = 1 -> collapse
-    assert r == -1.0 and info["localized"] and not term        # absorbing steps follow
-    for _ in range(tp.SPEC.absorb_steps):
-        _, r, term, trunc, info = env.step(0)
-        assert r == 0.0
-    assert term
+    assert r == -1.0 and info["localized"] and term
+    env.X = np.array([0.5, 0.55])                              # a step from S_b: value 0
+    _, r, term, trunc, info = env.step(2)
+    assert r == 0.0 and term
 
 
 def test_decrease_condition_matches_monte_carlo_for_the_trained_two_particle_bclf():

@@ -17,10 +17,12 @@ W = (1 - 0.99^10)/0.01 = 9.56, close to the paper's W_max = 8.73, and beliefs wi
 particle in the region have W = 1 (the paper's "+-shaped" band).  The paper's "+-0.1 band
 around the particle axes" suggests its region was really |x| <= 0.1 on [-1, 1]^2 with the same
 step: ``TwoParticle(sensing=0.1, half_width=1.0)`` is that variant (worst case 9 steps,
-W = 8.65).  Episodes start from uniform samples (some inside S_b) and continue
-``absorb_steps`` zero-reward steps in the goal set before terminating, so the network also
-learns W_b = 0 *on* S_b (the paper's TPR of "W_b <= 0 on S_b" is only meaningful if goal
-beliefs are seen in training).  Time limit 100 steps.
+W = 8.65).  Training episodes start from uniform samples, a fraction ``goal_start_fraction``
+of them inside the thin band S_b: a step taken from a goal belief has reward 0 and ends the
+episode (terminal target 0), so the network also learns W_b = 0 *on* S_b (the paper's TPR of "W_b <= 0 on S_b" is only meaningful if goal
+beliefs are seen in training).  Bootstrapping inside the goal instead (continuing the episode
+with zero rewards) let DQN's max-bias drift Q(goal) upwards to +13 and W_b below zero almost
+everywhere.  Time limit 100 steps.
 
 Because the true state is one of two particles, the expectation over the next belief is a
 two-point average: `expected_next_exact` computes E{W_b(F(b, u))} exactly, which is what the
@@ -48,7 +50,7 @@ class TwoParticle:
     goal_tol: float = 0.1          #: S_b = {|x1 - x2| <= goal_tol}
     gamma: float = 0.99
     max_steps: int = 100
-    absorb_steps: int = 5          #: zero-reward steps inside S_b before the episode ends
+    goal_start_fraction: float = 0.25  #: training episodes that start inside S_b (teach W_b = 0 there)
 
     @property
     def actions(self) -> np.ndarray:
@@ -96,23 +98,27 @@ class TwoParticleEnv(gym.Env):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), dtype=np.float32)
         self.X = np.zeros(2)
         self.true_idx = 0
-        self.k = self.k_goal = 0
+        self.k = 0
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        self.X = sample_beliefs(1, self.np_random, self.spec)[0]
-        self.true_idx = int(self.np_random.integers(2))
-        self.k = self.k_goal = 0
+        rng, spec = self.np_random, self.spec
+        X = sample_beliefs(1, rng, spec)[0]
+        if rng.random() < spec.goal_start_fraction:       # a belief in the thin band S_b
+            X[1] = np.clip(X[0] + rng.uniform(-spec.goal_tol, spec.goal_tol), -spec.half_width,
+                           spec.half_width)
+        self.X = X
+        self.true_idx = int(rng.integers(2))
+        self.k = 0
         return self._obs(), {}
 
     def step(self, action):
         was_goal = bool(in_goal(self.X, self.spec))
-        reward = 0.0 if was_goal else -1.0
+        reward = 0.0 if was_goal else -1.0          # absorbing goal set: value 0, no bootstrap
         self.X = transition(self.X[None], np.array([self.true_idx]), np.array([int(action)]), self.spec)[0]
         self.k += 1
         goal = bool(in_goal(self.X, self.spec))
-        self.k_goal += goal
-        terminated = goal and self.k_goal > self.spec.absorb_steps
+        terminated = was_goal or goal
         truncated = not terminated and self.k >= self.spec.max_steps
         return self._obs(), reward, terminated, truncated, {"localized": goal}
 
@@ -161,8 +167,13 @@ class TwoParticleBCLF:
             q = self.checkpoint.net(torch.from_numpy((X / self.spec.half_width).astype(np.float32)))
         return q.numpy().astype(float)
 
-    def value(self, X: np.ndarray) -> np.ndarray:
-        return -self.q_values(X).max(axis=1)
+    def value(self, X: np.ndarray, goal_zero: bool = False) -> np.ndarray:
+        """W_b = -max_u Q; with ``goal_zero`` the absorbing-goal convention W_b = 0 on S_b
+        (the value the DQN targets assume: an episode ends in S_b with value 0)."""
+        W = -self.q_values(X).max(axis=1)
+        if goal_zero:
+            W[in_goal(np.asarray(X, float).reshape(-1, 2), self.spec)] = 0.0
+        return W
 
     def reward(self, X: np.ndarray) -> np.ndarray:
         return np.where(in_goal(X, self.spec), 0.0, -1.0)
@@ -171,22 +182,22 @@ class TwoParticleBCLF:
         """(r(b, u) - Q(b, u)) / gamma for every input, (B, 3): the check without propagation."""
         return (self.reward(X)[:, None] - self.q_values(X)) / self.gamma
 
-    def expected_next_exact(self, X: np.ndarray, a: np.ndarray) -> np.ndarray:
+    def expected_next_exact(self, X: np.ndarray, a: np.ndarray, goal_zero: bool = True) -> np.ndarray:
         """E{W_b(F(b, u))} by enumerating the two equally likely true states, (B,)."""
         X = np.asarray(X, float).reshape(-1, 2)
         a = np.broadcast_to(np.asarray(a, int), (X.shape[0],))
-        w = [self.value(transition(X, np.full(X.shape[0], i), a, self.spec)) for i in (0, 1)]
+        w = [self.value(transition(X, np.full(X.shape[0], i), a, self.spec), goal_zero) for i in (0, 1)]
         return 0.5 * (w[0] + w[1])
 
-    def expected_next_mc(self, X: np.ndarray, a: np.ndarray, n: int,
-                         rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    def expected_next_mc(self, X: np.ndarray, a: np.ndarray, n: int, rng: np.random.Generator,
+                         goal_zero: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """Monte Carlo mean and standard error of W_b(F(b, u)) over n sampled true states."""
         X = np.asarray(X, float).reshape(-1, 2)
         B = X.shape[0]
         a = np.broadcast_to(np.asarray(a, int), (B,))
         idx = rng.integers(2, size=(int(n), B))
         Xr = np.repeat(X[None], n, axis=0).reshape(-1, 2)
-        W = self.value(transition(Xr, idx.ravel(), np.tile(a, n), self.spec)).reshape(n, B)
+        W = self.value(transition(Xr, idx.ravel(), np.tile(a, n), self.spec), goal_zero).reshape(n, B)
         return W.mean(axis=0), W.std(axis=0, ddof=1) / math.sqrt(n)
 
 
@@ -203,6 +214,8 @@ class BCLFConditions:
     fpr_positive_inside: float     #: W_b > 0 for b in S_b (FPR)
     asymptotic_fraction: float     #: E W_b(b_{k+1}) <= c W_b(b_k), b_k not in S_b, greedy u
     finite_fraction: float         #: Delta W_b <= -min(W_b, eta), b_k not in S_b, greedy u
+    asymptotic_fraction_raw: float  #: the same with the raw network also on next beliefs in S_b
+    finite_fraction_raw: float
     reach_rate: float              #: greedy closed loop reaches S_b within max_steps
     reach_within_bound: float      #: ... within ceil(W_b(b0) / eta) steps (Thm. FSCLF)
     mean_steps: float              #: mean hitting time of the runs that reach S_b
@@ -223,8 +236,10 @@ class BCLFConditions:
         return [
             ("W_b(b) <= 0 for b in S_b", f(self.tpr_nonpositive_inside), f(self.fpr_nonpositive_outside)),
             ("W_b(b) > 0 for b not in S_b", f(self.tpr_positive_outside), f(self.fpr_positive_inside)),
-            (f"E W_b(b_k+1) <= c W_b(b_k), c = {self.c:.3f}", f(self.asymptotic_fraction), "--"),
-            (f"Delta W_b <= -min(W_b, eta), eta = {self.eta:g}", f(self.finite_fraction), "--"),
+            (f"E W_b(b_k+1) <= c W_b(b_k), c = {self.c:.3f}",
+             f"{f(self.asymptotic_fraction)} (raw: {f(self.asymptotic_fraction_raw)})", "--"),
+            (f"Delta W_b <= -min(W_b, eta), eta = {self.eta:g}",
+             f"{f(self.finite_fraction)} (raw: {f(self.finite_fraction_raw)})", "--"),
             ("Reach S_b", f(self.reach_rate), "--"),
             ("Reach S_b within ceil(W_b(b0)/eta)", f(self.reach_within_bound), "--"),
         ]
@@ -247,8 +262,10 @@ def bclf_conditions(model=None, *, n: int = 10_000, eta: float = 0.4, c: float |
     """Compute Table BCLFConditions over ``n`` beliefs uniform on [-half_width, half_width]^2.
 
     Conditions use the greedy ("optimal information-gathering") input and the exact two-point
-    expectation of the learned W_b at the next belief; ``c`` defaults to c_min of the trained
-    network.  The closed loop runs every sample with a random true particle.
+    expectation of the learned W_b at the next belief, with W_b = 0 on next beliefs in S_b
+    (the absorbing-goal convention of Theorem BCLF_value; ``*_raw`` use the network there
+    too); ``c`` defaults to c_min of the trained network.  The closed loop runs every sample
+    with a random true particle.
     """
     f = model if isinstance(model, TwoParticleBCLF) else TwoParticleBCLF.load(model)
     spec = f.spec
@@ -263,10 +280,11 @@ def bclf_conditions(model=None, *, n: int = 10_000, eta: float = 0.4, c: float |
     W_max = float(W.max())
     c_min = (1.0 / gamma) * (1.0 + R_max / W_max) if W_max > 0 else -math.inf
     c_used = float(c_min if c is None else c)
-    EW = f.expected_next_exact(X, a_star)
+    EW = f.expected_next_exact(X, a_star, goal_zero=True)
+    EW_raw = f.expected_next_exact(X, a_star, goal_zero=False)
     bell = f.expected_next_bellman(X)[np.arange(X.shape[0]), a_star]
-    asym = EW <= c_used * W
-    fin = EW - W <= -np.minimum(W, eta)
+    asym, asym_raw = EW <= c_used * W, EW_raw <= c_used * W
+    fin, fin_raw = EW - W <= -np.minimum(W, eta), EW_raw - W <= -np.minimum(W, eta)
 
     # closed loop under the greedy policy
     T = int(max_steps or spec.max_steps)
@@ -290,6 +308,7 @@ def bclf_conditions(model=None, *, n: int = 10_000, eta: float = 0.4, c: float |
         tpr_nonpositive_inside=frac(W <= 0, inside), fpr_nonpositive_outside=frac(W <= 0, out),
         tpr_positive_outside=frac(W > 0, out), fpr_positive_inside=frac(W > 0, inside),
         asymptotic_fraction=frac(asym, out), finite_fraction=frac(fin, out),
+        asymptotic_fraction_raw=frac(asym_raw, out), finite_fraction_raw=frac(fin_raw, out),
         reach_rate=float(reached.mean()), reach_within_bound=float((reached & (hit <= bound)).mean()),
         mean_steps=float(hit[reached].mean()) if reached.any() else math.nan,
         W_max=W_max, R_max=R_max, gamma=gamma, c=c_used, c_min=float(c_min),
@@ -313,10 +332,10 @@ def plot_bclf(path, model=None, *, resolution: int = 241) -> Path:
     fig, ax = plt.subplots(figsize=(5.2, 4.4))
     im = ax.imshow(W, origin="lower", extent=(-L, L, -L, L), cmap="viridis", aspect="equal")
     fig.colorbar(im, ax=ax, label=r"$W_b(b)$")
-    ax.contourf(X1, X2, W, levels=[-1e9, 0.0], colors=["orange"], alpha=0.8)
-    ax.contour(X1, X2, W, levels=[0.0], colors=["orange"], linewidths=1.0)
     tol = f.spec.goal_tol
     ax.fill_between(g, g - tol, g + tol, color="red", alpha=0.6, lw=0, label=r"$\mathcal{S}_b$")
+    ax.contourf(X1, X2, W, levels=[-1e9, 0.0], colors=["orange"], alpha=0.9)
+    ax.contour(X1, X2, W, levels=[0.0], colors=["orange"], linewidths=1.0)
     ax.plot([], [], color="orange", lw=4, label=r"$W_b \leq 0$")
     ax.set_xlabel(r"$x^{(1)}$")
     ax.set_ylabel(r"$x^{(2)}$")
