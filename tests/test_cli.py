@@ -71,3 +71,25 @@ def test_bench_runs_one_benchmark(tmp_path):
     assert main(["bench", "--only", "pf_step_space_N8000", "--json", str(js)]) == 0
     recs = json.loads(js.read_text())
     assert recs[0]["name"] == "pf_step_space_N8000" and recs[0]["median_s"] > 0
+
+
+def test_analyze_two_particle(tmp_path, capsys):
+    png = tmp_path / "bclf.png"
+    assert main(["analyze", "two-particle", "--samples", "300", "--plot", str(png)]) == 0
+    assert png.stat().st_size > 10_000
+    assert "W_max" in capsys.readouterr().out
+
+
+def test_train_smoke(tmp_path):
+    out = tmp_path / "ld.pt"
+    assert main(["train", "--env", "lightdark", "--steps", "300", "--out", str(out),
+                 "--work-dir", str(tmp_path / "run"), "--quiet"]) == 0
+    assert out.stat().st_size > 1000
+    assert main(["train", "--env", "nope", "--steps", "10", "--quiet"]) == 2
+
+
+def test_bclf_controller_on_space_goal_shares_the_space_model():
+    import beliefcert as bc
+
+    tr = bc.simulate(bc.make("space-goal", horizon=0.5), "ref+bclf", seed=0, n_particles=500)
+    assert tr.metrics.duration > 0

@@ -190,26 +190,42 @@ def test_two_particle_transition_collapses_only_on_information():
 
 
 def test_decrease_condition_matches_monte_carlo_for_the_trained_two_particle_bclf():
+    """(r - Q(b,u))/gamma (no propagation) vs a Monte Carlo estimate of E{W_b(F(b,u))}.
+
+    The identity is exact for the optimal value with W_b = 0 on the absorbing goal set (the
+    DQN's terminal target); for the trained network it holds up to its Bellman residual
+    (mean 0.11 for the greedy input, W_b ranges up to ~10), so the tolerance is the Monte Carlo
+    error (3 standard errors) plus an approximation allowance stated below.
+    """
     f = tp.TwoParticleBCLF.load()
     rng = np.random.default_rng(0)
     X = tp.sample_beliefs(400, rng)
     X = X[~tp.in_goal(X)][:200]
-    a = f.q_values(X).argmax(axis=1)                             # the greedy input
-    pred = f.expected_next_bellman(X)[np.arange(len(X)), a]      # (r - Q) / gamma, no propagation
-    mc, se = f.expected_next_mc(X, a, 400, rng)
-    exact = f.expected_next_exact(X, a)
-    assert np.all(np.abs(mc - exact) <= 5 * se + 1e-9)           # the MC estimate is unbiased
-    err = np.abs(pred - mc)
-    scale = f.value(X)
-    # agreement within the Monte Carlo error plus the network's Bellman residual
-    assert np.median(err) <= 0.25
-    assert np.mean(err <= 3 * se + 0.1 * np.maximum(scale, 1.0)) >= 0.9
+    W = f.value(X)
+    pred_all = f.expected_next_bellman(X)
+    greedy = f.q_values(X).argmax(axis=1)
+    # the Monte Carlo estimator itself is unbiased (raw W_b on both outcomes: nonzero variance)
+    mc_raw, se_raw = f.expected_next_mc(X, greedy, 400, rng, goal_zero=False)
+    assert (se_raw > 0).any()
+    assert np.all(np.abs(mc_raw - f.expected_next_exact(X, greedy, goal_zero=False)) <= 5 * se_raw + 1e-9)
+    # greedy input: within 3 SE + 0.25 + 0.05 W_b for 90 % of the beliefs, mean error <= 0.2
+    mc, se = f.expected_next_mc(X, greedy, 400, rng)
+    err = np.abs(pred_all[np.arange(len(X)), greedy] - mc)
+    assert np.mean(err) <= 0.2
+    assert np.mean(err <= 3 * se + 0.25 + 0.05 * W) >= 0.9
+    # every input: relative error <= 20 %, 85 % within 3 SE + 0.5 + 0.1 W_b
+    for j in range(3):
+        mc, se = f.expected_next_mc(X, np.full(len(X), j), 200, rng)
+        err = np.abs(pred_all[:, j] - mc)
+        assert np.mean(err) <= 0.2 * np.mean(np.abs(mc))
+        assert np.mean(err <= 3 * se + 0.5 + 0.1 * W) >= 0.85
 
 
 def test_two_particle_table_and_figure(tmp_path):
     res = tp.analyze(plot=str(tmp_path / "bclf.png"), json_path=str(tmp_path / "t.json"), n=2000)
     assert (tmp_path / "bclf.png").stat().st_size > 10_000
     assert res.n_samples == 2000 and res.reach_rate > 0.99
-    assert res.tpr_positive_outside > 0.95
-    assert 0 < res.c_min < 1 and res.asymptotic_valid
+    assert res.tpr_positive_outside > 0.99 and res.fpr_nonpositive_outside < 0.01
+    assert res.finite_fraction > 0.9 and res.asymptotic_fraction > 0.9
+    assert 5 < res.W_max < 15 and 0 < res.c_min < 1 and res.asymptotic_valid
     assert abs(res.finite_bound - (1 - 0.99 * 0.4) / 0.01) < 1e-9

@@ -18,6 +18,8 @@ EPILOG = """examples:
   beliefcert simulate --env bumper --controller ours --plot run.png --animate run.gif
   beliefcert evaluate --env lightdark --controller ours --episodes 100 --workers 2 --json out.json
   beliefcert reproduce table-comparison --workers 2
+  beliefcert train --env lightdark --steps 120000
+  beliefcert analyze two-particle --plot bclf.png
   beliefcert bench --only pf_step
 """
 
@@ -160,6 +162,27 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
+def cmd_train(args) -> int:
+    from .learning.train import train
+
+    r = train(args.env, steps=args.steps, seed=args.seed, out=args.out, resume=args.resume,
+              work_dir=args.work_dir, progress=not args.quiet)
+    print(f"wrote {r.path}: {r.env}, {r.steps} steps, seed {r.seed}, {r.wall_time_s:.0f} s")
+    return 0
+
+
+def cmd_analyze(args) -> int:
+    from .learning.two_particle import analyze
+
+    res = analyze(args.model, plot=args.plot, json_path=args.json, n=args.samples, eta=args.eta,
+                  c=args.c, seed=args.seed)
+    print(res.markdown())
+    for f in (args.plot, args.json):
+        if f:
+            print(f"wrote {f}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     """The main job on its defaults: Fig. UQ and a small evaluation of each controller."""
     out = Path(args.out)
@@ -247,11 +270,35 @@ def build_parser() -> argparse.ArgumentParser:
                    help="only the cells whose env/controller/label contains one of these strings")
     p.set_defaults(func=cmd_reproduce)
 
+    p = sub.add_parser("train", help="learn a BCLF by DQN (resumable, periodic evaluation)",
+                       description="Train the belief CLF of an environment (Section 'Learning a "
+                                   "Belief CLF'); ENV is an environment name or 'two-particle'.")
+    p.add_argument("--env", required=True, help="environment name, or two-particle")
+    p.add_argument("--steps", type=int, default=None, help="environment steps (default: the shipped model's)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--out", default=None, help="checkpoint path (default models/<env>.pt)")
+    p.add_argument("--resume", action="store_true", help="continue the run kept in --work-dir")
+    p.add_argument("--work-dir", default=None, help="run folder (default runs/train-<env>-s<seed>)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("analyze", help="two-particle BCLF analysis (Fig. BCLF, Table BCLFConditions)")
+    p.add_argument("what", choices=("two-particle",), help="the analysis to run")
+    p.add_argument("--model", default=None, help="checkpoint (default models/two_particle.pt)")
+    p.add_argument("--plot", metavar="FILE.png", help="plot of W_b over (x1, x2) with its sub-zero set")
+    p.add_argument("--json", metavar="FILE", help="write the table as JSON")
+    p.add_argument("--samples", type=int, default=10_000, help="sampled beliefs (default 10000)")
+    p.add_argument("--eta", type=float, default=0.4, help="finite-time coefficient (default 0.4)")
+    p.add_argument("--c", type=float, default=None, help="asymptotic coefficient (default c_min)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.set_defaults(func=cmd_analyze)
+
     p = sub.add_parser("demo", help="the main job on its defaults (what `make demo` runs)")
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     p.add_argument("--episodes", type=int, default=20, help="episodes per evaluation (default 20)")
     p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
-    p.add_argument("--controllers", default="ref", help="comma-separated controllers (default ref)")
+    p.add_argument("--controllers", default="ref,ref+bcbf,ref+bclf,ours",
+                   help="comma-separated controllers (default ref,ref+bcbf,ref+bclf,ours)")
     p.set_defaults(func=cmd_demo)
     return ap
 

@@ -13,7 +13,6 @@ The per-environment settings are the named configs in `CONFIGS` (data, not branc
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 import warnings

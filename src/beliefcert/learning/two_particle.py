@@ -157,7 +157,7 @@ class TwoParticleBCLF:
     def load(cls, path=None) -> "TwoParticleBCLF":
         from .checkpoint import default_model_dir, load_checkpoint
 
-        return cls(load_checkpoint(path or default_model_dir() / "two_particle.pt"))
+        return cls(load_checkpoint(path or default_model_dir() / "two-particle.pt"))
 
     def q_values(self, X: np.ndarray) -> np.ndarray:
         import torch

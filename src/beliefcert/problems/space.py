@@ -255,6 +255,7 @@ def _loglik_kernel(X, bump, vx, vy, tol, width, height, lp_true, lp_false, s):
 class SpacePlatform:
     name: str = "space"
     scenario: str = "corridor"
+    bclf_model: str = "space"          #: both scenarios share one BCLF (it depends on the walls only)
     n: int = 4
     m: int = 2
     dt: float = 0.02
