@@ -284,7 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("analyze", help="two-particle BCLF analysis (Fig. BCLF, Table BCLFConditions)")
     p.add_argument("what", choices=("two-particle",), help="the analysis to run")
-    p.add_argument("--model", default=None, help="checkpoint (default models/two_particle.pt)")
+    p.add_argument("--model", default=None, help="checkpoint (default models/two-particle.pt)")
     p.add_argument("--plot", metavar="FILE.png", help="plot of W_b over (x1, x2) with its sub-zero set")
     p.add_argument("--json", metavar="FILE", help="write the table as JSON")
     p.add_argument("--samples", type=int, default=10_000, help="sampled beliefs (default 10000)")
