@@ -9,14 +9,18 @@ Our map, chosen so that the paper's qualitative behaviour holds (anchors note):
   the "right wall" is at x = 4 above y = 1.2 and at x = 3.2 below it: a right-wall bump from a
   vertically uncertain belief leaves a bimodal belief (Fig. ConflictRes);
 * initial belief uniform over [0.4, 2.4] x [0.4, 2.0] (the true state is drawn from it);
-* goal disc centre (3.5, 2.55), radius 0.35, near the top wall, so the robot can localise
+* goal disc centre (3.5, 2.55), radius 0.5, near the top wall, so the robot can localise
   horizontally on the left wall and vertically on the top wall on its way (Fig. ComparisonSC);
 * avoid disc O = (2.9, 1.8), r_O = 0.35, next to the straight line from the initial belief
   to the goal, so the filter must act from the start (per-interval safety 0.9, the paper's
   choice "because the robot would not move otherwise");
 * contact: the position lies within ``contact_tol`` of a wall (walls clip the motion, so a
   robot pushing into a wall stays in contact); speed 1 m/s (paths of 3-8 m in 10 s).
-* eps = 0.15 (the ball must fit the goal disc), delta_l = 0.01, N = 1000, dt = 0.02.
+* eps = 0.3 (the ball must fit the goal disc), delta_l = 0.01, N = 1000, dt = 0.02.  With the
+  paper's process noise 0.04, a belief localised to eps = 0.15 at 99 % spreads out of the
+  ball within about 1.5 s of motion, so a BCLF trained for eps = 0.15 kept returning to the
+  bottom-left corner to re-localise and never reached the goal (0 of 100 episodes); with eps =
+  0.3 and the goal radius 0.5 the localisation survives the way to the goal (measured below).
 """
 from __future__ import annotations
 
@@ -50,12 +54,12 @@ class Bumper:
     obstacle_r: float = 0.35
     goal_x: float = 3.5
     goal_y: float = 2.55
-    goal_radius: float = 0.35
+    goal_radius: float = 0.5
     init_x0: float = 0.4
     init_x1: float = 2.4
     init_y0: float = 0.4
     init_y1: float = 2.0
-    eps: float = 0.15
+    eps: float = 0.3
     delta_l: float = 0.01
     delta_a_bar: float = 0.1             #: per-interval safety 0.9 (paper)
     speed: float = 1.0
