@@ -169,24 +169,25 @@ def _barrier_h_kernel(X, boxes, k, tau, H):
         H[i] = _smin1(a, b, k)
 
 
+@numba.njit(cache=True, inline="always")
+def _smin_coefficients(a, b, k):
+    """(smin(a, b), psi'(a - b), psi''(a - b)) of the polynomial smooth min (see geometry)."""
+    d = a - b
+    ad = abs(d)
+    if ad >= k:
+        return min(a, b), (0.5 if d > 0.0 else -0.5), 0.0
+    hh = (k - ad) / k
+    sg = 1.0 if d > 0.0 else (-1.0 if d < 0.0 else 0.0)
+    return 0.5 * (a + b) - (0.5 * ad + k / 6.0 * hh * hh * hh), sg * 0.5 * (1.0 - hh * hh), hh / k
+
+
 @numba.njit(cache=True)
 def _barrier_trace_kernel(X, boxes, k, tau, sv2, H, G, T):
     """h, grad h and tr(sigma sigma^T hess h) = sv^2 (h_vxvx + h_vyvy) without the Hessian."""
     for i in range(X.shape[0]):
         a = _position_field(X[i, 0], X[i, 1], boxes, k)
         b = _position_field(X[i, 0] + tau * X[i, 2], X[i, 1] + tau * X[i, 3], boxes, k)
-        d = a[0] - b[0]
-        ad = abs(d)
-        if ad >= k:
-            hh = 0.0
-            p1 = 0.5 if d > 0.0 else -0.5
-            p2 = 0.0
-        else:
-            hh = (k - ad) / k
-            sg = 1.0 if d > 0.0 else (-1.0 if d < 0.0 else 0.0)
-            p1 = sg * 0.5 * (1.0 - hh * hh)
-            p2 = hh / k
-        H[i] = 0.5 * (a[0] + b[0]) - (0.5 * ad + k / 6.0 * hh * hh * hh)
+        H[i], p1, p2 = _smin_coefficients(a[0], b[0], k)
         G[i, 0] = 0.5 * (a[1] + b[1]) - p1 * (a[1] - b[1])
         G[i, 1] = 0.5 * (a[2] + b[2]) - p1 * (a[2] - b[2])
         G[i, 2] = 0.5 * tau * b[1] + p1 * tau * b[1]
@@ -205,18 +206,7 @@ def _barrier_kernel(X, boxes, k, tau, want_derivs, H, G, HH):
     for i in range(N):
         a = _position_field(X[i, 0], X[i, 1], boxes, k)
         b = _position_field(X[i, 0] + tau * X[i, 2], X[i, 1] + tau * X[i, 3], boxes, k)
-        d = a[0] - b[0]
-        ad = abs(d)
-        if ad >= k:
-            hh = 0.0
-            p1 = 0.5 if d > 0.0 else -0.5
-            p2 = 0.0
-        else:
-            hh = (k - ad) / k
-            sg = 1.0 if d > 0.0 else (-1.0 if d < 0.0 else 0.0)
-            p1 = sg * 0.5 * (1.0 - hh * hh)
-            p2 = hh / k
-        H[i] = 0.5 * (a[0] + b[0]) - (0.5 * ad + k / 6.0 * hh * hh * hh)
+        H[i], p1, p2 = _smin_coefficients(a[0], b[0], k)
         if not want_derivs:
             continue
         # lifted fields: now = grad (a1, a2, 0, 0); ahead = (b1, b2, tau b1, tau b2)
