@@ -543,8 +543,40 @@ def _daqp(Ah, bh, u_nom, lo, hi):
     return np.asarray(x, dtype=np.float64), int(flag)
 
 
+def _least_violation_2d(Ah, bh, lo, hi):
+    """min_{lo<=u<=hi} max_i (Ah_i u - bh_i) for m = 2 by bisection on the relaxation t.
+
+    {Ah u <= bh + t, box} is non-empty exactly for t >= t*, and the compiled 2-D kernel decides
+    that exactly; so t* is bracketed between 0 (infeasible) and the worst violation at the
+    clipped centre of the box (feasible) and halved until the bracket is below 1e-12 relative,
+    well inside FALLBACK_SLACK.  About 45 compiled solves: milliseconds where the LP took ~20 ms
+    at p ~ 8000.  Returns (t*, u*) with u* feasible for the relaxation t*."""
+    c = 0.5 * (lo + hi)
+    t_hi = float(np.max(Ah @ c - bh))
+    t_lo = 0.0
+    u_best = c.copy()
+    for _ in range(200):
+        if t_hi - t_lo <= 1e-12 * (1.0 + abs(t_hi)):
+            break
+        t = 0.5 * (t_lo + t_hi)
+        u0, u1, code, _, _, _ = _qp2_kernel(Ah, bh + t, c, lo, hi, MAX_ITER_2D)
+        if code == _OPTIMAL:
+            t_hi, u_best = t, np.array([u0, u1])
+        elif code == _INFEASIBLE:
+            t_lo = t
+        else:                           # pragma: no cover - kernel hand-over: use the LP
+            return None
+    return t_hi, u_best
+
+
 def _least_violation(Ah, bh, lo, hi):
-    """min_{lo<=u<=hi} max_i (Ah_i u - bh_i) by LP (scipy/HiGHS).  Returns (t*, u*)."""
+    """min_{lo<=u<=hi} max_i (Ah_i u - bh_i): bisection for m = 2, else an LP (scipy/HiGHS).
+
+    Returns (t*, u*)."""
+    if Ah.shape[1] == 2:
+        res = _least_violation_2d(np.ascontiguousarray(Ah), np.ascontiguousarray(bh), lo, hi)
+        if res is not None:
+            return res
     from scipy.optimize import linprog
 
     p, m = Ah.shape
@@ -635,8 +667,8 @@ def solve_safety_qp(A, b, u_nom, lo, hi) -> QPSolution:
 
     ``status="infeasible"`` (the polygon ``{A u <= b}`` misses the box): ``u`` is the
     *least-violation fallback*: the point of the box minimising the worst normalised violation
-    ``max_i (A_i u - b_i)/||A_i||`` (a distance) -- found by a small LP (scipy/HiGHS; closed
-    form for m = 1) -- and among those minimisers (up to a relative slack of 1e-9) the one
+    ``max_i (A_i u - b_i)/||A_i||`` (a distance) -- found by bisection over compiled exact 2-D
+    feasibility solves for m = 2 (an LP via scipy/HiGHS for m >= 3; closed form for m = 1) -- and among those minimisers (up to a relative slack of 1e-9) the one
     closest to ``u_nom``, obtained by re-solving the projection with every row relaxed by the
     least worst violation.  Zero rows (``||A_i|| ~ 0``) are trivially satisfied when
     ``b_i >= 0``; one with ``b_i < 0`` makes the problem infeasible for every ``u``, and it is
