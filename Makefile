@@ -22,7 +22,7 @@ test: setup
 	$(BIN)/python -m pytest -q
 
 bench: setup
-	$(BIN)/beliefcert bench --json benchmarks/results.json
+	$(BIN)/beliefcert bench --json results/bench.json
 
 clean:
 	rm -rf $(VENV) build *.egg-info src/*.egg-info

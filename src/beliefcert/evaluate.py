@@ -89,6 +89,19 @@ def _run_episode(seed: int) -> EpisodeMetrics:
     return simulate(w["problem"], w["stack"], seed=seed, n_particles=w["n_particles"]).metrics
 
 
+def _start_method() -> str:
+    """'fork' unless torch is already loaded in this process, else 'spawn'.
+
+    fork needs no ``if __name__ == "__main__":`` guard in user scripts and starts fast; but a
+    process whose torch (OpenMP) thread pool is running must not fork, so then spawn is used
+    (and a script calling `evaluate` with workers > 1 needs the main guard)."""
+    import sys
+
+    if "torch" in sys.modules or "fork" not in mp.get_all_start_methods():
+        return "spawn"
+    return "fork"
+
+
 def evaluate(env: str, controller: str = "ref", *, episodes: int = 100, seed: int = 0,
              workers: int = 1, n_particles: int | None = None, options: dict | None = None,
              env_overrides: dict | None = None, progress: bool = False) -> EvaluationResult:
@@ -117,7 +130,7 @@ def evaluate(env: str, controller: str = "ref", *, episodes: int = 100, seed: in
             if bar is not None:
                 bar.update(1)
     else:
-        ctx = mp.get_context("spawn")
+        ctx = mp.get_context(_start_method())
         with ProcessPoolExecutor(max_workers=int(workers), mp_context=ctx,
                                  initializer=_init_worker, initargs=init_args) as ex:
             for m in ex.map(_run_episode, seeds, chunksize=max(1, len(seeds) // (8 * workers))):
