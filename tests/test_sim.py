@@ -88,3 +88,17 @@ def test_bad_arguments():
         bc.simulate(bc.make("lightdark", meas_period=0.03), "ref")
     with pytest.raises(InvalidParameterError, match="no option"):
         bc.simulate(bc.make("lightdark"), "ref", controller_options={"eta": 1.0})
+
+
+def test_evaluate_with_workers_from_a_plain_script(tmp_path):
+    """A user script without an `if __name__ == "__main__"` guard can use workers > 1."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "plain.py"
+    script.write_text("import beliefcert as bc\n"
+                      "r = bc.evaluate('lightdark', 'ref', episodes=2, workers=2, env_overrides={'horizon': 0.4})\n"
+                      "print('episodes', r.episodes)\n")
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "episodes 2" in out.stdout
