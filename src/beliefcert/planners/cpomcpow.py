@@ -29,7 +29,7 @@ import numpy as np
 from ..control.registry import Option
 from .generative import GenerativeModel, loglik, observe, propagate, transition
 from .policy import COMMON_OPTIONS, make_stack
-from .tree import (LEAF_CODES, PlanInfo, SearchConfig, dual_update, effective_depth, leaf_value,
+from .tree import (LEAF_CODES, backup, PlanInfo, SearchConfig, dual_update, effective_depth, leaf_value,
                    root_best, tolerant_choice, ucb_select)
 
 
@@ -142,18 +142,7 @@ def _run(kind, P, U, stop, rootX, rng, nq, depth, c_ucb, k_obs, a_obs, step, tau
                 s[i] = s2[i]
             h = o
         # back up the discounted (reward, cost) returns
-        gr = tail_r
-        gc = tail_c
-        for i in range(L - 1, -1, -1):
-            aid = path_a[i]
-            gr = path_r[i] + gamma * gr
-            gc = path_c[i] + gamma * gc
-            an_N[aid] += 1
-            m = an_N[aid]
-            an_Q[aid] += (gr - an_Q[aid]) / m
-            an_Qc[aid] += (gc - an_Qc[aid]) / m
-            an_C[aid] += (path_c[i] - an_C[aid]) / m
-            node_N[aid // A] += 1
+        backup(path_a, path_r, path_c, L, tail_r, tail_c, gamma, an_N, an_Q, an_Qc, an_C, node_N, A)
         b = root_best(an_N, an_Q, an_Qc, A, lam)
         lam = dual_update(lam, step, an_Qc[b], tau, lam_max)
         cnt[2] += 1

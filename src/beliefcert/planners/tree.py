@@ -129,6 +129,24 @@ def ucb_select(an_N, an_Q, an_Qc, base, A, Nh, lam, c):
 
 
 @numba.njit(cache=True)
+def backup(path_a, path_r, path_c, L, tail_r, tail_c, gamma, an_N, an_Q, an_Qc, an_C, node_N, A):
+    """Back the discounted (reward, cost) returns of a simulated path up its action nodes:
+    running means of Q, Qc and the immediate cost, visit counts of actions and belief nodes."""
+    gr = tail_r
+    gc = tail_c
+    for i in range(L - 1, -1, -1):
+        aid = path_a[i]
+        gr = path_r[i] + gamma * gr
+        gc = path_c[i] + gamma * gc
+        an_N[aid] += 1
+        m = an_N[aid]
+        an_Q[aid] += (gr - an_Q[aid]) / m
+        an_Qc[aid] += (gc - an_Qc[aid]) / m
+        an_C[aid] += (path_c[i] - an_C[aid]) / m
+        node_N[aid // A] += 1
+
+
+@numba.njit(cache=True)
 def root_best(an_N, an_Q, an_Qc, A, lam):
     """argmax over visited root actions of Q - lambda Qc (no bonus); -1 if none visited."""
     best = -1
