@@ -27,6 +27,7 @@ import numba
 import numpy as np
 
 from ..control.registry import Option
+from ..resampling import _systematic_kernel
 from .generative import GenerativeModel, loglik, observe, propagate, transition
 from .policy import COMMON_OPTIONS, make_stack
 from .tree import (LEAF_CODES, backup, PlanInfo, SearchConfig, dual_update, effective_depth, leaf_value,
@@ -82,19 +83,13 @@ def _bootstrap(kind, P, U, a, rootX, h, j, b_X, b_T, sp, tp, z, rng, Y, T, w, o)
     if not total > 0.0:                      # every particle contradicts z: keep them as predicted
         for i in range(K):
             w[i] = 1.0
-        total = float(K)
-    step = total / K
-    pos = rng.random() * step
-    c = w[0]
-    q = 0
+    idx = np.empty(K, np.int64)
+    _systematic_kernel(w, rng.random(), idx)    # the belief's low-variance resampler
     for i in range(K):
-        while pos > c and q < K - 1:
-            q += 1
-            c += w[q]
+        q = idx[i]
         for d in range(n):
             b_X[o, i, d] = Y[q, d]
         b_T[o, i] = T[q]
-        pos += step
 
 
 @numba.njit(cache=True)
