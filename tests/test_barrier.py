@@ -266,7 +266,7 @@ def _interval_violation(P, X0, u_nom, delta_a_bar, M, rng, filtered=True):
 @pytest.mark.parametrize("delta_a_bar", [0.01, 0.05])
 def test_empirical_horizon_guarantee_on_one_interval(delta_a_bar):
     """Theorem BCBFQP: Pr[x_t in S_a for some t in I] <= delta_bar_a if the QP stays feasible."""
-    P = problems.make("antenna")
+    P = problems.make("antenna", meas_period=0.2)   # one interval = 10 fine steps
     rng = np.random.default_rng(8)
     # a belief pressed against the wall (the nearest particles within a few mm of h = 0)
     X = np.column_stack([rng.uniform(0.5, 1.0, 3000), rng.uniform(0.4, 1.0, 3000)])

@@ -112,6 +112,45 @@ def test_switching_controller_is_greedy_until_localised():
     assert d.mode == "ref" and np.array_equal(d.u, [1.0, 0.0])
 
 
+def test_relocalization_gate_hysteresis():
+    g = ly.RelocalizationGate(0.0)                  # the per-step rule of Eq. LyapControl
+    assert [g.constrained(R) for R in (0.5, -0.1, 0.01, -0.1)] == [True, False, True, False]
+    g = ly.RelocalizationGate(0.2)
+    # constrained until localised; then free while R_eps <= 0.2; constrained again above it,
+    # and (the latch released) until R_eps <= 0 again
+    seq = [0.5, 0.1, -0.01, 0.1, 0.2, 0.25, 0.1, -0.2, 0.15]
+    assert [g.constrained(R) for R in seq] == [True, True, False, False, False, True, True, False, False]
+    g.reset()
+    assert g.constrained(0.1)                       # a new episode starts unlocalised
+    g = ly.RelocalizationGate(math.inf)             # one-way switch
+    assert [g.constrained(R) for R in (1.0, -0.1, 50.0)] == [True, False, False]
+    for bad in (-0.1, math.nan):
+        with pytest.raises(InvalidParameterError):
+            ly.RelocalizationGate(bad)
+
+
+def test_controllers_keep_the_reference_inside_the_hysteresis_band():
+    Q = [-5.0, -9.0, -5.5, -30.0, -30.0]           # east (u_ref) is not admissible
+    u_ref = np.array([0.9, 0.0])
+    for make in (lambda f: ly.BCLFController(f, eta=0.4, conflict_time=0, relocalize=0.3),
+                 lambda f: ly.SwitchingController(f, relocalize=0.3)):
+        ctrl = make(FakeBCLF([Q]))
+        ctrl.reset(None, np.random.default_rng(0))
+        modes = [ctrl.act(FakeBelief(R), u_ref, 0.0).mode for R in (0.2, -0.01, 0.2, 0.35)]
+        assert modes[1:3] == ["ref", "ref"] and modes[0] != "ref" and modes[3] != "ref"
+        ctrl.reset(None, np.random.default_rng(0))
+        assert ctrl.act(FakeBelief(0.2), u_ref, 0.0).mode != "ref"   # reset clears the latch
+
+
+def test_problem_hysteresis_is_the_default_and_the_option_overrides_it():
+    p = bc.make("antenna")
+    assert registry.make("ours", p).ig.gate.margin == p.ig_hysteresis > 0
+    assert registry.make("sc", p, relocalize=0.0).ig.gate.margin == 0.0
+    assert registry.make("ref+bclf", bc.make("lightdark")).ig.gate.margin == 0.0
+    with pytest.raises(InvalidParameterError):
+        registry.make("ours", p, relocalize=-1.0)
+
+
 def test_controller_rejects_bad_coefficients():
     f = FakeBCLF([[0.0] * 5])
     for kw in ({"eta": 0.0}, {"eta": -1.0}, {"c": 1.0}, {"c": 0.0}, {"condition": "x"}):

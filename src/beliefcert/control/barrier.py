@@ -431,6 +431,16 @@ class BeliefCBF:
         return SafeAction(u=sol.u, status=status, p=con.p, bound=con.C, active=sol.active,
                           modified=sol.modified)
 
+    def preview(self, belief, candidates) -> np.ndarray:
+        """The inputs the filter would apply now to each of the candidate nominal inputs (K, m).
+
+        One constraint build, K exact QPs; used by the BCLF conflict monitor to pick an
+        information-gathering input the filter lets through.
+        """
+        con = self.constraints(belief)
+        U = np.atleast_2d(np.asarray(candidates, dtype=float))
+        return np.stack([solve_safety_qp(con.A, con.b, u, self._lo, self._hi).u for u in U])
+
 
 # ------------------------------------------------------------------ controller stack
 def make_ref_bcbf(problem, *, delta_a_bar: float | None = None, delta_a: float | None = None,

@@ -153,11 +153,50 @@ class LearnedBCLF:
 
 
 # --------------------------------------------------------------------------- controllers
+class RelocalizationGate:
+    """When the information-gathering constraint is active: ``R_eps(b) > 0``, with hysteresis.
+
+    Eq. LyapControl applies the BCLF constraint whenever ``R_eps(b) > 0``.  With ``margin`` = 0
+    (default) that is exactly the rule.  With ``margin`` > 0, once the belief has been localised
+    (``R_eps <= 0``) the constraint stays off until ``R_eps > margin``, i.e. until the conformal
+    radius exceeds ``eps + margin`` metres; then information gathering resumes until
+    ``R_eps <= 0`` again.  ``margin = inf`` gives the one-way switch "gather information until
+    localised, then follow the reference" of the SC description (Section AblationCoeff).
+
+    Why: Eq. LyapControl's theorem assumes the reference keeps the estimation error within eps.
+    Where the goal lies in the dark (Antenna: no usable measurement near the goal, process noise
+    0.04), the conformal radius grows during every drive to the goal as
+    ``sqrt(eps^2 + (3.03 * 0.04)^2 T)``, so ``R_eps > 0`` within a fraction of a second of
+    leaving the sensor and the per-step rule sends the robot back to the sensor for ever.
+    """
+
+    def __init__(self, margin: float = 0.0):
+        margin = float(margin)
+        if not margin >= 0:
+            raise InvalidParameterError(f"relocalize must be >= 0 metres (0: off; inf: never), got {margin!r}")
+        self.margin = margin
+        self.localised = False
+
+    def reset(self) -> None:
+        self.localised = False
+
+    def constrained(self, R_eps: float) -> bool:
+        """True when the BCLF constraint applies to a belief with this R_eps."""
+        if R_eps <= 0:
+            self.localised = True
+            return False
+        if self.localised and R_eps <= self.margin:
+            return False
+        self.localised = False
+        return True
+
+
 class BCLFController:
     """Minimum-deviation information gathering (Eq. LyapControl) + conflict monitor."""
 
     def __init__(self, bclf: LearnedBCLF, *, condition: str = "finite", eta: float = 1.5,
-                 c: float = 0.95, conflict_time: float = 1.0, conflict_tol: float = 0.02):
+                 c: float = 0.95, conflict_time: float = 1.0, conflict_tol: float = 0.02,
+                 relocalize: float = 0.0):
         if condition not in CONDITIONS:
             raise InvalidParameterError(f"bclf must be one of {', '.join(CONDITIONS)}, got {condition!r}")
         if not (math.isfinite(eta) and eta > 0):
@@ -168,10 +207,13 @@ class BCLFController:
             raise InvalidParameterError(f"conflict_time must be >= 0 (0: off), got {conflict_time!r}")
         self.bclf, self.condition, self.eta, self.c = bclf, condition, float(eta), float(c)
         self.conflict_time, self.conflict_tol = float(conflict_time), float(conflict_tol)
+        self.gate = RelocalizationGate(relocalize)
+        self.safety = None          #: the stack's safety filter (set by `make_ours`), or None
         self._W_ref = self._t_ref = None
 
     def reset(self, problem, rng: np.random.Generator) -> None:
         self._W_ref = self._t_ref = None
+        self.gate.reset()
         self.bclf.rng = rng
 
     def admissible(self, ev: BCLFEval) -> np.ndarray:
@@ -181,13 +223,29 @@ class BCLFController:
     def act(self, belief, u_ref: np.ndarray, t: float) -> Decision:
         ev = self.bclf.evaluate(belief)
         u_ref = np.asarray(u_ref, dtype=float)
-        if ev.R_eps <= 0:                                   # constraint inactive: u_ref
+        if not self.gate.constrained(ev.R_eps):              # constraint inactive: u_ref
             self._W_ref = self._t_ref = None
             return Decision(u_ref.copy(), ev.W, "ref")
         if self._stuck(ev.W, t):
-            return Decision(self.bclf.actions[int(np.argmin(ev.expected_next))].copy(), ev.W, "conflict")
+            return Decision(self.resolve_conflict(belief, ev), ev.W, "conflict")
         u, mode = min_deviation(self.bclf.actions, self.admissible(ev), u_ref, ev.expected_next)
         return Decision(u, ev.W, mode)
+
+    def resolve_conflict(self, belief, ev: BCLFEval) -> np.ndarray:
+        """The input of maximum BCLF decrease, as the safety filter will let it through.
+
+        Without a filter (``ref+bclf``): ``argmin_u E{W_b(F(b, u))}`` (Section conflict).  With
+        one (``ours``), the greedy input is often the very one the filter blocks (the
+        conflict).  Each discrete input is then previewed through the filter and scored by the
+        expected next value of the discrete input nearest to what the filter would apply; the
+        best such input is returned ("resample a new IG input that still decreases W_b").
+        """
+        A = self.bclf.actions
+        if self.safety is None:
+            return A[int(np.argmin(ev.expected_next))].copy()
+        applied = self.safety.preview(belief, A)
+        score = np.array([ev.expected_next[nearest_action(A, u)] for u in applied])
+        return A[int(np.argmin(score))].copy()
 
     def _stuck(self, W: float, t: float) -> bool:
         """True when W_b has not dropped by a fraction ``conflict_tol`` for ``conflict_time`` s."""
@@ -202,15 +260,17 @@ class BCLFController:
 class SwitchingController:
     """SC (Section AblationCoeff): the max-information input while R_eps > 0, then u_ref."""
 
-    def __init__(self, bclf: LearnedBCLF):
+    def __init__(self, bclf: LearnedBCLF, *, relocalize: float = 0.0):
         self.bclf = bclf
+        self.gate = RelocalizationGate(relocalize)
 
     def reset(self, problem, rng: np.random.Generator) -> None:
+        self.gate.reset()
         self.bclf.rng = rng
 
     def act(self, belief, u_ref: np.ndarray, t: float) -> Decision:
         ev = self.bclf.evaluate(belief)
-        if ev.R_eps <= 0:
+        if not self.gate.constrained(ev.R_eps):
             return Decision(np.asarray(u_ref, dtype=float).copy(), ev.W, "ref")
         # argmax_u E{V*(F(b,u))} = argmin_u E{W_b(F(b,u))} = argmax_u Q(b,u)
         return Decision(self.bclf.actions[int(np.argmin(ev.expected_next))].copy(), ev.W, "ig")
@@ -246,40 +306,53 @@ _BCLF_OPTIONS = {
                             "max-decrease input (Section conflict; 0: off)"),
     "conflict_tol": Option(float, 0.02, "relative W_b drop that counts as progress for the monitor"),
     "act_particles": Option(int, 0, "particles fed to the BCLF per decision (0: all)"),
+    "relocalize": Option(float, None, "hysteresis in metres: once localised, gather information "
+                         "again only when R_eps > relocalize (0: the per-step rule of Eq. "
+                         "LyapControl; inf: never; default: the problem's ig_hysteresis)"),
 }
 _FILTER_OPTIONS = {
     "delta_a_bar": Option(float, None, "per-interval avoid risk of the BCBF (default: the problem's)"),
 }
 
 
-def _controller(problem, bclf, eta, c, model, conflict_time, conflict_tol, act_particles):
+def _hysteresis(problem, relocalize) -> float:
+    """The relocalisation margin: the option, else the problem's ``ig_hysteresis`` (else 0)."""
+    return float(getattr(problem, "ig_hysteresis", 0.0) if relocalize is None else relocalize)
+
+
+def _controller(problem, bclf, eta, c, model, conflict_time, conflict_tol, act_particles,
+                relocalize):
     f = LearnedBCLF.for_problem(problem, model, act_particles=act_particles)
     return BCLFController(f, condition=bclf, eta=eta, c=c, conflict_time=conflict_time,
-                          conflict_tol=conflict_tol)
+                          conflict_tol=conflict_tol, relocalize=_hysteresis(problem, relocalize))
 
 
 def make_ref_bclf(problem, *, bclf="finite", eta=1.5, c=0.95, model=None, conflict_time=1.0,
-                  conflict_tol=0.02, act_particles=0) -> ControlStack:
+                  conflict_tol=0.02, act_particles=0, relocalize=None) -> ControlStack:
     """ref+bclf: reference + minimum-deviation BCLF information gathering, no safety filter."""
-    ig = _controller(problem, bclf, eta, c, model, conflict_time, conflict_tol, act_particles)
+    ig = _controller(problem, bclf, eta, c, model, conflict_time, conflict_tol, act_particles,
+                     relocalize)
     return ControlStack(name="ref+bclf", ig=ig, filter=None, ig_period=None)
 
 
 def make_ours(problem, *, bclf="finite", eta=1.5, c=0.95, model=None, conflict_time=1.0,
-              conflict_tol=0.02, act_particles=0, delta_a_bar=None) -> ControlStack:
+              conflict_tol=0.02, act_particles=0, relocalize=None, delta_a_bar=None) -> ControlStack:
     """ours: reference + BCLF (IG period) + BCBF safety filter (every fine step)."""
     from .barrier import BeliefCBF
 
-    ig = _controller(problem, bclf, eta, c, model, conflict_time, conflict_tol, act_particles)
-    return ControlStack(name="ours", ig=ig, filter=BeliefCBF(problem, delta_a_bar=delta_a_bar),
-                        ig_period=None)
+    ig = _controller(problem, bclf, eta, c, model, conflict_time, conflict_tol, act_particles,
+                     relocalize)
+    ig.safety = BeliefCBF(problem, delta_a_bar=delta_a_bar)     # the conflict monitor previews it
+    return ControlStack(name="ours", ig=ig, filter=ig.safety, ig_period=None)
 
 
-def make_sc(problem, *, model=None, act_particles=0, delta_a_bar=None) -> ControlStack:
+def make_sc(problem, *, model=None, act_particles=0, relocalize=None,
+            delta_a_bar=None) -> ControlStack:
     """sc: max-information policy until R_eps <= 0, then the reference; behind the BCBF."""
     from .barrier import BeliefCBF
 
-    ig = SwitchingController(LearnedBCLF.for_problem(problem, model, act_particles=act_particles))
+    ig = SwitchingController(LearnedBCLF.for_problem(problem, model, act_particles=act_particles),
+                             relocalize=_hysteresis(problem, relocalize))
     return ControlStack(name="sc", ig=ig, filter=BeliefCBF(problem, delta_a_bar=delta_a_bar),
                         ig_period=None)
 
@@ -287,4 +360,4 @@ def make_sc(problem, *, model=None, act_particles=0, delta_a_bar=None) -> Contro
 make_ref_bclf.options = dict(_BCLF_OPTIONS)
 make_ours.options = {**_BCLF_OPTIONS, **_FILTER_OPTIONS}
 make_sc.options = {"model": _BCLF_OPTIONS["model"], "act_particles": _BCLF_OPTIONS["act_particles"],
-                   **_FILTER_OPTIONS}
+                   "relocalize": _BCLF_OPTIONS["relocalize"], **_FILTER_OPTIONS}

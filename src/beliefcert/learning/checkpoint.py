@@ -153,7 +153,9 @@ def check_compatible(ck: BCLFCheckpoint, problem) -> None:
         raise CheckpointError(
             f"{where} has the action set {np.round(ck.actions, 4).tolist()} but {problem.name} "
             f"uses {np.round(acts, 4).tolist()} (retrain after changing ig_actions)")
-    for key in ("eps", "delta_l"):          # they define the BCLF's target set {R_eps <= 0}
+    # eps / delta_l define the BCLF's target set {R_eps <= 0}; the two periods define the belief
+    # dynamics F(b, u) the Q-values are expectations over (older files lack them: not checked)
+    for key in ("eps", "delta_l", "meas_period", "ig_period"):
         trained = ck.meta.get(key)
         if trained is not None and not math.isclose(float(trained), float(getattr(problem, key)),
                                                      rel_tol=1e-9, abs_tol=1e-12):

@@ -124,7 +124,8 @@ def belief_task(env: str, cfg: TrainConfig, env_overrides: dict | None = None) -
         actions=np.asarray(problem.ig_actions, float), bounds=np.asarray(problem.bounds, float),
         obs_particles=probe.obs_particles, train_particles=probe.n_particles,
         extra={"episode_steps": probe.max_steps, "eps": float(problem.eps),
-               "delta_l": float(problem.delta_l), "env_overrides": dict(env_overrides or {})})
+               "delta_l": float(problem.delta_l), "meas_period": float(problem.meas_period),
+               "ig_period": float(problem.ig_period), "env_overrides": dict(env_overrides or {})})
 
 
 def _task(env: str, cfg: TrainConfig, env_overrides: dict | None) -> TrainingTask:

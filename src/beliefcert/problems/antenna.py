@@ -11,9 +11,25 @@ of Molnar & Ames (see `beliefcert.geometry`):
 ``h = smax(1 - x, smin(0.3 - y, 0.3 + y))`` with sharpness k; since both operators
 under-estimate the exact max/min, ``h <= h_exact`` and ``{h < 0}`` contains the avoid set.
 
-Choices the paper leaves open: 5 Hz measurements (as Lightdark), dt = 0.02, speed 1 m/s per
+Choices the paper leaves open: 50 Hz range measurements (``meas_period = 0.02``, one per
+simulation step; information gathering still decides at 5 Hz), dt = 0.02, speed 1 m/s per
 axis (the MCTS moves are steps of 0.1 per 0.1 s), eps = 0.1 (the ball must fit the goal disc
 of radius 0.2), delta_l = 0.01, horizon 10 s (as the MCTS runs: 100 steps of 0.1 s), N = 1000, smooth-operator sharpness k = 40 (band of over-approximation log(2)/k = 1.7 cm: with k = 20 more than 1 % of the initial particles fell in the band, so the first interval could not be certified).
+
+Why 50 Hz: the range noise equals the range (100 % relative noise), so one measurement carries
+Fisher information 3 / r^2 about r and nothing about the bearing.  At 5 Hz an oracle that
+drives straight to the antenna localised (eps = 0.1) in only 42 % of 10-s episodes and a greedy
+belief policy in 12 %; at 50 Hz the oracle localises in 100 % (6 IG steps on average) and the
+greedy policy in 97.5 % (40 episodes each, `BeliefEnv`).  Three DQN runs at 5 Hz learnt nothing.
+
+Why ``ig_hysteresis = 0.3``: the goal lies in the dark (at 1.9 m from the antenna the range
+noise is 1.9 m), so after localisation the conformal radius only grows, as
+``sqrt(eps^2 + (3.03 * 0.04)^2 T)``: about 0.2 m on arrival at the goal 2 s later and 0.36 m
+after 8 s.  With the per-step rule of Eq. LyapControl (``R_eps > 0`` => gather information)
+the robot turns back to the antenna within half a second of leaving it, for ever.  The
+controllers therefore keep following the reference after localisation until the radius exceeds
+``eps + 0.3`` = 0.4 m (`beliefcert.control.lyapunov.RelocalizationGate`; ``--opt relocalize=0``
+restores the per-step rule).
 """
 from __future__ import annotations
 
@@ -31,7 +47,7 @@ class Antenna:
     n: int = 2
     m: int = 2
     dt: float = 0.02
-    meas_period: float = 0.2
+    meas_period: float = 0.02            #: 50 Hz range sensor (see the module doc)
     ig_period: float = 0.2
     horizon: float = 10.0
     n_particles: int = 1000
@@ -48,6 +64,7 @@ class Antenna:
     eps: float = 0.1
     delta_l: float = 0.01
     delta_a_bar: float = 0.01
+    ig_hysteresis: float = 0.3        #: BCLF relocalisation margin (m), see the module doc
     speed: float = 1.0
     ref_gain: float = 1.0
     u_low: np.ndarray = field(default_factory=lambda: arr(-1.0, -1.0))
