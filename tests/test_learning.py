@@ -106,7 +106,9 @@ def small_checkpoint(tmp_path):
     arch = set_arch(1, 7, (16, 16, 16))
     path = save_checkpoint(tmp_path / "small.pt", build_qnet(arch), env="lightdark", arch=arch,
                            actions=p.ig_actions, bounds=p.bounds, gamma=0.99, obs_particles=32,
-                           training={"steps": 0, "seed": 0, "wall_time_s": 0.0})
+                           training={"steps": 0, "seed": 0, "wall_time_s": 0.0},
+                           extra={"eps": p.eps, "delta_l": p.delta_l,
+                                  "meas_period": p.meas_period, "ig_period": p.ig_period})
     return path
 
 
@@ -148,6 +150,11 @@ def test_mismatched_checkpoint_raises_checkpoint_error(small_checkpoint):
         load_checkpoint(small_checkpoint, bc.make("antenna"))
     with pytest.raises(CheckpointError, match="action set"):
         load_checkpoint(small_checkpoint, bc.make("lightdark", u_max=5.0))
+    # the belief dynamics the Q-values were learnt on: measurement and decision periods
+    with pytest.raises(CheckpointError, match="meas_period = 0.2 .*different belief dynamics"):
+        load_checkpoint(small_checkpoint, bc.make("lightdark", meas_period=0.1))
+    with pytest.raises(CheckpointError, match="eps = .*localisation set"):
+        load_checkpoint(small_checkpoint, bc.make("lightdark", eps=0.7))
 
 
 @pytest.mark.parametrize("env", SHIPPED)
@@ -229,3 +236,34 @@ def test_two_particle_table_and_figure(tmp_path):
     assert res.finite_fraction > 0.9 and res.asymptotic_fraction > 0.9
     assert 5 < res.W_max < 15 and 0 < res.c_min < 1 and res.asymptotic_valid
     assert abs(res.finite_bound - (1 - 0.99 * 0.4) / 0.01) < 1e-9
+
+
+# ------------------------------------------------------------------ guided exploration
+def test_range_descent_guide_moves_a_belief_towards_the_antenna():
+    from beliefcert.learning.belief_env import BeliefEnv
+    from beliefcert.learning.guides import range_descent
+    env = BeliefEnv(bc.make("antenna"))
+    env.reset(seed=0)
+    p = env.problem
+    for centre, expect in (((0.0, -0.5), (0.0, 1.0)), ((0.8, 0.8), (-1.0, 0.0)), ((0.0, 0.8), (0.0, 0.0))):
+        env.belief.X[:] = np.asarray(centre) + 0.01 * np.random.default_rng(0).standard_normal((env.belief.N, 2))
+        assert np.allclose(env.actions[range_descent(env)], expect), centre
+
+
+def test_guided_action_space_samples_the_guide_and_pickles_plain():
+    import pickle
+    import gymnasium as gym
+    from beliefcert.learning.guides import GuidedDiscrete, get_guide
+    class Env:
+        belief = object()
+    sp = GuidedDiscrete(9, Env(), lambda env: 4, prob=1.0)
+    assert {int(sp.sample()) for _ in range(20)} == {4}
+    sp = GuidedDiscrete(9, Env(), lambda env: 4, prob=0.0, seed=0)
+    assert len({int(sp.sample()) for _ in range(200)}) == 9
+    back = pickle.loads(pickle.dumps(sp))
+    assert type(back) is gym.spaces.Discrete and back.n == 9
+    with pytest.raises(bc.UnknownNameError):
+        get_guide("oracle")
+    with pytest.raises(bc.InvalidParameterError, match="guide_prob"):
+        from beliefcert.learning.train import train
+        train("lightdark", steps=10, guide_prob=1.5)

@@ -103,6 +103,43 @@ def test_conflict_monitor_switches_to_max_decrease_after_stagnation():
     assert ctrl._t_ref is None
 
 
+def test_conflict_resolution_previews_the_safety_filter():
+    Q = [-5.0, -5.1, -6.0, -9.0, -8.0]              # greedy: stay, then east, north, west, south
+    class Filter:                                   # east is cut to 30 %, west turned north-ish
+        calls = 0
+        def __init__(self, block_all=False):
+            self.block_all = block_all
+        def preview(self, belief, U):
+            self.calls += 1
+            U = np.array(U, float)
+            if self.block_all:
+                return 0.1 * U
+            U[1] *= 0.3
+            U[3] = [-0.2, 0.9]
+            return U
+    ctrl = ly.BCLFController(FakeBCLF([Q]), eta=0.4, conflict_time=0.0)
+    ev = FakeBCLF([Q]).evaluate(FakeBelief(0.5))
+    assert np.array_equal(ctrl.resolve_conflict(FakeBelief(0.5), ev), [0.0, 0.0])  # no filter: greedy
+    ctrl.safety = Filter()
+    # standing still is no candidate; east is blocked (30 % speed), west deflected (> 45 deg):
+    # north and south pass, north has the lower expected value
+    assert np.array_equal(ctrl.resolve_conflict(FakeBelief(0.5), ev), [0.0, 1.0])
+    ctrl.safety = Filter(block_all=True)            # nothing passes: best filtered outcome (stay)
+    assert np.array_equal(ctrl.resolve_conflict(FakeBelief(0.5), ev), [0.0, 0.0])
+    assert ctrl.safety.calls == 1
+
+
+def test_ours_previews_its_own_filter():
+    p = bc.make("lightdark")
+    stack = registry.make("ours", p)
+    assert stack.ig.safety is stack.filter
+    b = bc.ParticleBelief.initial(p, np.random.default_rng(0))
+    applied = stack.filter.preview(b, stack.ig.bclf.actions)
+    assert applied.shape == stack.ig.bclf.actions.shape
+    for u, a in zip(stack.ig.bclf.actions, applied):
+        assert np.allclose(stack.filter.certify(b, u).u, a)
+
+
 def test_switching_controller_is_greedy_until_localised():
     Q = [-5.0, -9.0, -4.0, -30.0, -30.0]
     sc = ly.SwitchingController(FakeBCLF([Q]))

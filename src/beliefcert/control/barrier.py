@@ -278,7 +278,7 @@ _EMPTY1 = np.empty(0)
 _EMPTY2 = np.empty((0, 0))
 
 
-def rcbf_rows(problem, X, *, alpha=DEFAULT_GAMMA, scaled: bool = True):
+def rcbf_rows(problem, X, *, alpha=None, scaled: bool = True):
     """Stochastic RCBF rows ``A u <= b`` of Eq. ConformalQP for the particles ``X`` (N, n).
 
     ``scaled=False``: the condition of Def. RCBF exactly as written, with ``B = 1/h``:
@@ -286,9 +286,12 @@ def rcbf_rows(problem, X, *, alpha=DEFAULT_GAMMA, scaled: bool = True):
     ``scaled=True`` (what the filter uses): both sides multiplied by ``h^2 > 0`` (the same
     half-plane; entries stay O(1) as h -> 0).  Rows of particles with ``h <= 0`` are the
     recovery rows ``-grad h^T g u <= grad h . f + 1/2 tr(sigma^T hess h sigma) - alpha_3(-h)``
-    in both forms.  Returns ``(A (N, m), b (N,), h (N,))``.
+    in both forms.  ``alpha`` as in `BeliefCBF` (default: the problem's ``cbf_gamma``, else 10).
+    Returns ``(A (N, m), b (N,), h (N,))``.
     """
     X = np.ascontiguousarray(X, dtype=float)
+    if alpha is None:
+        alpha = getattr(problem, "cbf_gamma", DEFAULT_GAMMA)
     dyn = _Dynamics(problem, _as_alpha(alpha))
     xi = np.zeros(X.shape[0])
     A, b, _, _, h = dyn.rows(X, xi, -math.inf, scaled)
@@ -323,14 +326,15 @@ class BeliefCBF:
     delta_a, horizon_intervals : alternatively a mission risk over M intervals, converted by
         `mission_risk` (Proposition 1); M defaults to ``round(problem.horizon / meas_period)``.
     alpha : the class-kappa function alpha_3 of Def. RCBF; a number ``gamma`` means
-        ``alpha_3(h) = gamma h`` (`linear_alpha`, default gamma = 10), or any vectorised callable
+        ``alpha_3(h) = gamma h`` (`linear_alpha`; default: the problem's ``cbf_gamma`` if it
+        has one, else gamma = 10), or any vectorised callable
         ``h -> alpha_3(h)`` (strictly increasing, alpha_3(0) = 0, defined for h >= 0).
 
     The filter is stateless (no clock, no memory between calls); ``reset`` is a no-op.
     """
 
     def __init__(self, problem, *, delta_a_bar: float | None = None, delta_a: float | None = None,
-                 horizon_intervals: int | None = None, alpha=DEFAULT_GAMMA):
+                 horizon_intervals: int | None = None, alpha=None):
         if delta_a_bar is not None and delta_a is not None:
             raise InvalidParameterError("give either delta_a_bar (per interval) or delta_a (mission), not both")
         if horizon_intervals is not None and delta_a is None:
@@ -346,6 +350,8 @@ class BeliefCBF:
             raise InvalidParameterError(f"delta_a_bar must lie in (0, 1), got {dbar!r}")
         self.problem = problem
         self.delta_a_bar = dbar
+        if alpha is None:                   # the problem's choice, else gamma = 10
+            alpha = getattr(problem, "cbf_gamma", DEFAULT_GAMMA)
         self.alpha = _as_alpha(alpha)
         self._dyn = _Dynamics(problem, self.alpha)
         self._lo = np.ascontiguousarray(problem.u_low, dtype=float)
@@ -444,7 +450,7 @@ class BeliefCBF:
 
 # ------------------------------------------------------------------ controller stack
 def make_ref_bcbf(problem, *, delta_a_bar: float | None = None, delta_a: float | None = None,
-                  horizon_intervals: int | None = None, gamma: float = DEFAULT_GAMMA) -> ControlStack:
+                  horizon_intervals: int | None = None, gamma: float | None = None) -> ControlStack:
     """``ref+bcbf``: the reference controller on the belief mean behind the BCBF filter.
 
     The simulator runs the filter at every fine step and holds the nominal (reference) input
@@ -461,5 +467,6 @@ make_ref_bcbf.options = {
                                    "(exclusive with delta_a_bar)"),
     "horizon_intervals": Option(int, None, "number M of measurement intervals for delta_a "
                                            "(default: horizon / meas_period)"),
-    "gamma": Option(float, DEFAULT_GAMMA, "slope of the class-kappa alpha_3(h) = gamma h of the RCBF"),
+    "gamma": Option(float, None, "slope of the class-kappa alpha_3(h) = gamma h of the RCBF "
+                             "(default: the problem's cbf_gamma, else 10)"),
 }

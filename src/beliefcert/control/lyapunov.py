@@ -17,7 +17,9 @@ Controllers (all act on *all* particles; the max-pooled network is permutation i
   when R_eps(b) > 0 (then: the admissible input closest to u_ref, or the steepest-descent input
   when none is admissible); when R_eps(b) <= 0 it returns u_ref.  Plus the conflict monitor of
   Section "Using the BCLF to resolve conflict": if W_b has not decreased for ``conflict_time``
-  seconds, it applies the direction of maximum decrease until W_b decreases again.
+  seconds, it applies the direction of maximum decrease until W_b decreases again (in ``ours``
+  previewed through the safety filter: the input whose *filtered* version decreases W_b most).
+  Optional relocalisation hysteresis (`RelocalizationGate`, option ``relocalize``).
 * `SwitchingController` - SC of Section AblationCoeff:
   ``u = argmax_u E{V*(F(b,u))}`` while R_eps(b) > 0, u_ref afterwards.
 
@@ -235,16 +237,27 @@ class BCLFController:
         """The input of maximum BCLF decrease, as the safety filter will let it through.
 
         Without a filter (``ref+bclf``): ``argmin_u E{W_b(F(b, u))}`` (Section conflict).  With
-        one (``ours``), the greedy input is often the very one the filter blocks (the
-        conflict).  Each discrete input is then previewed through the filter and scored by the
-        expected next value of the discrete input nearest to what the filter would apply; the
-        best such input is returned ("resample a new IG input that still decreases W_b").
+        one (``ours``), the greedy input is often the very one the filter blocks (that is the
+        conflict), so "resample a new IG input" (Section conflict) is done on what the filter
+        would let through: every discrete input is previewed through the filter, and among
+        the *moving* inputs that pass (the filtered input keeps at least half the speed and
+        the direction within 45 degrees) the one with the lowest E{W_b(F(b, u))} is applied.
+        Standing still is not a candidate: W_b has already stagnated under the current
+        inputs.  When no moving input passes, the input whose filtered version has the lowest
+        expected value (of its nearest discrete input) is applied.
         """
         A = self.bclf.actions
+        E = np.asarray(ev.expected_next, dtype=float)
         if self.safety is None:
-            return A[int(np.argmin(ev.expected_next))].copy()
+            return A[int(np.argmin(E))].copy()
         applied = self.safety.preview(belief, A)
-        score = np.array([ev.expected_next[nearest_action(A, u)] for u in applied])
+        speed = np.linalg.norm(A, axis=1)
+        kept = np.einsum("ki,ki->k", applied, A)
+        passes = (speed > 0) & (kept >= 0.5 * speed ** 2) & \
+            (kept >= np.cos(np.pi / 4) * speed * np.linalg.norm(applied, axis=1))
+        if passes.any():
+            return A[int(np.argmin(np.where(passes, E, np.inf)))].copy()
+        score = np.array([E[nearest_action(A, u)] for u in applied])
         return A[int(np.argmin(score))].copy()
 
     def _stuck(self, W: float, t: float) -> bool:
@@ -312,6 +325,8 @@ _BCLF_OPTIONS = {
 }
 _FILTER_OPTIONS = {
     "delta_a_bar": Option(float, None, "per-interval avoid risk of the BCBF (default: the problem's)"),
+    "gamma": Option(float, None, "slope of the BCBF's class-kappa alpha_3(h) = gamma h "
+                                 "(default: the problem's cbf_gamma, else 10)"),
 }
 
 
@@ -336,24 +351,25 @@ def make_ref_bclf(problem, *, bclf="finite", eta=1.5, c=0.95, model=None, confli
 
 
 def make_ours(problem, *, bclf="finite", eta=1.5, c=0.95, model=None, conflict_time=1.0,
-              conflict_tol=0.02, act_particles=0, relocalize=None, delta_a_bar=None) -> ControlStack:
+              conflict_tol=0.02, act_particles=0, relocalize=None, delta_a_bar=None,
+              gamma=None) -> ControlStack:
     """ours: reference + BCLF (IG period) + BCBF safety filter (every fine step)."""
     from .barrier import BeliefCBF
 
     ig = _controller(problem, bclf, eta, c, model, conflict_time, conflict_tol, act_particles,
                      relocalize)
-    ig.safety = BeliefCBF(problem, delta_a_bar=delta_a_bar)     # the conflict monitor previews it
+    ig.safety = BeliefCBF(problem, delta_a_bar=delta_a_bar, alpha=gamma)   # previewed by the monitor
     return ControlStack(name="ours", ig=ig, filter=ig.safety, ig_period=None)
 
 
 def make_sc(problem, *, model=None, act_particles=0, relocalize=None,
-            delta_a_bar=None) -> ControlStack:
+            delta_a_bar=None, gamma=None) -> ControlStack:
     """sc: max-information policy until R_eps <= 0, then the reference; behind the BCBF."""
     from .barrier import BeliefCBF
 
     ig = SwitchingController(LearnedBCLF.for_problem(problem, model, act_particles=act_particles),
                              relocalize=_hysteresis(problem, relocalize))
-    return ControlStack(name="sc", ig=ig, filter=BeliefCBF(problem, delta_a_bar=delta_a_bar),
+    return ControlStack(name="sc", ig=ig, filter=BeliefCBF(problem, delta_a_bar=delta_a_bar, alpha=gamma),
                         ig_period=None)
 
 

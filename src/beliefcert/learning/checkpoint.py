@@ -161,8 +161,10 @@ def check_compatible(ck: BCLFCheckpoint, problem) -> None:
                                                      rel_tol=1e-9, abs_tol=1e-12):
             raise CheckpointError(
                 f"{where} was trained for {key} = {trained:g} but {problem.name} has {key} = "
-                f"{getattr(problem, key):g}; its BCLF targets a different localisation set "
-                f"(retrain, or set the problem parameter {key}={trained:g})")
+                f"{getattr(problem, key):g}; its BCLF "
+                + ("targets a different localisation set" if key in ("eps", "delta_l")
+                   else "values a different belief dynamics")
+                + f" (retrain, or set the problem parameter {key}={trained:g})")
     if ck.arch["kind"] == "set":
         if ck.arch["in_dim"] != problem.n or ck.bounds.shape != (problem.n, 2):
             raise CheckpointError(f"{where} expects {ck.arch['in_dim']}-D particles; "

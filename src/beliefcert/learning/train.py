@@ -55,6 +55,8 @@ class TrainConfig:
     save_replay: bool = True            #: keep the replay buffer in the resume state
     log_every: int = 5_000
     threads: int = 1                    #: torch threads (2 cores shared: 1)
+    guide: str | None = None            #: heuristic for exploratory actions (`learning.guides`)
+    guide_prob: float = 0.5             #: fraction of exploratory actions the guide takes
 
 
 #: Named training configs (Section "Simulation Setup": Q head 3x256, 3x128 for Lightdark).
@@ -63,8 +65,10 @@ CONFIGS: dict[str, TrainConfig] = {
     # long-horizon problems (episodes rarely terminate early): 3-step returns and more frequent
     # target syncs propagate values ~5x faster per step (1-step targets with a 1000-step sync
     # contract the value error by only gamma = 0.99 per sync; antenna v1 did not learn in 60k)
+    # Antenna: random exploration localises in ~10 % of the episodes and three unguided runs
+    # (5 Hz) learnt nothing; half of the exploratory actions follow the range-descent guide
     "antenna": TrainConfig(steps=120_000, n_steps=3, target_update_interval=500,
-                           exploration_fraction=0.15),
+                           exploration_fraction=0.15, guide="range-descent"),
     "bumper": TrainConfig(steps=120_000, n_steps=3, target_update_interval=500,
                           exploration_fraction=0.15),
     "space": TrainConfig(steps=100_000, buffer_size=50_000, eval_every=20_000, eval_episodes=4,
@@ -168,6 +172,11 @@ def train(env: str, steps: int | None = None, seed: int = 0, out: str | os.PathL
     cfg = replace(cfg, **overrides)
     if cfg.steps < 1:
         raise InvalidParameterError(f"steps must be >= 1, got {cfg.steps}")
+    if not 0.0 <= cfg.guide_prob <= 1.0:
+        raise InvalidParameterError(f"guide_prob must lie in [0, 1], got {cfg.guide_prob}")
+    if cfg.guide is not None:
+        from .guides import get_guide
+        guide = get_guide(cfg.guide)
     say = (log or (lambda s: print(s, flush=True))) if progress else (lambda s: None)
     torch.set_num_threads(max(1, int(cfg.threads)))
     task = _task(env, cfg, env_overrides)
@@ -198,6 +207,10 @@ def train(env: str, steps: int | None = None, seed: int = 0, out: str | os.PathL
             exploration_fraction=cfg.exploration_fraction,
             exploration_final_eps=cfg.exploration_final_eps, max_grad_norm=cfg.max_grad_norm,
             policy_kwargs=task.policy_kwargs, seed=int(seed), device="cpu", verbose=0)
+    if cfg.guide is not None:            # exploratory actions: guide w.p. guide_prob
+        from .guides import GuidedDiscrete
+        model.action_space = GuidedDiscrete(train_env.action_space.n, train_env, guide,
+                                            cfg.guide_prob, seed=int(seed) + int(model.num_timesteps))
     record["sessions"] = int(record.get("sessions", 0)) + 1
     eval_env = task.make_env()
     t_session = time.perf_counter()

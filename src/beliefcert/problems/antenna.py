@@ -64,6 +64,7 @@ class Antenna:
     eps: float = 0.1
     delta_l: float = 0.01
     delta_a_bar: float = 0.01
+    cbf_gamma: float = 8000.0         #: alpha_3(h) = cbf_gamma h of the BCBF (see the module doc)
     ig_hysteresis: float = 0.3        #: BCLF relocalisation margin (m), see the module doc
     speed: float = 1.0
     ref_gain: float = 1.0
