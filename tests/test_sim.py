@@ -102,3 +102,30 @@ def test_evaluate_with_workers_from_a_plain_script(tmp_path):
     out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "episodes 2" in out.stdout
+
+
+def test_reproduce_caches_cells_and_recomputes_when_the_fingerprint_changes(tmp_path):
+    import json
+    from beliefcert.experiments import Cell, Table
+    from beliefcert.experiments.runner import fingerprint, run_table
+
+    table = Table("t", "tiny", (Cell("toy1d", "ref", "u_ref"), Cell("toy1d", "ref", "fast", env_overrides={"speed": 0.2})),
+                  episodes=2)
+    lines = []
+    first = run_table(table, tmp_path, echo=lines.append)
+    assert not any("(cached)" in ln for ln in lines)
+    lines.clear()
+    again = run_table(table, tmp_path, echo=lines.append)
+    assert sum("(cached)" in ln for ln in lines) == 2 and again["rows"] == first["rows"]
+    # the problem parameters enter the fingerprint; a stale key is recomputed
+    a, b = (fingerprint(c) for c in table.cells)
+    assert a["problem"] != b["problem"] and "model" not in a
+    path = tmp_path / "t" / "cells" / "toy1d_u_ref.json"
+    data = json.loads(path.read_text())
+    data["key"]["fingerprint"]["problem"] = "0" * 16
+    path.write_text(json.dumps(data))
+    lines.clear()
+    run_table(table, tmp_path, echo=lines.append)
+    assert [("(cached)" in ln) for ln in lines] == [False, True]
+    # BCLF controllers also fingerprint their checkpoint
+    assert fingerprint(Cell("lightdark", "ours", "Ours"))["model"]

@@ -18,12 +18,48 @@ def _slug(cell) -> str:
     return "".join(ch if ch.isalnum() or ch in "._-" else "_" for ch in raw)
 
 
+def _plain(v):
+    try:
+        import numpy as np
+        if isinstance(v, np.ndarray):
+            return v.tolist()
+    except ImportError:                                          # pragma: no cover
+        pass
+    return v if isinstance(v, (int, float, str, bool, type(None), list, tuple, dict)) else repr(v)
+
+
+def fingerprint(cell) -> dict:
+    """What a cached cell's numbers depend on besides its options: the problem's parameters
+    (after ``env_overrides``) and, for BCLF controllers, the checkpoint file (sha256 prefixes),
+    plus the package version.  A cell whose fingerprint changed is recomputed."""
+    import dataclasses
+    import hashlib
+
+    from .. import __version__, problems
+    from ..control import registry
+
+    prob = problems.make(cell.env, **cell.env_overrides)
+    if dataclasses.is_dataclass(prob):
+        params = {f.name: _plain(getattr(prob, f.name)) for f in dataclasses.fields(prob)}
+    else:                                                        # pragma: no cover
+        params = repr(prob)
+    text = json.dumps(params, sort_keys=True, default=str).encode()
+    fp = {"version": __version__, "problem": hashlib.sha256(text).hexdigest()[:16]}
+    if "model" in registry.spec(cell.controller).options:
+        from ..learning.checkpoint import default_model_path
+        model = Path(cell.options.get("model") or default_model_path(prob))
+        fp["model"] = hashlib.sha256(model.read_bytes()).hexdigest()[:16] if model.is_file() else None
+    return fp
+
+
 def run_table(table: Table, out: Path, *, episodes: int | None = None, workers: int = 1,
               seed: int = 0, only: list[str] | None = None, echo=print) -> dict:
     """Evaluate every cell (or those whose label/env/controller contains an ``only`` string).
 
     Each finished cell is saved under ``out/<table>/cells/``; a rerun with the same episodes,
-    seed and options reuses it, so an interrupted reproduction resumes where it stopped."""
+    seed, options and `fingerprint` (problem parameters, checkpoint, version) reuses it, so an
+    interrupted reproduction resumes where it stopped.  A code change that alters behaviour
+    without changing those needs the stale cells deleted by hand."""
     from ..evaluate import evaluate
 
     episodes = episodes or table.episodes
@@ -34,7 +70,8 @@ def run_table(table: Table, out: Path, *, episodes: int | None = None, workers: 
         if only and not any(o in f"{cell.env} {cell.controller} {cell.label}" for o in only):
             continue
         key = {"episodes": episodes, "seed": seed, "options": cell.options,
-               "env_overrides": cell.env_overrides, "controller": cell.controller}
+               "env_overrides": cell.env_overrides, "controller": cell.controller,
+               "fingerprint": fingerprint(cell)}
         path = cell_dir / f"{_slug(cell)}.json"
         cached = json.loads(path.read_text()) if path.exists() else None
         if cached is not None and cached.get("key") == json.loads(json.dumps(key)):
