@@ -30,6 +30,15 @@ the robot turns back to the antenna within half a second of leaving it, for ever
 controllers therefore keep following the reference after localisation until the radius exceeds
 ``eps + 0.3`` = 0.4 m (`beliefcert.control.lyapunov.RelocalizationGate`; ``--opt relocalize=0``
 restores the per-step rule).
+
+Why ``cbf_gamma = 8000`` (the BCBF's ``alpha_3(h) = gamma h``): the reciprocal-CBF row lets
+h fall at most at ``gamma h^3`` (plus the Ito terms), so full speed (1 m/s) is allowed down to
+``h = (1 / gamma)^(1/3)``.  With the library default gamma = 10 that distance is 0.46 m, wider
+than the corridor half-width 0.3 m: every particle in or near the corridor throttled the
+input, the initial belief (which touches the wall at x = 1) froze (the filter passed
+(-0.27, 0.01) for a northward IG input) and 0 of 20 episodes of ``ours`` reached the goal.
+gamma = 8000 puts that distance at 5 cm; ours reaches 0.65 / 0.85 of 20 episodes at gamma =
+1000 / 10000 with avoid 1.00.  The guarantee (Theorem BCBFQP) holds for any class-kappa alpha_3.
 """
 from __future__ import annotations
 
