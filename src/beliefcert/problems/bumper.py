@@ -21,6 +21,12 @@ Our map, chosen so that the paper's qualitative behaviour holds (anchors note):
   ball within about 1.5 s of motion, so a BCLF trained for eps = 0.15 kept returning to the
   bottom-left corner to re-localise and never reached the goal (0 of 100 episodes); with eps =
   0.3 and the goal radius 0.5 the localisation survives the way to the goal (measured below).
+* ``ig_hysteresis = 0.15`` m (`beliefcert.control.lyapunov.RelocalizationGate`): after
+  localisation the BCLF constraint stays off until the conformal radius exceeds eps + 0.15 =
+  0.45 m (about 8 s of diffusion).  Even at eps = 0.3 the radius leaves the ball on the way
+  from the informative walls to the goal, and the per-step rule of Eq. LyapControl sends the
+  robot back to a wall: 30 episodes (seed 1000) of ``ours`` (eta = 1) succeeded in 0.63 with
+  margin 0, 0.77 with 0.05, 1.00 with 0.15 and 0.3; ``sc`` 1.00 with 0.15.
 """
 from __future__ import annotations
 
@@ -62,6 +68,7 @@ class Bumper:
     eps: float = 0.3
     delta_l: float = 0.01
     delta_a_bar: float = 0.1             #: per-interval safety 0.9 (paper)
+    ig_hysteresis: float = 0.15          #: BCLF relocalisation margin (m), module doc
     speed: float = 1.0
     ref_gain: float = 1.0
     u_low: np.ndarray = field(default_factory=lambda: arr(-1.0, -1.0))

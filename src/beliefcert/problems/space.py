@@ -26,6 +26,12 @@ look-ahead time.  The smooth operators are the polynomial C^2 ones of `beliefcer
 over-approximated) because they need no exp/log: the barrier runs at 50 Hz on 8000 particles; ``dh/dv = tau * w * grad h_p(p + tau v)`` gives the input authority, and since
 ``smin <= min``, ``h <= h_p(p) <= exact signed distance``: {h >= 0} is inside the safe set.
 With |u| <= a_max, braking from speed s needs s^2 / (2 a_max) <= tau s for s <= 2 a_max tau.
+
+``cbf_gamma = 1000`` (the BCBF's ``alpha_3(h) = gamma h``): the reciprocal-CBF row lets h fall
+at most at ``gamma h^3``, so the filter starts to brake at ``h ~ (rate / gamma)^(1/3)``; with
+the library default gamma = 10 that is 0.2 m for a 0.1 m/s approach, close to the corridor's
+0.25 m half-width, and `ours` was held in front of the corridor until the 60-s timeout in 5 of
+10 episodes (success 0.50); with gamma = 1000 (4.6 cm) it passed in 10 of 10 (avoid 1.00 both).
 """
 from __future__ import annotations
 
@@ -266,6 +272,7 @@ class SpacePlatform:
     eps: float = 0.12
     delta_l: float = 0.01
     delta_a_bar: float = 0.01
+    cbf_gamma: float = 1000.0           #: alpha_3(h) = cbf_gamma h of the BCBF (module doc)
     kp: float = 0.08                    #: reference PD gains
     kd: float = 0.6
     u_low: np.ndarray = field(default_factory=lambda: arr(-0.2, -0.2))
