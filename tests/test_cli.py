@@ -88,6 +88,25 @@ def test_train_smoke(tmp_path):
     assert main(["train", "--env", "nope", "--steps", "10", "--quiet"]) == 2
 
 
+def test_train_guided_smoke_and_guide_errors(tmp_path, capsys):
+    out = tmp_path / "ant.pt"
+    assert main(["train", "--env", "antenna", "--steps", "300", "--out", str(out), "--guide-prob", "1",
+                 "--work-dir", str(tmp_path / "run"), "--quiet"]) == 0
+    from beliefcert.learning.checkpoint import load_checkpoint
+    cfg = load_checkpoint(out).training["config"]
+    assert cfg["guide"] == "range-descent" and cfg["guide_prob"] == 1.0
+    assert main(["train", "--env", "antenna", "--steps", "300", "--out", str(tmp_path / "plain.pt"),
+                 "--guide", "none", "--work-dir", str(tmp_path / "run2"), "--quiet"]) == 0
+    assert load_checkpoint(tmp_path / "plain.pt").training["config"]["guide"] is None
+    capsys.readouterr()
+    assert main(["train", "--env", "lightdark", "--steps", "10", "--guide", "range-descent",
+                 "--out", str(tmp_path / "x.pt"), "--work-dir", str(tmp_path / "run3"), "--quiet"]) == 2
+    assert "does not fit" in capsys.readouterr().err
+    assert main(["train", "--env", "antenna", "--steps", "10", "--guide", "oracle",
+                 "--out", str(tmp_path / "y.pt"), "--work-dir", str(tmp_path / "run4"), "--quiet"]) == 2
+    assert "valid: range-descent" in capsys.readouterr().err
+
+
 def test_bclf_controller_on_space_goal_shares_the_space_model():
     import beliefcert as bc
 

@@ -165,8 +165,13 @@ def cmd_reproduce(args) -> int:
 def cmd_train(args) -> int:
     from .learning.train import train
 
+    extra = {}
+    if args.guide is not None:
+        extra["guide"] = None if args.guide.lower() == "none" else args.guide
+    if args.guide_prob is not None:
+        extra["guide_prob"] = args.guide_prob
     r = train(args.env, steps=args.steps, seed=args.seed, out=args.out, resume=args.resume,
-              work_dir=args.work_dir, progress=not args.quiet)
+              work_dir=args.work_dir, progress=not args.quiet, **extra)
     print(f"wrote {r.path}: {r.env}, {r.steps} steps, seed {r.seed}, {r.wall_time_s:.0f} s")
     return 0
 
@@ -279,6 +284,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="checkpoint path (default models/<env>.pt)")
     p.add_argument("--resume", action="store_true", help="continue the run kept in --work-dir")
     p.add_argument("--work-dir", default=None, help="run folder (default runs/train-<env>-s<seed>)")
+    p.add_argument("--guide", default=None,
+                   help="heuristic that takes a share of the exploratory actions (guided "
+                        "exploration: 'range-descent'; 'none' = plain epsilon-greedy; default: "
+                        "the environment's config, range-descent on antenna)")
+    p.add_argument("--guide-prob", type=float, default=None,
+                   help="share of exploratory actions the guide takes, in [0, 1] (default 0.5)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=cmd_train)
 

@@ -209,6 +209,10 @@ def train(env: str, steps: int | None = None, seed: int = 0, out: str | os.PathL
             policy_kwargs=task.policy_kwargs, seed=int(seed), device="cpu", verbose=0)
     if cfg.guide is not None:            # exploratory actions: guide w.p. guide_prob
         from .guides import GuidedDiscrete
+        try:                             # fail now, not deep inside SB3, if it does not fit
+            guide(train_env)
+        except (AttributeError, TypeError) as exc:
+            raise InvalidParameterError(f"guide {cfg.guide!r} does not fit {env!r}: {exc}") from None
         model.action_space = GuidedDiscrete(train_env.action_space.n, train_env, guide,
                                             cfg.guide_prob, seed=int(seed) + int(model.num_timesteps))
     record["sessions"] = int(record.get("sessions", 0)) + 1
