@@ -121,11 +121,14 @@ def test_space_compiled_likelihood_and_barrier_match_reference():
     assert np.allclose(p.barrier(X), p.barrier_all(X).h)
 
 
-def test_space_barrier_with_trace_matches_full_hessian():
+@pytest.mark.parametrize("N", [3000, 40000])      # 40000 >= PARALLEL_MIN: the multi-core kernel
+def test_space_barrier_with_trace_matches_full_hessian(N):
+    from beliefcert.problems.space import PARALLEL_MIN
+    assert (N >= PARALLEL_MIN) == (N == 40000)
     p = problems.make("space")
     rng = np.random.default_rng(2)
-    X = np.column_stack([rng.uniform(0, 3.5, 3000), rng.uniform(0, 2.5, 3000),
-                         rng.normal(0, 0.2, (3000, 2))])
+    X = np.column_stack([rng.uniform(0, 3.5, N), rng.uniform(0, 2.5, N),
+                         rng.normal(0, 0.2, (N, 2))])
     h, g, T = p.barrier_with_trace(X)
     f = p.barrier_all(X)
     S = p.sigma @ p.sigma.T
