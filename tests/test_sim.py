@@ -129,3 +129,18 @@ def test_reproduce_caches_cells_and_recomputes_when_the_fingerprint_changes(tmp_
     assert [("(cached)" in ln) for ln in lines] == [False, True]
     # BCLF controllers also fingerprint their checkpoint
     assert fingerprint(Cell("lightdark", "ours", "Ours"))["model"]
+
+
+def test_reach_first_diagnostic_is_consistent_with_the_end_of_episode_scores():
+    res = bc.evaluate("lightdark", "ref", episodes=6, seed=3)
+    for e in res.per_episode:
+        if e.success:                      # inside at the end and never unsafe => entered first
+            assert e.entered_goal and 0.0 <= e.t_goal <= e.duration
+        if not e.entered_goal:
+            assert e.t_goal is None or not e.avoided
+    assert res.reach_first >= res.success and "reach_first" in res.to_json()
+    p = bc.make("lightdark")
+    tr = bc.simulate(p, "ref", seed=0, initial_state=np.array([0.0]))
+    assert tr.metrics.entered_goal and tr.metrics.t_goal == 0.0
+    tr = bc.simulate(p, "ref", seed=0, initial_state=np.array([10.5]))    # starts unsafe
+    assert not tr.metrics.entered_goal

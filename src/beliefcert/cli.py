@@ -129,7 +129,8 @@ def cmd_evaluate(args) -> int:
     pl, sd = out["path_length_mean"], out["path_length_std"]
     pl_text = "n/a" if pl is None else f"{pl:.2f} +- {sd:.2f}"
     print(f"{args.env} / {args.controller}: episodes={res.episodes} reach={res.reach:.3f} "
-          f"avoid={res.avoid:.3f} success={res.success:.3f} path_length(successful)={pl_text}")
+          f"avoid={res.avoid:.3f} success={res.success:.3f} path_length(successful)={pl_text} "
+          f"[reach_first={res.reach_first:.3f}: entered the goal before any unsafe state, at any time]")
     if args.json:
         _write(args.json, json.dumps(out, indent=1))
     return 0

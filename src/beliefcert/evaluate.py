@@ -50,6 +50,12 @@ class EvaluationResult:
     def success(self) -> float:
         return self._rate("success")
 
+    @property
+    def reach_first(self) -> float:
+        """Diagnostic: fraction whose true state entered S_g before ever entering S_a (at any
+        time; the paper's reach/success score the state at the end of the episode)."""
+        return self._rate("entered_goal")
+
     def path_lengths(self, successful_only: bool = True) -> np.ndarray:
         return np.array([e.path_length for e in self.per_episode if e.success or not successful_only])
 
@@ -59,6 +65,7 @@ class EvaluationResult:
             "env": self.env, "controller": self.controller, "episodes": self.episodes,
             "seed": self.seed, "options": self.options, "env_overrides": self.env_overrides,
             "reach": self.reach, "avoid": self.avoid, "success": self.success,
+            "reach_first": self.reach_first,
             "path_length_mean": float(pl.mean()) if pl.size else None,
             "path_length_std": float(pl.std()) if pl.size else None,
             "n_infeasible": int(sum(e.n_infeasible for e in self.per_episode)),

@@ -47,6 +47,10 @@ class EpisodeMetrics:
     n_infeasible: int            #: safety-filter QPs that were infeasible
     n_filter_modified: int       #: fine steps where the filter changed the input
     wall_time: float             #: seconds of computation
+    #: diagnostic (not the paper's scoring): the true state entered S_g at some fine step
+    #: before it ever entered S_a (classic reach-avoid "reach first"); ``t_goal`` = first entry
+    entered_goal: bool = False
+    t_goal: float | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -179,12 +183,18 @@ def simulate(problem: ReachAvoidProblem, controller: ControlStack | str = "ref",
                 terminated = "goal"
 
     reached = bool(problem.in_goal(x[None])[0])
+    path_x = xs[: k + 1]
+    in_goal, in_bad = problem.in_goal(path_x), problem.in_unsafe(path_x)
+    first_goal = int(np.argmax(in_goal)) if in_goal.any() else None
+    first_bad = int(np.argmax(in_bad)) if in_bad.any() else None
+    entered = first_goal is not None and (first_bad is None or first_goal < first_bad)
     metrics = EpisodeMetrics(
         seed=int(seed), reached=reached, avoided=not unsafe, success=reached and not unsafe,
         path_length=path, duration=k * dt, terminated=terminated,
         n_measurements=belief.n_updates, n_recoveries=belief.n_recoveries,
         n_infeasible=int(n_infeasible), n_filter_modified=int(n_modified),
-        wall_time=time.perf_counter() - wall0)
+        wall_time=time.perf_counter() - wall0, entered_goal=bool(entered),
+        t_goal=None if first_goal is None else first_goal * dt)
     return Trajectory(
         problem=problem, controller=stack.name, t=np.array(rec_t), true_state=np.array(rec_x),
         mean=np.array(rec_mean), std=np.array(rec_std), R_eps=np.array(rec_R), u=np.array(rec_u),
