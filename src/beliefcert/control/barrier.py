@@ -116,6 +116,11 @@ class linear_alpha:
         return f"linear_alpha({self.gamma!r})"
 
 
+def _problem_alpha(problem, alpha):
+    """``alpha`` as given, or the problem's ``cbf_gamma`` (else `DEFAULT_GAMMA`) when None."""
+    return getattr(problem, "cbf_gamma", DEFAULT_GAMMA) if alpha is None else alpha
+
+
 def _as_alpha(alpha) -> Callable[[np.ndarray], np.ndarray]:
     if isinstance(alpha, (int, float)) and not isinstance(alpha, bool):
         return linear_alpha(alpha)
@@ -290,9 +295,7 @@ def rcbf_rows(problem, X, *, alpha=None, scaled: bool = True):
     Returns ``(A (N, m), b (N,), h (N,))``.
     """
     X = np.ascontiguousarray(X, dtype=float)
-    if alpha is None:
-        alpha = getattr(problem, "cbf_gamma", DEFAULT_GAMMA)
-    dyn = _Dynamics(problem, _as_alpha(alpha))
+    dyn = _Dynamics(problem, _as_alpha(_problem_alpha(problem, alpha)))
     xi = np.zeros(X.shape[0])
     A, b, _, _, h = dyn.rows(X, xi, -math.inf, scaled)
     return A, b, h
@@ -350,9 +353,7 @@ class BeliefCBF:
             raise InvalidParameterError(f"delta_a_bar must lie in (0, 1), got {dbar!r}")
         self.problem = problem
         self.delta_a_bar = dbar
-        if alpha is None:                   # the problem's choice, else gamma = 10
-            alpha = getattr(problem, "cbf_gamma", DEFAULT_GAMMA)
-        self.alpha = _as_alpha(alpha)
+        self.alpha = _as_alpha(_problem_alpha(problem, alpha))
         self._dyn = _Dynamics(problem, self.alpha)
         self._lo = np.ascontiguousarray(problem.u_low, dtype=float)
         self._hi = np.ascontiguousarray(problem.u_high, dtype=float)

@@ -168,7 +168,7 @@ class RelocalizationGate:
     Why: Eq. LyapControl's theorem assumes the reference keeps the estimation error within eps.
     Where the goal lies in the dark (Antenna: no usable measurement near the goal, process noise
     0.04), the conformal radius grows during every drive to the goal as
-    ``sqrt(eps^2 + (3.03 * 0.04)^2 T)``, so ``R_eps > 0`` within a fraction of a second of
+    ``sqrt(eps^2 + (3.03 * 0.04)^2 T)``, so ``R_eps > 0`` soon after
     leaving the sensor and the per-step rule sends the robot back to the sensor for ever.
     """
 

@@ -5,6 +5,8 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import UnknownNameError
 from . import FIGURES, TABLES, Figure, Table
 
@@ -16,16 +18,6 @@ def _fmt(x) -> str:
 def _slug(cell) -> str:
     raw = f"{cell.env}_{cell.label}"
     return "".join(ch if ch.isalnum() or ch in "._-" else "_" for ch in raw)
-
-
-def _plain(v):
-    try:
-        import numpy as np
-        if isinstance(v, np.ndarray):
-            return v.tolist()
-    except ImportError:                                          # pragma: no cover
-        pass
-    return v if isinstance(v, (int, float, str, bool, type(None), list, tuple, dict)) else repr(v)
 
 
 def fingerprint(cell) -> dict:
@@ -40,10 +32,11 @@ def fingerprint(cell) -> dict:
 
     prob = problems.make(cell.env, **cell.env_overrides)
     if dataclasses.is_dataclass(prob):
-        params = {f.name: _plain(getattr(prob, f.name)) for f in dataclasses.fields(prob)}
+        params = {f.name: getattr(prob, f.name) for f in dataclasses.fields(prob)}
     else:                                                        # pragma: no cover
         params = repr(prob)
-    text = json.dumps(params, sort_keys=True, default=str).encode()
+    text = json.dumps(params, sort_keys=True,
+                      default=lambda v: v.tolist() if isinstance(v, np.ndarray) else repr(v)).encode()
     fp = {"version": __version__, "problem": hashlib.sha256(text).hexdigest()[:16]}
     if "model" in registry.spec(cell.controller).options:
         from ..learning.checkpoint import default_model_path

@@ -59,7 +59,7 @@ class GuidedDiscrete(gym.spaces.Discrete):
     def sample(self, mask=None, probability=None):
         if self._rng.random() < self.prob and getattr(self.env, "belief", None) is not None:
             return np.int64(self.guide(self.env))
-        return super().sample(mask) if mask is not None else super().sample()
+        return super().sample(mask=mask, probability=probability)
 
     def __reduce__(self):
         return (gym.spaces.Discrete, (int(self.n),))

@@ -21,7 +21,6 @@ The final action is the root action with the best ``Q - lambda Qc``.
 from __future__ import annotations
 
 import math
-import time
 
 import numba
 import numpy as np
@@ -30,7 +29,8 @@ from ..control.registry import Option
 from ..resampling import _systematic_kernel
 from .generative import GenerativeModel, loglik, observe, propagate, transition
 from .policy import COMMON_OPTIONS, make_stack
-from .tree import (LEAF_CODES, backup, PlanInfo, SearchConfig, dual_update, effective_depth, leaf_value,
+from .tree import (LEAF_CODES, PlanInfo, SearchConfig, action_arrays, backup, begin_search,
+                   dual_update, leaf_value, path_arrays, plan_info, run_chunks,
                    root_best, ucb_select)
 
 
@@ -188,50 +188,37 @@ def plan_cpft_dpw(model: GenerativeModel, particles: np.ndarray, rng: np.random.
                   config: SearchConfig, tau: float | None = None, *,
                   keep_tree: bool = False) -> PlanInfo:
     """One CPFT-DPW planning call from the equally weighted root particles (N, n)."""
-    t0 = time.perf_counter()
-    X = np.ascontiguousarray(particles, dtype=np.float64).reshape(-1, model.n)
-    tau = model.budget if tau is None else float(tau)
-    depth = effective_depth(config.depth, model.gamma)
-    lam_max = model.lambda_max(tau)
+    t0, X, tau, depth, lam_max = begin_search(model, particles, config, tau)
     A, n, Qn, K = model.n_actions, model.n, int(config.queries), int(config.n_belief)
     cap = Qn + 1
     node_N, node_next = np.empty(cap, np.int64), np.empty(cap, np.int64)
     node_r, node_c = np.empty(cap), np.empty(cap)
     node_term = np.empty(cap, np.bool_)
     b_X, b_T = np.empty((cap, K, n)), np.empty((cap, K), np.bool_)
-    an_N = np.empty(cap * A, np.int64)
-    an_Q, an_Qc, an_C = np.empty(cap * A), np.empty(cap * A), np.empty(cap * A)
-    an_nchild, an_head = np.empty(cap * A, np.int64), np.empty(cap * A, np.int64)
-    path_a = np.empty(depth + 1, np.int64)
-    path_r, path_c = np.empty(depth + 1), np.empty(depth + 1)
+    an = action_arrays(cap, A)
+    an_N, an_Q, an_Qc, an_C, an_nchild, an_head = an
+    path_a, path_r, path_c = path_arrays(depth)
     s, sp, b1, b2, b3 = (np.empty(n) for _ in range(5))
     z = np.empty(model.dz)
     Y, T, w = np.empty((K, n)), np.empty(K, np.bool_), np.empty(K)
     cnt = np.zeros(3, np.int64)
-    lam = 0.0
     leaf = LEAF_CODES[config.leaf]
-    chunk = Qn if config.time_limit <= 0 else max(1, min(Qn, 256))
-    trace = []
-    while cnt[2] < Qn:
-        nq = int(min(chunk, Qn - cnt[2]))
-        lam = _run(model.kind, model.params, model.actions, model.stop, X, rng, nq, depth,
-                   float(config.c), float(config.k_obs), float(config.alpha_obs),
-                   float(config.dual_step), tau, lam_max, model.gamma, leaf, lam, cnt,
-                   node_N, node_r, node_c, node_next, node_term, b_X, b_T,
-                   an_N, an_Q, an_Qc, an_C, an_nchild, an_head, path_a, path_r, path_c,
-                   s, sp, z, Y, T, w, b1, b2, b3)
-        trace.append(lam)
-        if config.time_limit > 0 and time.perf_counter() - t0 >= config.time_limit:
-            break
+
+    def step(nq, lam):
+        return _run(model.kind, model.params, model.actions, model.stop, X, rng, nq, depth,
+                    float(config.c), float(config.k_obs), float(config.alpha_obs),
+                    float(config.dual_step), tau, lam_max, model.gamma, leaf, lam, cnt,
+                    node_N, node_r, node_c, node_next, node_term, b_X, b_T,
+                    an_N, an_Q, an_Qc, an_C, an_nchild, an_head, path_a, path_r, path_c,
+                    s, sp, z, Y, T, w, b1, b2, b3)
+
+    lam, trace = run_chunks(step, Qn, cnt, config, t0)
     best = int(root_best(an_N, an_Q, an_Qc, A, lam))
     nn = int(cnt[0])
     tree = dict(an_N=an_N[:nn * A], an_nchild=an_nchild[:nn * A], an_Q=an_Q[:nn * A],
                 an_Qc=an_Qc[:nn * A], node_N=node_N[:nn], node_term=node_term[:nn],
                 b_X=b_X[:nn], b_T=b_T[:nn]) if keep_tree else None
-    return PlanInfo(action=max(best, 0), lam=float(lam), lam_max=lam_max, tau=tau,
-                    queries=int(cnt[2]), n_nodes=int(cnt[0]), depth=depth,
-                    elapsed=time.perf_counter() - t0, N=an_N[:A].copy(), Q=an_Q[:A].copy(),
-                    Qc=an_Qc[:A].copy(), C=an_C[:A].copy(), lam_trace=np.array(trace), tree=tree)
+    return plan_info(max(best, 0), lam, lam_max, tau, cnt, depth, t0, an, A, trace, tree)
 
 
 def make_cpft_dpw(problem, **options):

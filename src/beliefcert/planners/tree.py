@@ -20,6 +20,7 @@ an action node needs no pointer.  Leaf estimators (`leaf_value`) run on one samp
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 
 import numba
@@ -248,3 +249,46 @@ def tolerant_choice(an_N, an_Q, an_Qc, A, lam, tol, rng):
 def root_stats(an_N, an_Q, an_Qc, an_C, A):
     """Copies of the root action statistics."""
     return (an_N[:A].copy(), an_Q[:A].copy(), an_Qc[:A].copy(), an_C[:A].copy())
+
+
+# ------------------------------------------------------------------ one planning call (driver)
+def begin_search(model, particles, config, tau):
+    """Common start of a planning call: (t0, root particles (N, n), tau, depth, lambda_max)."""
+    t0 = time.perf_counter()
+    X = np.ascontiguousarray(particles, dtype=np.float64).reshape(-1, model.n)
+    tau = model.budget if tau is None else float(tau)
+    return t0, X, tau, effective_depth(config.depth, model.gamma), model.lambda_max(tau)
+
+
+def action_arrays(cap: int, A: int):
+    """Action-node arrays for ``cap`` belief nodes: visits, Q, Qc, C, child count, first child."""
+    k = cap * A
+    return (np.empty(k, np.int64), np.empty(k), np.empty(k), np.empty(k),
+            np.empty(k, np.int64), np.empty(k, np.int64))
+
+
+def path_arrays(depth: int):
+    """Per-simulation path buffers: actions, rewards, costs."""
+    return np.empty(depth + 1, np.int64), np.empty(depth + 1), np.empty(depth + 1)
+
+
+def run_chunks(step, queries: int, cnt, config, t0: float):
+    """Call ``step(n_queries, lam) -> lam`` until ``cnt[2]`` reaches ``queries`` or the time
+    limit passes (checked between chunks of 256 queries); returns (lam, lambda after each chunk)."""
+    chunk = queries if config.time_limit <= 0 else max(1, min(queries, 256))
+    lam, trace = 0.0, []
+    while cnt[2] < queries:
+        lam = step(int(min(chunk, queries - cnt[2])), lam)
+        trace.append(lam)
+        if config.time_limit > 0 and time.perf_counter() - t0 >= config.time_limit:
+            break
+    return lam, trace
+
+
+def plan_info(action, lam, lam_max, tau, cnt, depth, t0, an, A, trace, tree) -> PlanInfo:
+    """The `PlanInfo` of a finished call (``an`` = the `action_arrays`)."""
+    N, Q, Qc, C = root_stats(an[0], an[1], an[2], an[3], A)
+    return PlanInfo(action=int(action), lam=float(lam), lam_max=lam_max, tau=tau,
+                    queries=int(cnt[2]), n_nodes=int(cnt[0]), depth=depth,
+                    elapsed=time.perf_counter() - t0, N=N, Q=Q, Qc=Qc, C=C,
+                    lam_trace=np.array(trace), tree=tree)

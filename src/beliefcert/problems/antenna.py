@@ -24,9 +24,9 @@ greedy policy in 97.5 % (40 episodes each, `BeliefEnv`).  Three DQN runs at 5 Hz
 
 Why ``ig_hysteresis = 0.3``: the goal lies in the dark (at 1.9 m from the antenna the range
 noise is 1.9 m), so after localisation the conformal radius only grows, as
-``sqrt(eps^2 + (3.03 * 0.04)^2 T)``: about 0.2 m on arrival at the goal 2 s later and 0.36 m
+``sqrt(eps^2 + (3.03 * 0.04)^2 T)``: about 0.2 m on arrival at the goal 2 s later and 0.35 m
 after 8 s.  With the per-step rule of Eq. LyapControl (``R_eps > 0`` => gather information)
-the robot turns back to the antenna within half a second of leaving it, for ever.  The
+the robot turns back to the antenna as soon as it leaves it, for ever.  The
 controllers therefore keep following the reference after localisation until the radius exceeds
 ``eps + 0.3`` = 0.4 m (`beliefcert.control.lyapunov.RelocalizationGate`; ``--opt relocalize=0``
 restores the per-step rule).

@@ -61,6 +61,16 @@ _SCENARIOS = {
 _BOXES = {k: np.array(v["avoid"], dtype=float) for k, v in _SCENARIOS.items()}
 
 
+@numba.njit(cache=True, inline="always")
+def _inelastic_wall(p, v, hi):
+    """Clip a coordinate to [0, hi]; a wall stops the velocity component into it."""
+    if p < 0.0:
+        return 0.0, max(v, 0.0)
+    if p > hi:
+        return hi, min(v, 0.0)
+    return p, v
+
+
 @numba.njit(cache=True)
 def _fused_step(X, u0, u1, dt, Z, sv, width, height):
     """Euler-Maruyama step of the double integrator + inelastic walls, one pass (Eq. SDE)."""
@@ -72,22 +82,8 @@ def _fused_step(X, u0, u1, dt, Z, sv, width, height):
         py = X[i, 1] + X[i, 3] * dt
         vx = X[i, 2] + u0 * dt + sv * sq * Z[i, 0]
         vy = X[i, 3] + u1 * dt + sv * sq * Z[i, 1]
-        if px < 0.0:
-            px = 0.0
-            if vx < 0.0:
-                vx = 0.0
-        elif px > width:
-            px = width
-            if vx > 0.0:
-                vx = 0.0
-        if py < 0.0:
-            py = 0.0
-            if vy < 0.0:
-                vy = 0.0
-        elif py > height:
-            py = height
-            if vy > 0.0:
-                vy = 0.0
+        px, vx = _inelastic_wall(px, vx, width)
+        py, vy = _inelastic_wall(py, vy, height)
         out[i, 0] = px
         out[i, 1] = py
         out[i, 2] = vx
