@@ -1,0 +1,159 @@
+"""Safe file output: atomic writes, output paths checked before the work, folder locks.
+
+Every file the library writes goes through `atomic_write_text` / `atomic_write_bytes` or the
+`atomic_path` context manager (for writers that want a file name, such as matplotlib): the
+data is written to a temporary file in the destination folder and moved into place with
+``os.replace``, so a reader (or a resumed run) sees either the old file or the complete new
+one, never a truncated one.
+
+`check_output_path` is called *before* a long run starts, so that an unwritable place or an
+unsupported format fails in a second instead of after the results are computed.
+`FolderLock` keeps two runs from writing into the same output folder at once.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Iterator
+
+from .errors import InvalidParameterError
+
+
+def _tmp_in(path: Path) -> Path:
+    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}",
+                                dir=str(path.parent))
+    os.close(fd)
+    return Path(name)
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside ``path`` (same suffix); on success rename it to ``path``.
+
+    The parent folder is created; on an exception the temporary file is removed and ``path``
+    is left as it was.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_in(path)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (temporary file + fsync + rename)."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+    return path
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_json(path: str | os.PathLike, obj, **kw) -> Path:
+    """``json.dumps(obj, **kw)`` written atomically (NaN/inf are refused: strict JSON)."""
+    kw.setdefault("allow_nan", False)
+    return atomic_write_text(path, json.dumps(obj, **kw))
+
+
+def check_output_path(path: str | os.PathLike, *, what: str = "output",
+                      suffixes: tuple[str, ...] | None = None) -> Path:
+    """Check, before any work, that ``path`` can be written; returns it as a `Path`.
+
+    Raises `InvalidParameterError` when the path is an existing folder, when its suffix is
+    not one of ``suffixes`` (lower-case, with the dot), or when the nearest existing parent is
+    not a writable folder.  Nothing is created.
+    """
+    p = Path(path)
+    if str(path) == "" or p.name == "":
+        raise InvalidParameterError(f"{what}: empty file name")
+    if p.is_dir():
+        raise InvalidParameterError(f"{what} {str(p)!r} is a folder, not a file")
+    if suffixes is not None and p.suffix.lower() not in suffixes:
+        raise InvalidParameterError(
+            f"{what} {str(p)!r}: unsupported format {p.suffix or '(no extension)'!r}; "
+            f"use one of {', '.join(suffixes)}")
+    _check_writable_parent(p.parent, what, p)
+    return p
+
+
+def check_output_dir(path: str | os.PathLike, *, what: str = "output folder") -> Path:
+    """Check that ``path`` is (or can be created as) a writable folder."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise InvalidParameterError(f"{what} {str(p)!r} exists and is not a folder")
+    if p.is_dir():
+        if not os.access(p, os.W_OK | os.X_OK):
+            raise InvalidParameterError(f"{what} {str(p)!r} is not writable")
+        return p
+    _check_writable_parent(p.parent, what, p)
+    return p
+
+
+def _check_writable_parent(parent: Path, what: str, target: Path) -> None:
+    q = parent if str(parent) else Path(".")
+    while not q.exists():
+        if q.parent == q:
+            break
+        q = q.parent
+    if not q.is_dir():
+        raise InvalidParameterError(f"{what} {str(target)!r}: {str(q)!r} is not a folder")
+    if not os.access(q, os.W_OK | os.X_OK):
+        raise InvalidParameterError(f"{what} {str(target)!r}: {str(q)!r} is not writable")
+
+
+class FolderLock:
+    """An exclusive, non-blocking lock on a folder (``<folder>/.lock``, ``fcntl.flock``).
+
+    The lock is held by an open file descriptor, so it is released when the process ends,
+    however it ends (no stale lock after a crash or ``kill -9``).  A second holder gets
+    `FolderLockedError` at once.
+    """
+
+    def __init__(self, folder: str | os.PathLike):
+        self.folder = Path(folder)
+        self._fh = None
+
+    def __enter__(self) -> "FolderLock":
+        import fcntl
+
+        self.folder.mkdir(parents=True, exist_ok=True)
+        fh = open(self.folder / ".lock", "a+")
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            fh.seek(0)
+            holder = fh.read().strip() or "another process"
+            fh.close()
+            raise FolderLockedError(
+                f"{str(self.folder)!r} is in use by {holder}; wait for that run to finish or "
+                f"choose another --out") from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"pid {os.getpid()}\n")
+        fh.flush()
+        self._fh = fh
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+
+class FolderLockedError(InvalidParameterError):
+    """An output folder is locked by another running process."""
