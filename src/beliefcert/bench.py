@@ -77,6 +77,7 @@ def run(only: list[str] | None = None, json_path: str | None = None, *,
         extra = {k: v for k, v in rec.items() if k not in ("name", "median_s")}
         echo(f"  {rec['name']}: median {rec['median_s'] * 1e3:.3f} ms  {json.dumps(extra, default=str)}")
     if json_path:
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_path).write_text(json.dumps(records, indent=2, default=str))
+        from .io import atomic_write_text
+
+        atomic_write_text(json_path, json.dumps(records, indent=2, default=str))
     return records

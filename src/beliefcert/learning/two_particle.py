@@ -341,10 +341,12 @@ def plot_bclf(path, model=None, *, resolution: int = 241) -> Path:
     ax.set_ylabel(r"$x^{(2)}$")
     ax.set_title(f"learned BCLF, two particles (W_max = {W.max():.2f})")
     ax.legend(loc="upper left", fontsize=8)
+    from ..io import atomic_path
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    with atomic_path(path) as tmp:          # temp name keeps the suffix: same format
+        fig.savefig(tmp, dpi=130)
     plt.close(fig)
     return path
 
