@@ -120,7 +120,7 @@ def test_reproduce_caches_cells_and_recomputes_when_the_fingerprint_changes(tmp_
     # the problem parameters enter the fingerprint; a stale key is recomputed
     a, b = (fingerprint(c) for c in table.cells)
     assert a["problem"] != b["problem"] and "model" not in a
-    path = tmp_path / "t" / "cells" / "toy1d_u_ref.json"
+    path = tmp_path / "t" / "cells" / "toy1d_u_ref__e2_s0.json"   # <slug>__e<episodes>_s<seed>
     data = json.loads(path.read_text())
     data["key"]["fingerprint"]["problem"] = "0" * 16
     path.write_text(json.dumps(data))

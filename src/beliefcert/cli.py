@@ -146,19 +146,18 @@ def cmd_bench(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    from .experiments import names
-    from .experiments.runner import reproduce
+    from .experiments import FIGURES, TABLES, names
+    from .experiments.runner import markdown, reproduce
 
     if args.name == "list":
         print("\n".join(names()))
         return 0
-    kw = {} if args.name.startswith("fig") else {"episodes": args.episodes, "workers": args.workers,
-                                                  "seed": args.seed, "only": args.only}
+    kw = {"episodes": args.episodes, "only": args.only}       # a figure refuses both
+    if args.name not in FIGURES:
+        kw.update(workers=args.workers, seed=args.seed)
     res = reproduce(args.name, args.out, **kw)
     if "rows" in res:
-        from .experiments.runner import markdown
-
-        print(markdown(res))
+        print(markdown(res, TABLES.get(args.name)))
     print(f"results in {args.out}/")
     return 0
 

@@ -1,7 +1,23 @@
-"""Figures and belief animations (matplotlib, imported lazily, Agg backend)."""
+"""Figures and belief animations (matplotlib, imported lazily, Agg backend).
+
+Both writers check the file name before drawing (an unsupported extension, a folder or an
+unwritable place raises `InvalidParameterError`) and save through `beliefcert.io.atomic_path`,
+so an interrupted save never leaves a truncated image.  The format is the file's extension,
+passed to matplotlib / Pillow explicitly.
+"""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
+
+from .errors import InvalidParameterError
+from .io import atomic_path, check_output_path
+
+#: extensions `plot_episode` writes (matplotlib's Agg, PDF, SVG and PS back ends)
+PLOT_FORMATS = (".png", ".pdf", ".svg", ".jpg", ".jpeg", ".eps", ".ps", ".tif", ".tiff")
+#: extensions `animate_episode` writes (Pillow)
+ANIMATION_FORMATS = (".gif",)
 
 
 def _plt():
@@ -48,7 +64,10 @@ def _rect(x, y, w, h):
 
 
 def plot_episode(traj, path: str) -> None:
-    """Static figure of one episode: state/belief and R_eps over time (Fig. UQ style in 1-D)."""
+    """Static figure of one episode: state/belief and R_eps over time (Fig. UQ style in 1-D).
+
+    ``path`` must end in one of `PLOT_FORMATS`; it is written atomically."""
+    path = check_output_path(path, what="plot", suffixes=PLOT_FORMATS)
     plt = _plt()
     p = traj.problem
     if p.n == 1 or len(p.loc_dims) == 1:
@@ -89,14 +108,26 @@ def plot_episode(traj, path: str) -> None:
         a2.set_xlabel("t [s]")
         a2.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=120, format=_format(path))
+    finally:
+        plt.close(fig)
+
+
+def _format(path: Path) -> str:
+    ext = path.suffix.lower().lstrip(".")
+    return {"jpg": "jpeg", "tif": "tiff"}.get(ext, ext)
 
 
 def animate_episode(traj, path: str, fps: int = 10) -> None:
-    """GIF of the belief moving (needs ``record_particles`` > 0 in `simulate`)."""
+    """GIF of the belief moving (needs ``record_particles`` > 0 in `simulate`).
+
+    ``path`` must end in ``.gif``; it is written atomically."""
+    path = check_output_path(path, what="animation", suffixes=ANIMATION_FORMATS)
     if not traj.particles:
-        raise ValueError("the trajectory has no particle snapshots; simulate with record_particles > 0")
+        raise InvalidParameterError("the trajectory has no particle snapshots; simulate with "
+                                    "record_particles > 0")
     plt = _plt()
     from matplotlib.animation import FuncAnimation, PillowWriter
 
@@ -126,5 +157,8 @@ def animate_episode(traj, path: str, fps: int = 10) -> None:
             ax.set_title(f"t = {traj.t[i]:.1f} s   R_eps = {traj.R_eps[i]:.2f}")
             return ()
     anim = FuncAnimation(fig, frame, frames=len(traj.particles), blit=False)
-    anim.save(path, writer=PillowWriter(fps=fps))
-    plt.close(fig)
+    try:
+        with atomic_path(path) as tmp:    # same suffix: Pillow picks the format from it
+            anim.save(str(tmp), writer=PillowWriter(fps=fps))
+    finally:
+        plt.close(fig)

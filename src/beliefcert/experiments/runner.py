@@ -1,14 +1,52 @@
-"""Run a named experiment (a paper table or figure) and write JSON, Markdown and plots."""
+"""Run a named experiment (a paper table or figure) and write JSON, Markdown and plots.
+
+What a run guarantees (issue 12):
+
+* **Nothing half-written.**  Every file (cells, ``<table>.json``/``.md``, figure ``.png``/
+  ``.gif``/``.json``) is written to a temporary file beside it and renamed into place
+  (`beliefcert.io`), so a killed run leaves each file either as it was or complete.  Temporary
+  files a killed run left behind are removed by the next run in that folder.
+* **Nothing lost.**  Each finished cell is saved at once under ``<out>/<table>/cells/`` in a
+  file named by its configuration (``<slug>__e<episodes>_s<seed>.json``), so an interrupted
+  run resumes where it stopped and runs with different ``--episodes``/``--seed`` never
+  overwrite each other's cells.  The older name ``<slug>.json`` is still read when its stored
+  key matches, so caches written before the rename still count.
+* **Nothing trusted blindly.**  A cached cell is used only when its key (episodes, seed,
+  options, problem fingerprint, ...) matches and its result passes `check_cell_result`
+  (the right types, finite rates in [0, 1] that agree with the per-episode records, the
+  per-episode seeds of ``SeedSequence(seed)``).  A file that is not such a cell (truncated,
+  empty, not JSON, NaN, the wrong shape) is reported by path in one line, moved aside to
+  ``<file>.corrupt-<n>`` and recomputed.
+* **One run per folder.**  The output folder is locked (`beliefcert.io.FolderLock`) for the
+  whole run; a second run into it fails at once with `FolderLockedError` (CLI exit 2).
+* **Fail before the work.**  Episodes, workers, seed, ``only`` and the output folder are
+  checked before anything runs.
+* **A partial table says so.**  A ``--only`` run updates its cells and rebuilds the table from
+  every valid cached cell of the same configuration; cells not computed yet are listed under
+  ``"missing"`` in the JSON and as "not computed" rows in the Markdown.  A complete table on
+  disk is never replaced by an incomplete one: that goes to ``<table>.partial.json/.md``.
+"""
 from __future__ import annotations
 
 import json
 import math
+import numbers
+import os
+import re
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import UnknownNameError
+from .. import validate
+from ..errors import BeliefCertError, InvalidParameterError, UnknownNameError
+from ..io import FolderLock, atomic_write_json, atomic_write_text, check_output_dir, check_output_path
 from . import FIGURES, TABLES, Figure, Table
+
+#: cell files larger than this are not read (a 100-episode cell is about 30 kB)
+MAX_CELL_BYTES = 256 * 2**20
+
+#: the temporary files of `beliefcert.io.atomic_path`: ".<name>.<random>.tmp<suffix>"
+_TEMP_RE = re.compile(r"^\..+\.[A-Za-z0-9_]+\.tmp(\.[A-Za-z0-9]+)?$")
 
 
 def _fmt(x) -> str:
@@ -18,6 +56,16 @@ def _fmt(x) -> str:
 def _slug(cell) -> str:
     raw = f"{cell.env}_{cell.label}"
     return "".join(ch if ch.isalnum() or ch in "._-" else "_" for ch in raw)
+
+
+def cell_path(cell_dir: Path, cell, episodes: int, seed: int) -> Path:
+    """The cache file of ``cell`` evaluated with ``episodes`` episodes from ``seed``."""
+    return Path(cell_dir) / f"{_slug(cell)}__e{int(episodes)}_s{int(seed)}.json"
+
+
+def legacy_cell_path(cell_dir: Path, cell) -> Path:
+    """The file name used before cells were keyed by episodes and seed (still read)."""
+    return Path(cell_dir) / f"{_slug(cell)}.json"
 
 
 def fingerprint(cell) -> dict:
@@ -45,56 +93,325 @@ def fingerprint(cell) -> dict:
     return fp
 
 
+def cell_key(cell, episodes: int, seed: int) -> dict:
+    """The key stored with a cell: a cached result is reused only when it is equal (as JSON)."""
+    key = {"episodes": episodes, "seed": seed, "options": cell.options,
+           "env_overrides": cell.env_overrides, "controller": cell.controller,
+           "fingerprint": fingerprint(cell)}
+    return json.loads(json.dumps(key, default=str))
+
+
+# ------------------------------------------------------------------ cell files
+class _Unusable(Exception):
+    """A cell file that is not a valid cell (the message says why)."""
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
+
+
+def _is_real(v) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _close(a: float, b: float) -> bool:
+    return math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12)
+
+
+def check_cell_result(result, cell, key: dict) -> None:
+    """Raise ``ValueError`` (saying what is wrong) unless ``result`` is a valid evaluation of
+    ``cell`` under ``key``: the fields the table uses have the right types, every number is
+    finite, the rates lie in [0, 1] and equal the means of the per-episode records, the path
+    length statistics and infeasible count agree with them, and the per-episode seeds are the
+    ones `beliefcert.evaluate.episode_seeds` gives for the key's (seed, episodes)."""
+    from ..evaluate import episode_seeds
+
+    if not isinstance(result, dict):
+        raise ValueError(f"result is a {type(result).__name__}, not an object")
+    if result.get("env") != cell.env or result.get("controller") != cell.controller:
+        raise ValueError(f"result is for {result.get('env')!r}/{result.get('controller')!r}, "
+                         f"not {cell.env!r}/{cell.controller!r}")
+    if not isinstance(result.get("options"), dict):
+        raise ValueError("result.options is not an object")
+    for name in ("episodes", "seed"):
+        if name in result and result[name] != key[name]:
+            raise ValueError(f"result.{name} = {result[name]!r} but the key says {key[name]!r}")
+    per = result.get("per_episode")
+    if not isinstance(per, list) or len(per) != key["episodes"]:
+        raise ValueError(f"per_episode is not a list of {key['episodes']} records")
+    seeds = episode_seeds(key["seed"], key["episodes"])
+    for i, (e, s) in enumerate(zip(per, seeds)):
+        if not isinstance(e, dict):
+            raise ValueError(f"per_episode[{i}] is not an object")
+        if e.get("seed") != s:
+            raise ValueError(f"per_episode[{i}].seed = {e.get('seed')!r}, expected {s}")
+        for flag in ("reached", "avoided", "success"):
+            if not isinstance(e.get(flag), bool):
+                raise ValueError(f"per_episode[{i}].{flag} is not true/false")
+        if e["success"] != (e["reached"] and e["avoided"]):
+            raise ValueError(f"per_episode[{i}]: success != reached and avoided")
+        if not _is_real(e.get("path_length")) or e["path_length"] < 0:
+            raise ValueError(f"per_episode[{i}].path_length is not a finite number >= 0")
+        if not _is_int(e.get("n_infeasible")) or e["n_infeasible"] < 0:
+            raise ValueError(f"per_episode[{i}].n_infeasible is not an integer >= 0")
+    for rate, flag in (("reach", "reached"), ("avoid", "avoided"), ("success", "success")):
+        v = result.get(rate)
+        if not _is_real(v) or not 0.0 <= v <= 1.0:
+            raise ValueError(f"{rate} = {v!r} is not a number in [0, 1]")
+        if not _close(v, float(np.mean([e[flag] for e in per]))):
+            raise ValueError(f"{rate} = {v!r} disagrees with the per-episode records")
+    pl = np.array([e["path_length"] for e in per if e["success"]], dtype=float)
+    for name, want in (("path_length_mean", pl.mean() if pl.size else None),
+                       ("path_length_std", pl.std() if pl.size else None)):
+        v = result.get(name)
+        if want is None:
+            if v is not None:
+                raise ValueError(f"{name} = {v!r} but no episode succeeded")
+        elif not _is_real(v) or not _close(v, float(want)):
+            raise ValueError(f"{name} = {v!r} disagrees with the per-episode records")
+    n_inf = result.get("n_infeasible")
+    if not _is_int(n_inf) or n_inf != sum(e["n_infeasible"] for e in per):
+        raise ValueError(f"n_infeasible = {n_inf!r} disagrees with the per-episode records")
+
+
+def _reject_constant(name: str):
+    raise ValueError(f"{name} is not a number in strict JSON")
+
+
+def read_cell(path: Path, cell, key: dict) -> tuple[str, dict | None, str]:
+    """Look at one cell file: ``("ok", result, "")`` when it is a valid cell for ``key``,
+    ``("absent", None, "")``, ``("stale", None, why)`` for a valid cell file of another
+    configuration (left alone or overwritten by the recomputation), or ``("corrupt", None,
+    why)`` for anything that is not a cell file (never raises)."""
+    path = Path(path)
+    if not path.exists() and not path.is_symlink():
+        return "absent", None, ""
+    try:
+        if not path.is_file():
+            raise _Unusable("not a regular file")
+        size = path.stat().st_size
+        if size == 0:
+            raise _Unusable("empty file")
+        if size > MAX_CELL_BYTES:
+            raise _Unusable(f"{size} bytes, more than a cell file can hold")
+        try:
+            data = json.loads(path.read_bytes().decode("utf-8"), parse_constant=_reject_constant)
+        except UnicodeDecodeError:
+            raise _Unusable("not UTF-8 text") from None
+        except ValueError as exc:       # JSONDecodeError, NaN/Infinity
+            raise _Unusable(f"not valid JSON: {exc}") from None
+        if not isinstance(data, dict) or not isinstance(data.get("key"), dict) \
+                or "result" not in data:
+            raise _Unusable("not a cell file (expected an object with 'key' and 'result')")
+        if data["key"] != key:
+            return "stale", None, "written for another configuration"
+        try:
+            check_cell_result(data["result"], cell, key)
+        except ValueError as exc:
+            raise _Unusable(str(exc)) from None
+        return "ok", data["result"], ""
+    except _Unusable as exc:
+        return "corrupt", None, str(exc)
+    except OSError as exc:
+        return "corrupt", None, f"unreadable: {exc.strerror or exc}"
+
+
+def _set_aside(path: Path) -> Path:
+    n = 1
+    while True:
+        aside = path.with_name(f"{path.name}.corrupt-{n}")
+        if not aside.exists() and not aside.is_symlink():
+            os.replace(path, aside)
+            return aside
+        n += 1
+
+
+def _cached(cell_dir: Path, cell, key: dict, echo) -> dict | None:
+    """The valid cached result of ``cell`` for ``key``, or None; unusable files are reported
+    (one line each) and moved aside so they are recomputed."""
+    for path in (cell_path(cell_dir, cell, key["episodes"], key["seed"]), legacy_cell_path(cell_dir, cell)):
+        status, result, why = read_cell(path, cell, key)
+        if status == "ok":
+            return result
+        if status == "corrupt":
+            why = why if len(why) <= 160 else why[:157] + "..."
+            aside = _set_aside(path)
+            echo(f"  warning: cell file {path} is unusable ({why}); moved it to {aside.name}, "
+                 f"recomputing")
+    return None
+
+
+def _remove_temps(folder: Path) -> None:
+    """Remove the temporary files a killed run left in ``folder`` (we hold its lock)."""
+    if not folder.is_dir():
+        return
+    for p in folder.iterdir():
+        if _TEMP_RE.match(p.name) and p.is_file() and not p.is_symlink():
+            try:
+                p.unlink()
+            except OSError:
+                pass
+
+
+# ------------------------------------------------------------------ tables
+def _select(table: Table, only) -> list[int]:
+    if only is None:
+        return list(range(len(table.cells)))
+    if isinstance(only, str):
+        only = [only]
+    try:
+        only = list(only)
+    except TypeError:
+        raise InvalidParameterError(f"only must be a list of strings, got {only!r}") from None
+    if not only or any(not isinstance(o, str) or not o.strip() for o in only):
+        raise InvalidParameterError(f"only must be a non-empty list of non-empty strings, got {only!r}")
+    chosen = [i for i, c in enumerate(table.cells)
+              if any(o in f"{c.env} {c.controller} {c.label}" for o in only)]
+    if not chosen:
+        envs = sorted({c.env for c in table.cells})
+        ctrls = sorted({c.controller for c in table.cells})
+        labels = list(dict.fromkeys(c.label for c in table.cells))
+        raise InvalidParameterError(
+            f"only {only!r} matches no cell of {table.name} (a cell is selected when one of the "
+            f"strings occurs in 'ENV CONTROLLER LABEL'); envs: {', '.join(envs)}; controllers: "
+            f"{', '.join(ctrls)}; labels: {', '.join(labels)}")
+    return chosen
+
+
+def _check_table_args(table: Table, episodes, workers, seed) -> tuple[int, int, int]:
+    episodes = table.episodes if episodes is None else validate.count("episodes", episodes)
+    return episodes, validate.count("workers", workers), validate.seed(seed)
+
+
+def _check_out(out) -> Path:
+    if not isinstance(out, (str, os.PathLike)) or str(out) == "":
+        raise InvalidParameterError(f"out must be a folder path, got {out!r}")
+    return check_output_dir(out, what="output folder")
+
+
+def _is_complete_table(path: Path, name: str) -> bool:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return (isinstance(data, dict) and data.get("name") == name and isinstance(data.get("rows"), list)
+            and not data.get("missing"))
+
+
 def run_table(table: Table, out: Path, *, episodes: int | None = None, workers: int = 1,
               seed: int = 0, only: list[str] | None = None, echo=print) -> dict:
-    """Evaluate every cell (or those whose label/env/controller contains an ``only`` string).
+    """Evaluate every cell (or those whose label/env/controller contains an ``only`` string)
+    and write ``<out>/<table>.json`` and ``.md``; returns the table dictionary.
 
-    Each finished cell is saved under ``out/<table>/cells/``; a rerun with the same episodes,
-    seed, options and `fingerprint` (problem parameters, checkpoint, version) reuses it, so an
-    interrupted reproduction resumes where it stopped.  A code change that alters behaviour
-    without changing those needs the stale cells deleted by hand."""
+    ``episodes`` (None: the table's, else an integer >= 1), ``workers`` (>= 1), ``seed``,
+    ``only`` and ``out`` are checked before any work.  Each finished cell is saved under
+    ``out/<table>/cells/``; a rerun with the same episodes, seed, options and `fingerprint`
+    (problem parameters, checkpoint, version) reuses it, so an interrupted reproduction resumes
+    where it stopped.  The table is rebuilt from every valid cached cell of this configuration,
+    so a ``only`` run never drops the other cells; cells without a result are listed under
+    ``"missing"``.  A code change that alters behaviour without changing the fingerprint needs
+    the stale cells deleted by hand."""
     from ..evaluate import evaluate
 
-    episodes = episodes or table.episodes
-    cell_dir = out / table.name / "cells"
-    cell_dir.mkdir(parents=True, exist_ok=True)
-    rows = []
-    for cell in table.cells:
-        if only and not any(o in f"{cell.env} {cell.controller} {cell.label}" for o in only):
-            continue
-        key = {"episodes": episodes, "seed": seed, "options": cell.options,
-               "env_overrides": cell.env_overrides, "controller": cell.controller,
-               "fingerprint": fingerprint(cell)}
-        path = cell_dir / f"{_slug(cell)}.json"
-        cached = json.loads(path.read_text()) if path.exists() else None
-        if cached is not None and cached.get("key") == json.loads(json.dumps(key)):
-            js = cached["result"]
-            echo(f"  {cell.env:<10} {cell.label:<20} (cached) reach={js['reach']:.2f} "
-                 f"avoid={js['avoid']:.2f} success={js['success']:.2f}")
+    episodes, workers, seed = _check_table_args(table, episodes, workers, seed)
+    chosen = _select(table, only)
+    slugs = [_slug(c) for c in table.cells]
+    if len(set(slugs)) != len(slugs):
+        dup = sorted({s for s in slugs if slugs.count(s) > 1})
+        raise InvalidParameterError(f"table {table.name}: cells share the file name(s) {dup}")
+    out = _check_out(out)
+    table_dir, cell_dir = out / table.name, out / table.name / "cells"
+    json_path, md_path = out / f"{table.name}.json", out / f"{table.name}.md"
+    partial_json, partial_md = out / f"{table.name}.partial.json", out / f"{table.name}.partial.md"
+    for p in (json_path, md_path, partial_json, partial_md):
+        check_output_path(p, what="table file")
+    for d in (table_dir, cell_dir):
+        check_output_dir(d, what="cell folder")
+
+    with FolderLock(out):
+        for d in (out, table_dir, cell_dir):
+            _remove_temps(d)
+        cell_dir.mkdir(parents=True, exist_ok=True)
+        keys = [cell_key(c, episodes, seed) for c in table.cells]
+        results: dict[int, dict] = {}
+        for i in chosen:
+            cell, key = table.cells[i], keys[i]
+            js = _cached(cell_dir, cell, key, echo)
+            if js is not None:
+                echo(f"  {cell.env:<10} {cell.label:<20} (cached) reach={js['reach']:.2f} "
+                     f"avoid={js['avoid']:.2f} success={js['success']:.2f}")
+            else:
+                res = evaluate(cell.env, cell.controller, episodes=episodes, seed=seed, workers=workers,
+                               options=cell.options, env_overrides=cell.env_overrides, progress=True)
+                js = json.loads(json.dumps(res.to_json(), default=str))
+                try:
+                    check_cell_result(js, cell, key)
+                except ValueError as exc:               # pragma: no cover - a bug, not an input
+                    raise BeliefCertError(f"cell {cell.env}/{cell.label}: the evaluation gave an "
+                                          f"invalid result ({exc}); not cached") from None
+                atomic_write_json(cell_path(cell_dir, cell, episodes, seed), {"key": key, "result": js})
+                echo(f"  {cell.env:<10} {cell.label:<20} reach={res.reach:.2f} avoid={res.avoid:.2f} "
+                     f"success={res.success:.2f}")
+            results[i] = js
+        for i, cell in enumerate(table.cells):        # the cells this run did not touch
+            if i not in results:
+                js = _cached(cell_dir, cell, keys[i], echo)
+                if js is not None:
+                    results[i] = js
+
+        rows, missing = [], []
+        for i, cell in enumerate(table.cells):
+            js = results.get(i)
+            if js is None:
+                missing.append({"env": cell.env, "label": cell.label, "controller": cell.controller})
+                continue
+            rows.append({"env": cell.env, "label": cell.label, "controller": cell.controller,
+                         "options": js["options"], "reach": js["reach"], "avoid": js["avoid"],
+                         "success": js["success"], "path_length_mean": js["path_length_mean"],
+                         "path_length_std": js["path_length_std"], "n_infeasible": js["n_infeasible"],
+                         "paper": table.paper.get((cell.env, cell.label))})
+        result = {"name": table.name, "title": table.title, "episodes": episodes, "seed": seed,
+                  "rows": rows}
+        if missing:
+            result["missing"] = missing
+        md = markdown(result, table)
+        text = json.dumps(result, indent=1, default=str, allow_nan=False)
+        if missing and _is_complete_table(json_path, table.name):
+            atomic_write_text(partial_json, text)
+            atomic_write_text(partial_md, md)
+            echo(f"  table incomplete ({len(missing)} of {len(table.cells)} cells not computed for "
+                 f"{episodes} episodes, seed {seed}): kept the complete {json_path.name}, wrote "
+                 f"{partial_json.name} and {partial_md.name}")
         else:
-            res = evaluate(cell.env, cell.controller, episodes=episodes, seed=seed, workers=workers,
-                           options=cell.options, env_overrides=cell.env_overrides, progress=True)
-            js = res.to_json()
-            path.write_text(json.dumps({"key": key, "result": js}, default=str))
-            echo(f"  {cell.env:<10} {cell.label:<20} reach={res.reach:.2f} avoid={res.avoid:.2f} "
-                 f"success={res.success:.2f}")
-        rows.append({"env": cell.env, "label": cell.label, "controller": cell.controller,
-                     "options": js["options"], "reach": js["reach"], "avoid": js["avoid"],
-                     "success": js["success"], "path_length_mean": js["path_length_mean"],
-                     "path_length_std": js["path_length_std"], "n_infeasible": js["n_infeasible"],
-                     "paper": table.paper.get((cell.env, cell.label))})
-    result = {"name": table.name, "title": table.title, "episodes": episodes, "seed": seed, "rows": rows}
-    out.mkdir(parents=True, exist_ok=True)
-    (out / f"{table.name}.json").write_text(json.dumps(result, indent=1, default=str))
-    (out / f"{table.name}.md").write_text(markdown(result))
+            atomic_write_text(json_path, text)
+            atomic_write_text(md_path, md)
+            for p in (partial_json, partial_md):
+                if p.is_file():
+                    p.unlink()
     return result
 
 
-def markdown(result: dict) -> str:
-    lines = [f"**{result['title']}** ({result['episodes']} episodes, seed {result['seed']})", "",
-             "| env | controller | reach | avoid | success | path length (successful) | paper (reach / avoid / SR or PL) |",
-             "|---|---|---|---|---|---|---|"]
-    for r in result["rows"]:
+def markdown(result: dict, table: Table | None = None) -> str:
+    """The table as Markdown; cells listed under ``result["missing"]`` appear as "not
+    computed" rows (in the order of ``table``'s cells when it is given, else at the end)."""
+    missing = result.get("missing") or []
+    lines = [f"**{result['title']}** ({result['episodes']} episodes, seed {result['seed']})", ""]
+    if missing:
+        total = len(result["rows"]) + len(missing)
+        lines += [f"_Incomplete: {len(missing)} of {total} cells not computed yet._", ""]
+    lines += ["| env | controller | reach | avoid | success | path length (successful) | paper (reach / avoid / SR or PL) |",
+              "|---|---|---|---|---|---|---|"]
+    entries = [(r["env"], r["label"], r) for r in result["rows"]] + \
+              [(m["env"], m["label"], None) for m in missing]
+    if table is not None:
+        order = {(c.env, c.label): i for i, c in enumerate(table.cells)}
+        entries.sort(key=lambda e: order.get((e[0], e[1]), len(order)))
+    for env, label, r in entries:
+        if r is None:
+            paper = table.paper.get((env, label)) if table is not None else None
+            paper = "-" if paper is None else " / ".join(_fmt(v) for v in paper)
+            lines.append(f"| {env} | {label} | not computed | | | | {paper} |")
+            continue
         pl = "-" if r["path_length_mean"] is None else f"{r['path_length_mean']:.2f} +- {r['path_length_std']:.2f}"
         paper = "-" if r["paper"] is None else " / ".join(_fmt(v) for v in r["paper"])
         lines.append(f"| {r['env']} | {r['label']} | {_fmt(r['reach'])} | {_fmt(r['avoid'])} | "
@@ -102,27 +419,57 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+# ------------------------------------------------------------------ figures
+def _json_safe(obj):
+    """NaN/inf -> None, so the figure JSON is strict JSON."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
 def run_figure(fig: Figure, out: Path, echo=print) -> dict:
+    """Simulate the figure's episode and write ``<out>/<name>.png``, ``.gif`` and ``.json``
+    (paths checked before the simulation; the folder locked while it runs)."""
     from .. import problems
     from ..plots import animate_episode, plot_episode
     from ..sim import simulate
 
-    problem = problems.make(fig.env, **fig.env_overrides)
-    traj = simulate(problem, fig.controller, seed=fig.seed, controller_options=fig.options,
-                    record_particles=300)
-    out.mkdir(parents=True, exist_ok=True)
-    plot_episode(traj, str(out / f"{fig.name}.png"))
-    animate_episode(traj, str(out / f"{fig.name}.gif"))
-    (out / f"{fig.name}.json").write_text(json.dumps(traj.to_json(), default=str))
+    out = _check_out(out)
+    targets = [out / f"{fig.name}{ext}" for ext in (".png", ".gif", ".json")]
+    for p in targets:
+        check_output_path(p, what="figure file")
+    with FolderLock(out):
+        _remove_temps(out)
+        problem = problems.make(fig.env, **fig.env_overrides)
+        traj = simulate(problem, fig.controller, seed=fig.seed, controller_options=fig.options,
+                        record_particles=300)
+        plot_episode(traj, str(targets[0]))
+        animate_episode(traj, str(targets[1]))
+        js = json.loads(json.dumps(traj.to_json(), default=str))
+        atomic_write_json(targets[2], _json_safe(js))
     echo(f"  wrote {out / fig.name}.png/.gif/.json: {traj.metrics}")
-    return traj.to_json()
+    return js
 
 
-def reproduce(name: str, out: str = "out/reproduce", **kw) -> dict:
-    """Run the named table or figure; returns its result dictionary."""
-    path = Path(out)
+def reproduce(name: str, out: str = "out/reproduce", *, episodes: int | None = None,
+              workers: int = 1, seed: int = 0, only: list[str] | None = None, echo=print) -> dict:
+    """Run the named table or figure into the folder ``out``; returns its result dictionary.
+
+    Everything is checked before the work (see `run_table`): an unknown name raises
+    `UnknownNameError`, a bad count, seed, ``only`` or output folder `InvalidParameterError`,
+    a folder in use by another run `beliefcert.io.FolderLockedError`.  ``episodes`` and
+    ``only`` apply to tables; a figure is one fixed episode and refuses them."""
     if name in TABLES:
-        return run_table(TABLES[name], path, **kw)
+        return run_table(TABLES[name], out, episodes=episodes, workers=workers, seed=seed,
+                         only=only, echo=echo)
     if name in FIGURES:
-        return run_figure(FIGURES[name], path, echo=kw.get("echo", print))
+        if episodes is not None or only is not None:
+            raise InvalidParameterError(
+                f"{name} is a figure (one episode, seed {FIGURES[name].seed}); episodes and only "
+                f"apply to tables ({', '.join(sorted(TABLES))})")
+        return run_figure(FIGURES[name], out, echo=echo)
     raise UnknownNameError("experiment", name, sorted(TABLES) + sorted(FIGURES))
