@@ -110,6 +110,7 @@ CORRUPTIONS = {
     "inconsistent-rate": _tampered_rate,
     "wrong-type-in-episode": _episode_flag_is_string,
     "foreign-seed": _foreign_seed,
+    "nested-too-deeply": lambda t: "[" * 100_000 + "]" * 100_000,
 }
 
 
@@ -374,6 +375,13 @@ def test_a_held_lock_refuses_the_api_too(tmp_path):
         holder.stdin.close()
         holder.wait(timeout=60)
     run_table(TINY, tmp_path, only=["BCBF"], echo=lambda s: None)   # free again
+
+
+def test_a_lock_file_that_cannot_be_opened_is_a_clear_error(tmp_path, monkeypatch):
+    monkeypatch.setattr(_module("beliefcert.evaluate"), "evaluate", _no_work)
+    (tmp_path / ".lock").mkdir()
+    with pytest.raises(InvalidParameterError, match="cannot lock"):
+        run_table(TINY, tmp_path)
 
 
 def test_leftover_temporary_files_are_removed(reference, fresh):

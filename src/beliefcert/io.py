@@ -139,8 +139,12 @@ class FolderLock:
     def __enter__(self) -> "FolderLock":
         import fcntl
 
-        self.folder.mkdir(parents=True, exist_ok=True)
-        fh = open(self.folder / ".lock", "a+")
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            fh = open(self.folder / ".lock", "a+")
+        except OSError as exc:
+            raise InvalidParameterError(
+                f"cannot lock {str(self.folder)!r}: {exc.strerror or exc}") from None
         try:
             fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:

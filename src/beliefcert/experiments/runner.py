@@ -200,6 +200,8 @@ def read_cell(path: Path, cell, key: dict) -> tuple[str, dict | None, str]:
             raise _Unusable("not UTF-8 text") from None
         except ValueError as exc:       # JSONDecodeError, NaN/Infinity
             raise _Unusable(f"not valid JSON: {exc}") from None
+        except RecursionError:
+            raise _Unusable("JSON nested too deeply") from None
         if not isinstance(data, dict) or not isinstance(data.get("key"), dict) \
                 or "result" not in data:
             raise _Unusable("not a cell file (expected an object with 'key' and 'result')")
