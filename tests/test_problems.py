@@ -53,7 +53,7 @@ def test_make_validates_overrides():
         problems.make("lightdark", not_a_field=1)
     with pytest.raises(InvalidParameterError, match="delta_l"):
         problems.make("lightdark", delta_l=1.5)
-    with pytest.raises(InvalidParameterError, match="positive"):
+    with pytest.raises(InvalidParameterError, match=r"antenna: dt must be a finite number > 0, got -0.1"):
         problems.make("antenna", dt=-0.1)
     with pytest.raises(UnknownNameError, match="valid: antenna"):
         problems.make("nope")

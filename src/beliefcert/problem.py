@@ -19,11 +19,13 @@ Conventions
 from __future__ import annotations
 
 import math
-from dataclasses import fields, is_dataclass, replace
-from typing import Any, Protocol, runtime_checkable
+import re
+from dataclasses import dataclass, field, fields, is_dataclass, replace
+from typing import Any, Callable, Protocol, runtime_checkable
 
 import numpy as np
 
+from . import validate
 from .errors import InvalidParameterError, ProblemDefinitionError
 
 
@@ -100,69 +102,377 @@ def clip_input(problem: ReachAvoidProblem, u) -> np.ndarray:
     return np.clip(np.asarray(u, dtype=float).reshape(problem.m), problem.u_low, problem.u_high)
 
 
+# --------------------------------------------------------------------------- declared parameters
+#: sanity bound on the magnitude of every real problem parameter: keeps squares of states and
+#: products of gains far from float overflow (1e9 m, 1e9 s, ...); a larger value is refused
+MAX_MAGNITUDE = 1e9
+#: the most fine steps an episode may have (horizon / dt): the simulator stores the true path
+MAX_STEPS = 10_000_000
+#: the most particles a problem may ask for by default (a sanity bound, 8 GB per coordinate)
+MAX_PARTICLES = 100_000_000
+_NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,63}")
+
+
+@dataclass(frozen=True)
+class Param:
+    """The documented valid values of one problem field (kept in the dataclass field's metadata).
+
+    ``kind``: ``"real"`` (a finite float in [lo, hi], open ends as flagged, ``|v| <=``
+    `MAX_MAGNITUDE`; ``inf_ok`` also admits +inf, ``nan_ok`` admits NaN as a documented
+    sentinel), ``"int"``, ``"text"`` (matching ``pattern`` or one of ``choices``),
+    ``"array"`` (finite, of ``shape`` whose entries may name the dimensions ``"n"``, ``"m"``,
+    ``"L"`` = len(loc_dims)), ``"fixed"`` (structural: part of the environment's definition,
+    an override must equal the class's value), ``"derived"`` (computed in ``__post_init__``
+    from the primary fields ``source``; not an ``__init__`` argument, overrides are refused
+    naming ``source``), ``"identity"`` (the environment's name: set on construction, not by an
+    override).
+    """
+
+    kind: str
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    nan_ok: bool = False
+    inf_ok: bool = False
+    shape: tuple = ()
+    source: tuple = ()
+    choices: tuple | None = None
+    pattern: str | None = None
+
+    def describe(self) -> str:
+        """The valid values in words (what `beliefcert list` and the error messages show)."""
+        if self.kind == "derived":
+            return f"derived from {', '.join(self.source)} (set those instead)"
+        if self.kind == "fixed":
+            return "fixed by the environment"
+        if self.kind == "text":
+            return ("one of " + ", ".join(self.choices)) if self.choices else "a name [A-Za-z0-9_.+-]"
+        if self.kind == "array":
+            return f"finite array of shape ({', '.join(map(str, self.shape))})"
+        if self.kind == "identity":
+            return "the environment's name (set on construction)"
+        what = "an integer" if self.kind == "int" else "a finite number"
+        text = validate._range_text(self.lo, self.hi, self.lo_open, self.hi_open, what)
+        if self.inf_ok:
+            text += " or inf"
+        if self.nan_ok:
+            text += " or nan"
+        return text
+
+
+def real_param(default: float, lo: float | None = None, hi: float | None = None, *,
+               lo_open: bool = False, hi_open: bool = False, nan_ok: bool = False,
+               inf_ok: bool = False):
+    """A real problem parameter with its documented range (a dataclass ``field``)."""
+    return field(default=default, metadata={"param": Param(
+        "real", lo, hi, lo_open, hi_open, nan_ok=nan_ok, inf_ok=inf_ok)})
+
+
+def positive(default: float, hi: float | None = None):
+    """A real parameter > 0."""
+    return real_param(default, 0.0, hi, lo_open=True)
+
+
+def nonnegative(default: float, hi: float | None = None, *, inf_ok: bool = False):
+    """A real parameter >= 0."""
+    return real_param(default, 0.0, hi, inf_ok=inf_ok)
+
+
+def probability(default: float, *, closed_low: bool = False):
+    """A risk or probability in (0, 1) (or [0, 1) with ``closed_low``)."""
+    return real_param(default, 0.0, 1.0, lo_open=not closed_low, hi_open=True)
+
+
+def int_param(default: int, lo: int | None = None, hi: int | None = None):
+    """An integer parameter in [lo, hi]."""
+    return field(default=default, metadata={"param": Param("int", lo, hi)})
+
+
+def text_param(default: str, choices: tuple | None = None):
+    """A string parameter: one of ``choices``, or a plain name (letters, digits, ``_.+-``)."""
+    return field(default=default, metadata={"param": Param("text", choices=choices)})
+
+
+def identity(default: str):
+    """The environment's name: a plain name given on construction, refused as an override
+    (it selects the shipped BCLF checkpoint and the planners' settings)."""
+    return field(default=default, metadata={"param": Param("identity")})
+
+
+def fixed(default):
+    """A structural constant of the environment (its dimensions n, m, the localisation
+    coordinates): the dynamics are written for this value, so no other value is accepted."""
+    return field(default=default, metadata={"param": Param("fixed")})
+
+
+def array_param(factory, shape: tuple):
+    """An overridable finite array field of the given shape (entries "n", "m", "L" resolve
+    to the dimensions and len(loc_dims))."""
+    return field(default_factory=factory, metadata={"param": Param("array", shape=tuple(shape))})
+
+
+def derived(factory, *source: str):
+    """A field computed in ``__post_init__`` from the primary fields ``source``.
+
+    It is not an ``__init__`` argument (so `dataclasses.replace` recomputes it from the new
+    primary values) and `with_overrides` refuses it, naming ``source``."""
+    return field(default_factory=factory, init=False,
+                 metadata={"param": Param("derived", source=tuple(source))})
+
+
+def parameter_table(problem) -> dict[str, Param]:
+    """Field name -> `Param` of a dataclass problem (fields without a declaration omitted)."""
+    if not is_dataclass(problem):
+        return {}
+    return {f.name: f.metadata["param"] for f in fields(problem) if "param" in f.metadata}
+
+
+def _dims(problem, shape: tuple) -> tuple:
+    env = {"n": int(problem.n), "m": int(problem.m), "L": len(problem.loc_dims)}
+    return tuple(env[s] if isinstance(s, str) else int(s) for s in shape)
+
+
+def clean_value(problem, key: str, spec: Param, value):
+    """``value`` converted to the field's type and checked against ``spec`` (else
+    `InvalidParameterError` naming the environment, the field, the value and the range)."""
+    label = f"{problem.name}: {key}"
+    kind = spec.kind
+    if kind == "real":
+        if spec.nan_ok or spec.inf_ok:
+            try:
+                f = float(value) if not isinstance(value, bool) else None
+            except (TypeError, ValueError):
+                f = None
+            if f is not None and ((spec.nan_ok and math.isnan(f)) or (spec.inf_ok and f == math.inf)):
+                return f
+        v = validate.real(label, value, lo=spec.lo, hi=spec.hi, lo_open=spec.lo_open,
+                          hi_open=spec.hi_open)
+        if abs(v) > MAX_MAGNITUDE:
+            raise InvalidParameterError(
+                f"{label} must be {spec.describe()} with |{key}| <= {MAX_MAGNITUDE:g}, got {value!r}")
+        return v
+    if kind == "int":
+        return validate.integer(label, value, lo=spec.lo, hi=spec.hi)
+    if kind in ("text", "identity"):
+        if not isinstance(value, str):
+            raise InvalidParameterError(f"{label} must be {spec.describe()}, got {value!r}")
+        v = value.strip()
+        if spec.choices is not None:
+            if v not in spec.choices:
+                raise InvalidParameterError(f"{label} must be {spec.describe()}, got {value!r}")
+        elif not _NAME_RE.fullmatch(v):
+            raise InvalidParameterError(
+                f"{label} must be a name of letters, digits and _.+- (at most 64), got {value!r}")
+        return v
+    if kind == "array":
+        a = validate.finite_array(label, value, _dims(problem, spec.shape))
+        if np.abs(a).max(initial=0.0) > MAX_MAGNITUDE:
+            raise InvalidParameterError(f"{label} entries must satisfy |v| <= {MAX_MAGNITUDE:g}, got {value!r}")
+        a = np.array(a, dtype=float)
+        a.setflags(write=False)
+        return a
+    return value
+
+
+def init_parameters(problem) -> None:
+    """Check (and normalise) every declared field of a dataclass problem; its ``__post_init__``
+    calls this first, so that direct construction (``Antenna(speed=nan)``) is checked too.
+
+    Real and integer fields are converted (``"0.5"`` -> 0.5; a valid float or int keeps its
+    exact value), fixed fields must equal the class's value.  The class then derives its
+    derived fields and calls `finish_parameters`."""
+    for f in fields(problem):
+        spec = f.metadata.get("param")
+        if spec is None or spec.kind == "derived":
+            continue
+        value = getattr(problem, f.name)
+        if spec.kind == "fixed":
+            if not _same(value, f.default):
+                raise InvalidParameterError(
+                    f"{problem.name}: {f.name} is fixed by the environment at {f.default!r}, got {value!r}")
+            continue
+        clean = clean_value(problem, f.name, spec, value)
+        if clean is not value:
+            object.__setattr__(problem, f.name, clean)
+
+
+def finish_parameters(problem, relations: Callable[[], None] | None = None) -> None:
+    """After ``__post_init__`` derived its fields: the class's cross-field rules, then the
+    common ones of `validate_parameters`."""
+    if relations is not None:
+        relations()
+    validate_parameters(problem)
+
+
+def _same(a, b) -> bool:
+    return type(a) is type(b) and isinstance(a, (int, str, tuple)) and a == b
+
+
+def require(problem, ok: bool, field_name: str, value, rule: str) -> None:
+    """Raise `InvalidParameterError` naming the environment and field unless ``ok``."""
+    if not ok:
+        raise InvalidParameterError(f"{problem.name}: {field_name} must be {rule}, got {value!r}")
+
+
 # --------------------------------------------------------------------------- overrides
 def with_overrides(problem: Any, **overrides: Any):
     """A copy of a dataclass problem with validated field overrides.
 
-    Unknown field names raise `InvalidParameterError` listing the valid ones; numbers are
-    converted to the field's current type; the result must still pass basic validation.
+    Unknown field names raise `InvalidParameterError` listing the valid ones.  Declared fields
+    (`Param` in the field metadata) are converted and checked against their documented range
+    (`clean_value`); derived fields are refused naming the primary fields to set instead;
+    fixed fields (dimensions, localisation coordinates) and the name are refused unless
+    unchanged.  Undeclared fields of a user's dataclass are converted to the current value's
+    type and must be finite.  The copy is built by `dataclasses.replace`, so its
+    ``__post_init__`` re-derives the derived fields and checks the cross-field rules; then
+    `validate_parameters` runs on it.
     """
     if not overrides:
         return problem
     if not is_dataclass(problem):
         raise InvalidParameterError("overrides need a dataclass problem")
-    valid = {f.name: f for f in fields(problem)}
+    name = getattr(problem, "name", type(problem).__name__)
+    table = parameter_table(problem)
+    settable = {f.name: f for f in fields(problem)
+                if f.init and table.get(f.name, Param("real")).kind not in ("derived", "identity")}
     clean = {}
     for key, value in overrides.items():
-        if key not in valid:
+        spec = table.get(key)
+        if spec is not None and spec.kind == "derived":
             raise InvalidParameterError(
-                f"{problem.name}: unknown parameter {key!r}; valid: {', '.join(sorted(valid))}")
+                f"{name}: {key} is derived from {', '.join(spec.source)} and cannot be overridden "
+                f"(got {value!r}); set {' / '.join(spec.source)} instead")
+        if spec is not None and spec.kind == "identity":
+            raise InvalidParameterError(
+                f"{name}: the name is the environment's identity (it selects the shipped BCLF and "
+                f"the planners' settings) and cannot be overridden (got {value!r}); construct the "
+                f"class with name=... or register() a new environment instead")
+        if key not in settable:
+            raise InvalidParameterError(
+                f"{name}: unknown parameter {key!r}; valid: {', '.join(sorted(settable))}")
         cur = getattr(problem, key)
-        try:
-            if isinstance(cur, bool):
-                value = bool(value)
-            elif isinstance(cur, int):
-                if float(value) != int(float(value)):
-                    raise ValueError
-                value = int(float(value))
-            elif isinstance(cur, float):
-                value = float(value)
-            elif isinstance(cur, np.ndarray):
-                value = np.asarray(value, dtype=float).reshape(cur.shape)
-        except (TypeError, ValueError) as exc:
-            raise InvalidParameterError(
-                f"{problem.name}: parameter {key!r} needs a value like {cur!r}, got {value!r}") from exc
-        clean[key] = value
+        if spec is not None and spec.kind == "fixed":
+            if not _override_equal(cur, value):
+                raise InvalidParameterError(
+                    f"{name}: {key} is fixed by the environment at {cur!r} and cannot be "
+                    f"overridden (got {value!r})")
+            continue
+        if spec is not None:
+            clean[key] = clean_value(problem, key, spec, value)
+        else:
+            clean[key] = _legacy_value(name, key, cur, value)
     new = replace(problem, **clean)
     validate_parameters(new)
     return new
 
 
+def _override_equal(cur, value) -> bool:
+    if isinstance(cur, tuple):
+        try:
+            return tuple(int(v) for v in value) == cur
+        except (TypeError, ValueError):
+            return False
+    try:
+        return validate.integer("value", value) == cur if isinstance(cur, int) else value == cur
+    except InvalidParameterError:
+        return False
+
+
+def _legacy_value(name: str, key: str, cur, value):
+    """An override of an undeclared field (a user's dataclass problem): the current type."""
+    label = f"{name}: {key}"
+    try:
+        if isinstance(cur, bool):
+            if not isinstance(value, (bool, np.bool_, int, str)):
+                raise ValueError
+            if isinstance(value, str):
+                v = value.strip().lower()
+                if v not in ("0", "1", "true", "false"):
+                    raise ValueError
+                return v in ("1", "true")
+            return bool(value)
+        if isinstance(cur, int):
+            return validate.integer(label, value)
+        if isinstance(cur, float):
+            return validate.real(label, value)
+        if isinstance(cur, np.ndarray):
+            return validate.finite_array(label, value, cur.shape)
+        if isinstance(cur, str) and not isinstance(value, str):
+            raise ValueError
+    except (TypeError, ValueError) as exc:
+        if isinstance(exc, InvalidParameterError):
+            raise
+        raise InvalidParameterError(
+            f"{label} needs a value like {cur!r}, got {value!r}") from exc
+    return value
+
+
 def validate_parameters(problem: ReachAvoidProblem) -> None:
-    """Cheap range checks of the common attributes; raises `InvalidParameterError`."""
-    name = problem.name
+    """The cross-field rules every problem obeys; raises `InvalidParameterError`.
+
+    dt, meas_period, ig_period, horizon and eps finite and > 0; meas_period and ig_period
+    whole multiples of dt; at most `MAX_STEPS` fine steps per episode; delta_l and
+    delta_a_bar in (0, 1); n_particles an integer with N >= (1 - delta)/delta for both risks
+    (Lemma 1, else no conformal statement is finite) and <= `MAX_PARTICLES`; u_low <= u_high
+    of shape (m,); bounds (n, 2) with lower < upper; goal_center of shape (len(loc_dims),);
+    loc_dims distinct coordinates in range(n); ig_actions (K, m) inside the input box; every
+    array finite.
+    """
+    from .conformal import min_samples
+
+    name = getattr(problem, "name", type(problem).__name__)
+
+    def label(attr: str) -> str:
+        return f"{name}: {attr}"
 
     def bad(msg: str) -> None:
         raise InvalidParameterError(f"{name}: {msg}")
 
+    n = validate.integer(label("n"), problem.n, lo=1)
+    m = validate.integer(label("m"), problem.m, lo=1)
     for attr in ("dt", "meas_period", "ig_period", "horizon", "eps"):
-        v = getattr(problem, attr)
-        if not (np.isfinite(v) and v > 0):
-            bad(f"{attr} must be a positive finite number, got {v!r}")
+        validate.real(label(attr), getattr(problem, attr), lo=0.0, lo_open=True)
     if problem.meas_period < problem.dt - 1e-12:
         bad(f"meas_period ({problem.meas_period}) must be >= dt ({problem.dt})")
+    rate_steps(problem.meas_period, problem.dt, f"{name}: meas_period")
+    rate_steps(problem.ig_period, problem.dt, f"{name}: ig_period")
+    if problem.horizon / problem.dt > MAX_STEPS:
+        bad(f"horizon / dt = {problem.horizon / problem.dt:.3g} fine steps; at most {MAX_STEPS} "
+            f"are allowed (horizon {problem.horizon!r}, dt {problem.dt!r})")
     for attr in ("delta_l", "delta_a_bar"):
-        v = getattr(problem, attr)
-        if not (0.0 < v < 1.0):
-            bad(f"{attr} must lie in (0, 1), got {v!r}")
-    if int(problem.n_particles) < 1:
-        bad(f"n_particles must be >= 1, got {problem.n_particles!r}")
-    if np.any(problem.u_low > problem.u_high):
-        bad("u_low must be <= u_high")
+        validate.real(label(attr), getattr(problem, attr), lo=0.0, hi=1.0, lo_open=True, hi_open=True)
+    need = max(min_samples(problem.delta_l), min_samples(problem.delta_a_bar))
+    validate.integer(label("n_particles") + f" (Lemma 1 with delta_l={problem.delta_l:g}, "
+                     f"delta_a_bar={problem.delta_a_bar:g})", problem.n_particles,
+                     lo=need, hi=MAX_PARTICLES)
+    lo = validate.finite_array(label("u_low"), problem.u_low)
+    hi = validate.finite_array(label("u_high"), problem.u_high)
+    if lo.shape != (m,) or hi.shape != (m,):
+        bad(f"u_low and u_high must have shape ({m},), got {lo.shape} and {hi.shape}")
+    if np.any(lo > hi):
+        bad(f"u_low must be <= u_high, got {lo.tolist()} and {hi.tolist()}")
+    b = validate.finite_array(label("bounds"), problem.bounds)
+    if b.shape != (n, 2) or not np.all(b[:, 0] < b[:, 1]):
+        bad(f"bounds must be (n, 2) = ({n}, 2) with lower < upper, got {b.tolist()}")
+    loc = tuple(problem.loc_dims)
+    if (len(loc) < 1 or len(set(loc)) != len(loc)
+            or not all(isinstance(d, (int, np.integer)) and 0 <= d < n for d in loc)):
+        bad(f"loc_dims must be distinct coordinates in range({n}), got {problem.loc_dims!r}")
+    gc = validate.finite_array(label("goal_center"), problem.goal_center)
+    if gc.shape != (len(loc),):
+        bad(f"goal_center must have shape ({len(loc)},) (one entry per loc_dim), got {gc.shape}")
+    acts = validate.finite_array(label("ig_actions"), problem.ig_actions)
+    if acts.ndim != 2 or acts.shape[0] < 1 or acts.shape[1] != m:
+        bad(f"ig_actions must have shape (K, {m}) with K >= 1, got {acts.shape}")
+    if np.any(acts < lo - 1e-9) or np.any(acts > hi + 1e-9):
+        bad("ig_actions must lie inside the input box [u_low, u_high]")
 
 
 def rate_steps(period: float, dt: float, what: str) -> int:
     """Number of fine steps in a period; the period must be a whole multiple of dt."""
+    if not (math.isfinite(period) and math.isfinite(dt) and period > 0 and dt > 0):
+        raise InvalidParameterError(f"{what} ({period}) and dt ({dt}) must be finite and > 0")
     k = round(period / dt)
     if k < 1 or abs(k * dt - period) > 1e-9 * max(1.0, period):
         raise InvalidParameterError(f"{what} ({period}) must be a whole multiple of dt ({dt})")

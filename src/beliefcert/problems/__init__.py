@@ -27,8 +27,13 @@ def summaries() -> dict[str, str]:
     return {k: v[1] for k, v in sorted(_REGISTRY.items())}
 
 
-def make(name: str, **overrides) -> ReachAvoidProblem:
-    """Build a registered problem; overrides replace documented fields and are validated."""
+def make(name: str, /, **overrides) -> ReachAvoidProblem:
+    """Build a registered problem; overrides replace documented fields and are validated.
+
+    ``name`` is positional-only, so an override called ``name`` reaches `with_overrides`
+    (which refuses it with `InvalidParameterError`) instead of a ``TypeError``.  The valid
+    values of every field are declared with it (`beliefcert.problem.Param`; see
+    `parameter_table`)."""
     if name not in _REGISTRY:
         raise UnknownNameError("environment", name, names())
     return with_overrides(_REGISTRY[name][0](), **overrides)

@@ -42,54 +42,72 @@ gamma = 8000 puts that distance at 5 cm; ours reaches 0.65 / 0.85 of 20 episodes
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from .. import geometry as geo
+from ..problem import (array_param, derived, finish_parameters, fixed, identity, init_parameters,
+                       int_param, nonnegative, positive, probability, real_param, require)
 from ._common import arr, const, eight_directions, gaussian_loglik, uniform_box
 
 
 @dataclass(frozen=True, eq=False)
 class Antenna:
-    name: str = "antenna"
-    n: int = 2
-    m: int = 2
-    dt: float = 0.02
-    meas_period: float = 0.02            #: 50 Hz range sensor (see the module doc)
-    ig_period: float = 0.2
-    horizon: float = 10.0
-    n_particles: int = 1000
-    process_noise: float = 0.04
-    antenna_x: float = 0.0
-    antenna_y: float = 0.8
-    noise_floor: float = 1e-4
-    wall_x: float = 1.0               #: the avoid set starts at x >= wall_x ...
-    corridor_half: float = 0.3        #: ... outside the corridor |y| < corridor_half
-    goal_x: float = 1.8
-    goal_y: float = 0.0
-    goal_radius: float = 0.2
-    smooth_k: float = 40.0
-    eps: float = 0.1
-    delta_l: float = 0.01
-    delta_a_bar: float = 0.01
-    cbf_gamma: float = 8000.0         #: alpha_3(h) = cbf_gamma h of the BCBF (see the module doc)
-    ig_hysteresis: float = 0.3        #: BCLF relocalisation margin (m), see the module doc
-    speed: float = 1.0
-    ref_gain: float = 1.0
-    u_low: np.ndarray = field(default_factory=lambda: arr(-1.0, -1.0))
-    u_high: np.ndarray = field(default_factory=lambda: arr(1.0, 1.0))
-    bounds: np.ndarray = field(default_factory=lambda: const([[-1.5, 2.5], [-1.5, 1.5]]))
-    loc_dims: tuple = (0, 1)
-    goal_center: np.ndarray = field(default_factory=lambda: arr(1.8, 0.0))
-    ig_actions: np.ndarray = field(default_factory=lambda: eight_directions(1.0))
+    """Constrained Antenna.  Every field's valid values are declared with it (`Param`);
+    ``u_low``, ``u_high``, ``ig_actions`` are derived from ``speed`` and ``goal_center`` from
+    ``goal_x``, ``goal_y`` (overrides of derived fields are refused naming those)."""
+
+    name: str = identity("antenna")
+    n: int = fixed(2)
+    m: int = fixed(2)
+    dt: float = positive(0.02)
+    meas_period: float = positive(0.02)       #: 50 Hz range sensor (see the module doc)
+    ig_period: float = positive(0.2)
+    horizon: float = positive(10.0)
+    n_particles: int = int_param(1000, 1)
+    process_noise: float = nonnegative(0.04)
+    antenna_x: float = real_param(0.0)
+    antenna_y: float = real_param(0.8)
+    noise_floor: float = positive(1e-4)       #: > 0: the range noise std at the antenna
+    wall_x: float = real_param(1.0)           #: the avoid set starts at x >= wall_x ...
+    corridor_half: float = positive(0.3)      #: ... outside the corridor |y| < corridor_half
+    goal_x: float = real_param(1.8)
+    goal_y: float = real_param(0.0)
+    goal_radius: float = positive(0.2)
+    smooth_k: float = positive(40.0)          #: sharpness of the smooth min / max (1/m), > 0
+    eps: float = positive(0.1)
+    delta_l: float = probability(0.01)
+    delta_a_bar: float = probability(0.01)
+    cbf_gamma: float = positive(8000.0)       #: alpha_3(h) = cbf_gamma h of the BCBF (see the module doc)
+    ig_hysteresis: float = nonnegative(0.3, inf_ok=True)   #: BCLF relocalisation margin (m; inf: never), module doc
+    speed: float = positive(1.0)              #: input bound per axis (m/s)
+    ref_gain: float = nonnegative(1.0)
+    #: (-speed, -speed) -- derived from speed
+    u_low: np.ndarray = derived(lambda: arr(-1.0, -1.0), "speed")
+    #: (speed, speed) -- derived from speed
+    u_high: np.ndarray = derived(lambda: arr(1.0, 1.0), "speed")
+    #: (2, 2) workspace box used for normalisation and plots, lower < upper
+    bounds: np.ndarray = array_param(lambda: const([[-1.5, 2.5], [-1.5, 1.5]]), ("n", 2))
+    loc_dims: tuple = fixed((0, 1))
+    #: (goal_x, goal_y) -- derived from goal_x, goal_y
+    goal_center: np.ndarray = derived(lambda: arr(1.8, 0.0), "goal_x", "goal_y")
+    #: standing still and the 8 compass moves at speed -- derived from speed
+    ig_actions: np.ndarray = derived(lambda: eight_directions(1.0), "speed")
 
     def __post_init__(self):
+        init_parameters(self)
         s = self.speed
         object.__setattr__(self, "u_low", arr(-s, -s))
         object.__setattr__(self, "u_high", arr(s, s))
         object.__setattr__(self, "goal_center", arr(self.goal_x, self.goal_y))
         object.__setattr__(self, "ig_actions", const(eight_directions(s)))
+        finish_parameters(self, self._relations)
+
+    def _relations(self):
+        b = self.bounds
+        require(self, bool(np.all(b[:, 0] <= -1.0) and np.all(b[:, 1] >= 1.0)), "bounds", b.tolist(),
+                "a box containing the initial belief [-1, 1]^2")
 
     @property
     def sigma(self):

@@ -30,61 +30,83 @@ Our map, chosen so that the paper's qualitative behaviour holds (anchors note):
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from .. import geometry as geo
+from ..problem import (derived, finish_parameters, fixed, identity, init_parameters,
+                       int_param, nonnegative, positive, probability, real_param, require)
 from ._common import arr, binary_loglik, const, eight_directions, uniform_box
 
 
 @dataclass(frozen=True, eq=False)
 class Bumper:
-    name: str = "bumper"
-    n: int = 2
-    m: int = 2
-    dt: float = 0.02
-    meas_period: float = 0.2
-    ig_period: float = 0.2
-    horizon: float = 10.0
-    n_particles: int = 1000
-    process_noise: float = 0.04
-    width: float = 4.0
-    height: float = 3.0
-    notch_x: float = 3.2                 #: the notch occupies [notch_x, width] x [0, notch_y]
-    notch_y: float = 1.2
-    contact_tol: float = 0.01
-    p_false: float = 0.01                #: probability of a wrong bump reading
-    obstacle_x: float = 2.9
-    obstacle_y: float = 1.8
-    obstacle_r: float = 0.35
-    goal_x: float = 3.5
-    goal_y: float = 2.55
-    goal_radius: float = 0.5
-    init_x0: float = 0.4
-    init_x1: float = 2.4
-    init_y0: float = 0.4
-    init_y1: float = 2.0
-    eps: float = 0.3
-    delta_l: float = 0.01
-    delta_a_bar: float = 0.1             #: per-interval safety 0.9 (paper)
-    ig_hysteresis: float = 0.15          #: BCLF relocalisation margin (m), module doc
-    speed: float = 1.0
-    ref_gain: float = 1.0
-    u_low: np.ndarray = field(default_factory=lambda: arr(-1.0, -1.0))
-    u_high: np.ndarray = field(default_factory=lambda: arr(1.0, 1.0))
-    bounds: np.ndarray = field(default_factory=lambda: const([[0.0, 4.0], [0.0, 3.0]]))
-    loc_dims: tuple = (0, 1)
-    goal_center: np.ndarray = field(default_factory=lambda: arr(3.5, 2.55))
-    ig_actions: np.ndarray = field(default_factory=lambda: eight_directions(1.0))
+    """Constrained Bumper.  Every field's valid values are declared with it (`Param`);
+    ``u_low``, ``u_high``, ``ig_actions`` are derived from ``speed``, ``bounds`` from
+    ``width``, ``height`` and ``goal_center`` from ``goal_x``, ``goal_y`` (overrides of
+    derived fields are refused naming those)."""
+
+    name: str = identity("bumper")
+    n: int = fixed(2)
+    m: int = fixed(2)
+    dt: float = positive(0.02)
+    meas_period: float = positive(0.2)
+    ig_period: float = positive(0.2)
+    horizon: float = positive(10.0)
+    n_particles: int = int_param(1000, 1)
+    process_noise: float = nonnegative(0.04)
+    width: float = positive(4.0)              #: the room is [0, width] x [0, height]
+    height: float = positive(3.0)
+    notch_x: float = positive(3.2)            #: the notch occupies [notch_x, width] x [0, notch_y]
+    notch_y: float = positive(1.2)            #: (0 < notch_x < width, 0 < notch_y < height)
+    contact_tol: float = nonnegative(0.01)
+    p_false: float = probability(0.01, closed_low=True)   #: probability of a wrong bump reading, [0, 1)
+    obstacle_x: float = real_param(2.9)
+    obstacle_y: float = real_param(1.8)
+    obstacle_r: float = positive(0.35)
+    goal_x: float = real_param(3.5)
+    goal_y: float = real_param(2.55)
+    goal_radius: float = positive(0.5)
+    init_x0: float = real_param(0.4)          #: initial belief box [init_x0, init_x1] x [init_y0, init_y1]
+    init_x1: float = real_param(2.4)          #: inside the room
+    init_y0: float = real_param(0.4)
+    init_y1: float = real_param(2.0)
+    eps: float = positive(0.3)
+    delta_l: float = probability(0.01)
+    delta_a_bar: float = probability(0.1)     #: per-interval safety 0.9 (paper)
+    ig_hysteresis: float = nonnegative(0.15, inf_ok=True)   #: BCLF relocalisation margin (m), module doc
+    speed: float = positive(1.0)              #: input bound per axis (m/s)
+    ref_gain: float = nonnegative(1.0)
+    #: (-speed, -speed) -- derived from speed
+    u_low: np.ndarray = derived(lambda: arr(-1.0, -1.0), "speed")
+    #: (speed, speed) -- derived from speed
+    u_high: np.ndarray = derived(lambda: arr(1.0, 1.0), "speed")
+    #: [[0, width], [0, height]] -- derived from width, height
+    bounds: np.ndarray = derived(lambda: const([[0.0, 4.0], [0.0, 3.0]]), "width", "height")
+    loc_dims: tuple = fixed((0, 1))
+    #: (goal_x, goal_y) -- derived from goal_x, goal_y
+    goal_center: np.ndarray = derived(lambda: arr(3.5, 2.55), "goal_x", "goal_y")
+    #: standing still and the 8 compass moves at speed -- derived from speed
+    ig_actions: np.ndarray = derived(lambda: eight_directions(1.0), "speed")
 
     def __post_init__(self):
+        init_parameters(self)
         s = self.speed
         object.__setattr__(self, "u_low", arr(-s, -s))
         object.__setattr__(self, "u_high", arr(s, s))
         object.__setattr__(self, "bounds", const([[0.0, self.width], [0.0, self.height]]))
         object.__setattr__(self, "goal_center", arr(self.goal_x, self.goal_y))
         object.__setattr__(self, "ig_actions", const(eight_directions(s)))
+        finish_parameters(self, self._relations)
+
+    def _relations(self):
+        require(self, self.notch_x < self.width, "notch_x", self.notch_x, f"< width ({self.width})")
+        require(self, self.notch_y < self.height, "notch_y", self.notch_y, f"< height ({self.height})")
+        require(self, 0 <= self.init_x0 < self.init_x1 <= self.width, "[init_x0, init_x1]",
+                [self.init_x0, self.init_x1], f"an interval inside [0, width = {self.width}]")
+        require(self, 0 <= self.init_y0 < self.init_y1 <= self.height, "[init_y0, init_y1]",
+                [self.init_y0, self.init_y1], f"an interval inside [0, height = {self.height}]")
 
     @property
     def sigma(self):

@@ -14,45 +14,65 @@ Choices the paper leaves open (documented in the README):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
+from ..problem import (array_param, derived, finish_parameters, fixed, identity, init_parameters,
+                       int_param, nonnegative, positive, probability, real_param, require)
 from ._common import arr, const, gaussian_loglik, uniform_box
 
 
 @dataclass(frozen=True, eq=False)
 class Lightdark:
-    name: str = "lightdark"
-    n: int = 1
-    m: int = 1
-    dt: float = 0.02
-    meas_period: float = 0.2
-    ig_period: float = 0.2
-    horizon: float = 10.0
-    n_particles: int = 1000
-    process_noise: float = 0.01          #: diffusion of dx = u dt + s dW
-    light: float = 10.0                  #: where measurements are exact (and the unsafe boundary)
-    noise_floor: float = 1e-4
-    goal_radius: float = 1.0
-    eps: float = 0.5
-    delta_l: float = 0.01
-    delta_a_bar: float = 0.01            #: per-interval safety 0.99 (paper)
-    u_max: float = 10.0
-    ref_gain: float = 1.0
-    init_low: float = -10.0
-    init_high: float = 10.0
-    u_low: np.ndarray = field(default_factory=lambda: arr(-10.0))
-    u_high: np.ndarray = field(default_factory=lambda: arr(10.0))
-    bounds: np.ndarray = field(default_factory=lambda: const([[-15.0, 15.0]]))
-    loc_dims: tuple = (0,)
-    goal_center: np.ndarray = field(default_factory=lambda: arr(0.0))
-    ig_actions: np.ndarray = field(default_factory=lambda: const(np.linspace(-10, 10, 7)[:, None]))
+    """Constrained Lightdark.  Every field's valid values are declared with it (`Param`,
+    `beliefcert.problem`) and checked on construction and override; ``u_low``, ``u_high`` and
+    ``ig_actions`` are derived from ``u_max`` (an override is refused: set ``u_max``)."""
+
+    name: str = identity("lightdark")
+    n: int = fixed(1)
+    m: int = fixed(1)
+    dt: float = positive(0.02)
+    meas_period: float = positive(0.2)
+    ig_period: float = positive(0.2)
+    horizon: float = positive(10.0)
+    n_particles: int = int_param(1000, 1)
+    process_noise: float = nonnegative(0.01)   #: diffusion of dx = u dt + s dW, >= 0
+    light: float = real_param(10.0)            #: where measurements are exact (and the unsafe boundary)
+    noise_floor: float = positive(1e-4)        #: > 0: the observation std at x = light
+    goal_radius: float = positive(1.0)
+    eps: float = positive(0.5)
+    delta_l: float = probability(0.01)
+    delta_a_bar: float = probability(0.01)     #: per-interval safety 0.99 (paper)
+    u_max: float = positive(10.0)              #: input bound |u| <= u_max (> 0)
+    ref_gain: float = nonnegative(1.0)
+    init_low: float = real_param(-10.0)        #: initial belief U(init_low, init_high) inside bounds
+    init_high: float = real_param(10.0)
+    #: (-u_max,) -- derived from u_max
+    u_low: np.ndarray = derived(lambda: arr(-10.0), "u_max")
+    #: (u_max,) -- derived from u_max
+    u_high: np.ndarray = derived(lambda: arr(10.0), "u_max")
+    #: (1, 2) workspace box used for normalisation and plots, lower < upper
+    bounds: np.ndarray = array_param(lambda: const([[-15.0, 15.0]]), ("n", 2))
+    loc_dims: tuple = fixed((0,))
+    #: (1,) target of the reference controller
+    goal_center: np.ndarray = array_param(lambda: arr(0.0), ("L",))
+    #: 7 inputs evenly spaced in [-u_max, u_max] -- derived from u_max
+    ig_actions: np.ndarray = derived(lambda: const(np.linspace(-10, 10, 7)[:, None]), "u_max")
 
     def __post_init__(self):
+        init_parameters(self)
         object.__setattr__(self, "u_low", arr(-self.u_max))
         object.__setattr__(self, "u_high", arr(self.u_max))
         object.__setattr__(self, "ig_actions", const(np.linspace(-self.u_max, self.u_max, 7)[:, None]))
+        finish_parameters(self, self._relations)
+
+    def _relations(self):
+        b = self.bounds[0]
+        require(self, self.init_low < self.init_high, "init_low", self.init_low,
+                f"< init_high ({self.init_high})")
+        require(self, b[0] <= self.init_low and self.init_high <= b[1], "[init_low, init_high]",
+                [self.init_low, self.init_high], f"inside bounds {b.tolist()}")
 
     @property
     def sigma(self) -> np.ndarray:

@@ -36,13 +36,14 @@ the library default gamma = 10 that is 0.2 m for a 0.1 m/s approach, close to th
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numba
 import numpy as np
 
 from .. import geometry as geo
-from ..errors import InvalidParameterError
+from ..problem import (derived, finish_parameters, fixed, identity, init_parameters, int_param,
+                       nonnegative, positive, probability, require, text_param)
 from ._common import arr, binary_loglik, const, eight_directions, gaussian_loglik, uniform_box
 
 _SCENARIOS = {
@@ -262,43 +263,52 @@ def _loglik_kernel(X, bump, vx, vy, tol, width, height, lp_true, lp_false, s):
 
 @dataclass(frozen=True, eq=False)
 class SpacePlatform:
-    name: str = "space"
-    scenario: str = "corridor"
-    bclf_model: str = "space"          #: both scenarios share one BCLF (it depends on the walls only)
-    n: int = 4
-    m: int = 2
-    dt: float = 0.02
-    meas_period: float = 0.1
-    ig_period: float = 0.1
-    horizon: float = 60.0
-    n_particles: int = 8000
-    width: float = 3.5
-    height: float = 2.5
-    velocity_noise: float = 0.01        #: diffusion on the velocity (acceleration disturbance)
-    mocap_noise: float = 0.02           #: std of the motion-capture velocity measurement [m/s]
-    init_speed_std: float = 0.005
-    contact_tol: float = 0.01
-    p_false: float = 0.01
-    a_max: float = 0.2                  #: acceleration bound per axis [m/s^2]
-    lookahead: float = 2.0              #: tau of the look-ahead barrier [s]
-    blend: float = 0.1                  #: blending width k of the polynomial smooth min/max [m]
-    eps: float = 0.12
-    delta_l: float = 0.01
-    delta_a_bar: float = 0.01
-    cbf_gamma: float = 1000.0           #: alpha_3(h) = cbf_gamma h of the BCBF (module doc)
-    kp: float = 0.08                    #: reference PD gains
-    kd: float = 0.6
-    u_low: np.ndarray = field(default_factory=lambda: arr(-0.2, -0.2))
-    u_high: np.ndarray = field(default_factory=lambda: arr(0.2, 0.2))
-    bounds: np.ndarray = field(default_factory=lambda: const([[0, 3.5], [0, 2.5], [-0.5, 0.5], [-0.5, 0.5]]))
-    loc_dims: tuple = (0, 1)
-    goal_center: np.ndarray = field(default_factory=lambda: arr(3.05, 1.3))
-    ig_actions: np.ndarray = field(default_factory=lambda: eight_directions(0.2))
+    """The space platform.  Every field's valid values are declared with it (`Param`);
+    ``u_low``, ``u_high``, ``ig_actions`` are derived from ``a_max``, ``bounds`` from ``width``,
+    ``height`` and ``goal_center`` from ``scenario`` (overrides of derived fields are refused
+    naming those)."""
+
+    name: str = identity("space")
+    scenario: str = text_param("corridor", tuple(_SCENARIOS))
+    bclf_model: str = text_param("space")   #: both scenarios share one BCLF (it depends on the walls only)
+    n: int = fixed(4)
+    m: int = fixed(2)
+    dt: float = positive(0.02)
+    meas_period: float = positive(0.1)
+    ig_period: float = positive(0.1)
+    horizon: float = positive(60.0)
+    n_particles: int = int_param(8000, 1)
+    width: float = positive(3.5)             #: the room [0, width] x [0, height] holds the scenario's goal and initial boxes
+    height: float = positive(2.5)
+    velocity_noise: float = nonnegative(0.01)   #: diffusion on the velocity (acceleration disturbance)
+    mocap_noise: float = positive(0.02)      #: std of the motion-capture velocity measurement [m/s], > 0
+    init_speed_std: float = nonnegative(0.005)
+    contact_tol: float = nonnegative(0.01)
+    p_false: float = probability(0.01, closed_low=True)   #: probability of a wrong bump reading, [0, 1)
+    a_max: float = positive(0.2)             #: acceleration bound per axis [m/s^2]
+    lookahead: float = positive(2.0)         #: tau of the look-ahead barrier [s]
+    blend: float = positive(0.1)             #: blending width k of the polynomial smooth min/max [m]
+    eps: float = positive(0.12)
+    delta_l: float = probability(0.01)
+    delta_a_bar: float = probability(0.01)
+    cbf_gamma: float = positive(1000.0)      #: alpha_3(h) = cbf_gamma h of the BCBF (module doc)
+    kp: float = nonnegative(0.08)            #: reference PD gains
+    kd: float = nonnegative(0.6)
+    #: (-a_max, -a_max) -- derived from a_max
+    u_low: np.ndarray = derived(lambda: arr(-0.2, -0.2), "a_max")
+    #: (a_max, a_max) -- derived from a_max
+    u_high: np.ndarray = derived(lambda: arr(0.2, 0.2), "a_max")
+    #: [[0, width], [0, height], [-0.5, 0.5], [-0.5, 0.5]] -- derived from width, height
+    bounds: np.ndarray = derived(lambda: const([[0, 3.5], [0, 2.5], [-0.5, 0.5], [-0.5, 0.5]]),
+                                 "width", "height")
+    loc_dims: tuple = fixed((0, 1))
+    #: centre of the scenario's goal box -- derived from scenario
+    goal_center: np.ndarray = derived(lambda: arr(3.05, 1.3), "scenario")
+    #: standing still and the 8 compass accelerations at a_max -- derived from a_max
+    ig_actions: np.ndarray = derived(lambda: eight_directions(0.2), "a_max")
 
     def __post_init__(self):
-        if self.scenario not in _SCENARIOS:
-            raise InvalidParameterError(
-                f"space: unknown scenario {self.scenario!r}; valid: {', '.join(_SCENARIOS)}")
+        init_parameters(self)
         a = self.a_max
         object.__setattr__(self, "u_low", arr(-a, -a))
         object.__setattr__(self, "u_high", arr(a, a))
@@ -306,6 +316,16 @@ class SpacePlatform:
         object.__setattr__(self, "bounds", const([[0, self.width], [0, self.height], [-0.5, 0.5], [-0.5, 0.5]]))
         g = _SCENARIOS[self.scenario]["goal"]
         object.__setattr__(self, "goal_center", arr(0.5 * (g[0] + g[1]), 0.5 * (g[2] + g[3])))
+        finish_parameters(self, self._relations)
+
+    def _relations(self):
+        sc = _SCENARIOS[self.scenario]
+        x1 = max(sc["goal"][1], sc["init"][1])
+        y1 = max(sc["goal"][3], sc["init"][3])
+        require(self, self.width >= x1, "width", self.width,
+                f">= {x1:g} (the {self.scenario} scenario's goal and initial boxes)")
+        require(self, self.height >= y1, "height", self.height,
+                f">= {y1:g} (the {self.scenario} scenario's goal and initial boxes)")
 
     # -------------------------------------------------------------- dynamics
     @property

@@ -14,47 +14,66 @@ belief then skips the update and counts a recovery (see `beliefcert.belief`).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
+from ..problem import (array_param, derived, finish_parameters, fixed, identity, init_parameters,
+                       int_param, nonnegative, positive, probability, real_param, require)
 from ._common import arr, const, uniform_box
 
 
 @dataclass(frozen=True, eq=False)
 class Toy1D:
-    name: str = "toy1d"
-    n: int = 1
-    m: int = 1
-    dt: float = 0.01
-    meas_period: float = 0.1
-    ig_period: float = 0.1
-    horizon: float = 8.0
-    n_particles: int = 2000
-    process_noise: float = 0.3
-    sensing_half_width: float = 0.1
-    speed: float = 0.1
-    goal_lo: float = 0.5
-    goal_hi: float = 1.1
-    unsafe_at: float = 2.0
-    eps: float = 0.1
-    delta_l: float = 0.05
-    delta_a_bar: float = 0.05
-    ref_gain: float = 10.0
-    x0_true: float = -0.5
-    u_low: np.ndarray = field(default_factory=lambda: arr(-0.1))
-    u_high: np.ndarray = field(default_factory=lambda: arr(0.1))
-    bounds: np.ndarray = field(default_factory=lambda: const([[-2.5, 2.5]]))
-    loc_dims: tuple = (0,)
-    goal_center: np.ndarray = field(default_factory=lambda: arr(0.8))
-    ig_actions: np.ndarray = field(default_factory=lambda: const([[-0.1], [0.0], [0.1]]))
+    """Example 1.  Every field's valid values are declared with it (`Param`); ``u_low``,
+    ``u_high``, ``ig_actions`` are derived from ``speed`` and ``goal_center`` from ``goal_lo``,
+    ``goal_hi`` (overrides of derived fields are refused naming those)."""
+
+    name: str = identity("toy1d")
+    n: int = fixed(1)
+    m: int = fixed(1)
+    dt: float = positive(0.01)
+    meas_period: float = positive(0.1)
+    ig_period: float = positive(0.1)
+    horizon: float = positive(8.0)
+    n_particles: int = int_param(2000, 1)
+    process_noise: float = nonnegative(0.3)
+    sensing_half_width: float = nonnegative(0.1)
+    speed: float = positive(0.1)              #: input bound |u| <= speed
+    goal_lo: float = real_param(0.5)          #: goal interval [goal_lo, goal_hi], goal_lo < goal_hi
+    goal_hi: float = real_param(1.1)
+    unsafe_at: float = real_param(2.0)
+    eps: float = positive(0.1)
+    delta_l: float = probability(0.05)
+    delta_a_bar: float = probability(0.05)
+    ref_gain: float = nonnegative(10.0)
+    x0_true: float = real_param(-0.5, nan_ok=True)   #: true initial state; nan: drawn from the belief
+    #: (-speed,) -- derived from speed
+    u_low: np.ndarray = derived(lambda: arr(-0.1), "speed")
+    #: (speed,) -- derived from speed
+    u_high: np.ndarray = derived(lambda: arr(0.1), "speed")
+    #: (1, 2) workspace box (contains the initial belief [-1, 1])
+    bounds: np.ndarray = array_param(lambda: const([[-2.5, 2.5]]), ("n", 2))
+    loc_dims: tuple = fixed((0,))
+    #: midpoint of the goal interval -- derived from goal_lo, goal_hi
+    goal_center: np.ndarray = derived(lambda: arr(0.8), "goal_lo", "goal_hi")
+    #: (-speed, 0, speed) -- derived from speed
+    ig_actions: np.ndarray = derived(lambda: const([[-0.1], [0.0], [0.1]]), "speed")
 
     def __post_init__(self):
+        init_parameters(self)
         s = self.speed
         object.__setattr__(self, "u_low", arr(-s))
         object.__setattr__(self, "u_high", arr(s))
         object.__setattr__(self, "goal_center", arr(0.5 * (self.goal_lo + self.goal_hi)))
         object.__setattr__(self, "ig_actions", const([[-s], [0.0], [s]]))
+        finish_parameters(self, self._relations)
+
+    def _relations(self):
+        require(self, self.goal_lo < self.goal_hi, "goal_lo", self.goal_lo, f"< goal_hi ({self.goal_hi})")
+        b = self.bounds[0]
+        require(self, b[0] <= -1.0 and b[1] >= 1.0, "bounds", self.bounds.tolist(),
+                "a box containing the initial belief [-1, 1]")
 
     @property
     def sigma(self):
