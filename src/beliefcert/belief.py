@@ -18,14 +18,48 @@ This keeps the filter running and makes the event visible, rather than inventing
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
 
-from . import resampling
+from . import resampling, validate
 from .conformal import localization_radius, min_samples
 from .errors import InvalidParameterError, NonFiniteError, require_finite
 from .problem import ReachAvoidProblem, em_step
+
+
+_DZ_CACHE: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def measurement_dim(problem: ReachAvoidProblem) -> int:
+    """The number dz of entries of one measurement of ``problem``.
+
+    An integer attribute ``dz`` of the problem if it has one, else the width of one
+    measurement of a sampled initial state, drawn with generators of their own (seed 0), so
+    the belief's and the episode's random streams are untouched.  Cached per problem object.
+    """
+    try:
+        return _DZ_CACHE[problem]
+    except (KeyError, TypeError, ValueError):
+        pass
+    dz = getattr(problem, "dz", None)
+    if dz is None:
+        x = problem.sample_initial(1, np.random.default_rng(0))
+        dz = np.asarray(problem.measure(x, np.random.default_rng(0))).reshape(1, -1).shape[1]
+    dz = int(dz)
+    try:
+        _DZ_CACHE[problem] = dz
+    except (TypeError, ValueError):   # a problem that cannot be weakly referenced: no cache
+        pass
+    return dz
+
+
+def _time_step(dt) -> float:
+    """A propagation step: a finite number > 0 (`InvalidParameterError` otherwise)."""
+    if type(dt) is float and 0.0 < dt < math.inf:      # the hot path: one comparison
+        return dt
+    return validate.real("propagation step dt", dt, lo=0.0, lo_open=True)
 
 
 @dataclass(frozen=True)
@@ -48,6 +82,8 @@ class ParticleBelief:
     track_history : keep xi = running min of h (needed by the BCBF; costs one barrier
         evaluation per propagation step).
     """
+
+    _dz: int | None = None      #: measurement dimension (`measurement_dim`), found at the first update
 
     def __init__(self, problem: ReachAvoidProblem, particles: np.ndarray,
                  rng: np.random.Generator, *, track_history: bool = True):
@@ -94,22 +130,56 @@ class ParticleBelief:
         b.rng = self.rng if rng is None else rng
         b.track_history = self.track_history
         b.n_updates, b.n_recoveries = self.n_updates, self.n_recoveries
+        b._dz = self._dz
         return b
 
     # ------------------------------------------------------------------ verbs
     def propagate(self, u, dt: float | None = None) -> None:
-        """Euler-Maruyama step of every particle under input u (Eq. BeliefDynamics)."""
-        u = np.asarray(u, dtype=float).reshape(self.problem.m)
+        """Euler-Maruyama step of every particle under input u (Eq. BeliefDynamics).
+
+        ``u`` must have shape (m,) (a scalar is accepted when m = 1) and be finite; ``dt``
+        (default: the problem's fine step) must be finite and > 0.  Anything else raises
+        `InvalidParameterError` / `NonFiniteError` before a particle moves.
+        """
+        m = self.problem.m
+        try:
+            u = np.asarray(u, dtype=float)
+        except (TypeError, ValueError):
+            raise InvalidParameterError(f"input u must be an array of {m} numbers, got {u!r}") from None
+        if u.shape != (m,):
+            if m == 1 and u.size == 1:
+                u = u.reshape(1)
+            else:
+                raise InvalidParameterError(f"input u must have shape ({m},), got shape {u.shape}")
         require_finite("input u", u)
-        dt = self.problem.dt if dt is None else float(dt)
+        if dt is None:
+            dt = self.problem.dt
+        else:
+            dt = _time_step(dt)
         self.X = em_step(self.problem, self.X, u, dt, self.rng)
         if self.track_history:
             self._h = self.problem.barrier(self.X)
             np.minimum(self.xi, self._h, out=self.xi)
 
     def update(self, z) -> UpdateInfo:
-        """Bayes weighting by p(z | x) in log space, then systematic resampling (Eq. Bayes)."""
-        z = np.asarray(z, dtype=float).ravel()
+        """Bayes weighting by p(z | x) in log space, then systematic resampling (Eq. Bayes).
+
+        ``z`` must hold exactly dz finite numbers, dz being the problem's measurement
+        dimension (`measurement_dim`; shape (dz,), or a scalar when dz = 1); an empty or
+        wrongly sized measurement raises `InvalidParameterError` rather than being read in
+        part.
+        """
+        try:
+            z = np.asarray(z, dtype=float).ravel()
+        except (TypeError, ValueError):
+            raise InvalidParameterError(f"measurement z must be an array of numbers, got {z!r}") from None
+        dz = self._dz
+        if dz is None:
+            dz = self._dz = measurement_dim(self.problem)
+        if z.shape[0] != dz:
+            raise InvalidParameterError(
+                f"measurement z must hold {dz} number(s) ({self.problem.name} measures dz = {dz}), "
+                f"got {z.shape[0]}")
         require_finite("measurement z", z)
         ll = self.problem.log_likelihood(z, self.X)
         if np.isnan(ll).any():

@@ -68,6 +68,22 @@ class ReachAvoidProblem(Protocol):
     def initial_state(self, rng: np.random.Generator) -> np.ndarray: ...           # (n,)
 
 
+def protocol_members(proto: type = ReachAvoidProblem) -> list[str]:
+    """The attributes and methods a `ReachAvoidProblem` must have, in declaration order.
+
+    Computed from the Protocol class itself (its annotations and its function attributes,
+    base protocols included) rather than ``__protocol_attrs__``, which Python 3.11 lacks."""
+    out: list[str] = []
+    for klass in reversed(proto.__mro__):
+        if klass is object or klass is Protocol or not getattr(klass, "_is_protocol", False):
+            continue
+        for name in list(klass.__dict__.get("__annotations__", {})) + [
+                k for k, v in klass.__dict__.items() if callable(v) and not k.startswith("_")]:
+            if name not in out:
+                out.append(name)
+    return out
+
+
 # --------------------------------------------------------------------------- dynamics
 def input_effect(problem: ReachAvoidProblem, X: np.ndarray, u: np.ndarray) -> np.ndarray:
     """g(X) u for all particles, (N, n); uses the constant ``G`` when the problem has one."""
@@ -503,10 +519,9 @@ def check_problem(problem: ReachAvoidProblem, *, n_samples: int = 256, seed: int
     def fail(msg: str) -> None:
         raise ProblemDefinitionError(f"{getattr(problem, 'name', problem)}: {msg}")
 
-    if not isinstance(problem, ReachAvoidProblem):
-        missing = [a for a in ReachAvoidProblem.__protocol_attrs__ if not hasattr(problem, a)] \
-            if hasattr(ReachAvoidProblem, "__protocol_attrs__") else []
-        fail(f"does not satisfy ReachAvoidProblem (missing: {missing})")
+    missing = [a for a in protocol_members() if not hasattr(problem, a)]
+    if missing or not isinstance(problem, ReachAvoidProblem):
+        fail(f"does not satisfy ReachAvoidProblem (missing: {', '.join(missing) or '(none)'})")
     try:
         validate_parameters(problem)
     except InvalidParameterError as exc:

@@ -42,8 +42,12 @@ Statuses of the returned `SafeAction`:
   the solver's least-violation fallback: the box point minimising the worst normalised row
   violation, closest to ``u_nom`` among those), or the conformal bound is ``C > 0`` (some of the
   top-p particles already left the safe set in this interval, e.g. after a discrete jump or an
-  earlier infeasible step; C stays > 0 until the next measurement resets the history), or
-  ``p > N`` (too few particles for delta_bar_a, C = +inf: every particle is constrained).
+  earlier infeasible step; C stays > 0 until the next measurement resets the history).
+
+Too few particles: with ``p > N`` (N below ``min_particles``, about (1 - delta_bar_a) /
+delta_bar_a) no step could ever be certified (C = +inf), so `constraints`, `certify` and
+`preview` refuse such a belief with `InvalidParameterError` stating the number of particles
+needed and the smallest risk that N particles support (`select` still reports ``C = inf``).
 
 Particles with ``h <= 0`` (already unsafe) cannot satisfy an RCBF: ``B = 1/h`` is undefined.
 While at most ``N - p`` particles are unsafe they are never selected (their score
@@ -73,6 +77,10 @@ __all__ = ["BeliefCBF", "FilterConstraints", "linear_alpha", "make_ref_bcbf", "m
 
 #: default slope of the class-kappa function alpha_3(h) = gamma h of Def. RCBF
 DEFAULT_GAMMA = 10.0
+#: largest accepted gamma (h^2 alpha_3(h) stays far from float overflow)
+MAX_GAMMA = 1e12
+#: largest accepted number M of measurement intervals of a mission risk
+MAX_INTERVALS = 10**9
 
 
 # ------------------------------------------------------------------ risk allocation
@@ -90,6 +98,16 @@ def mission_risk(delta_a: float, M: int) -> float:
     if int(M) != M or int(M) < 1:
         raise InvalidParameterError(f"the number of intervals M must be a positive integer, got {M!r}")
     return float(-math.expm1(math.log1p(-delta_a) / int(M)))
+
+
+def _min_particles(delta_bar: float) -> int:
+    """The least N with ``conformal_rank(N, delta_bar) <= N`` (about (1 - delta)/delta)."""
+    N = max(1, int(math.ceil((1.0 - delta_bar) / delta_bar - 1e-9)))
+    while N > 1 and conformal_rank(N - 1, delta_bar) <= N - 1:
+        N -= 1
+    while conformal_rank(N, delta_bar) > N:
+        N += 1
+    return N
 
 
 # ------------------------------------------------------------------ class-kappa functions
@@ -342,17 +360,28 @@ class BeliefCBF:
             raise InvalidParameterError("give either delta_a_bar (per interval) or delta_a (mission), not both")
         if horizon_intervals is not None and delta_a is None:
             raise InvalidParameterError("horizon_intervals needs delta_a (the mission risk)")
+        M = None
         if delta_a is not None:
             M = horizon_intervals
             if M is None:
                 M = max(1, int(round(problem.horizon / problem.meas_period)))
             dbar = mission_risk(delta_a, M)
         else:
-            dbar = float(problem.delta_a_bar if delta_a_bar is None else delta_a_bar)
+            dbar = problem.delta_a_bar if delta_a_bar is None else delta_a_bar
+            if isinstance(dbar, bool):
+                raise InvalidParameterError(f"delta_a_bar must lie in (0, 1), got {dbar!r}")
+            try:
+                dbar = float(dbar)
+            except (TypeError, ValueError):
+                raise InvalidParameterError(f"delta_a_bar must lie in (0, 1), got {dbar!r}") from None
         if not (0.0 < dbar < 1.0):
             raise InvalidParameterError(f"delta_a_bar must lie in (0, 1), got {dbar!r}")
         self.problem = problem
         self.delta_a_bar = dbar
+        self._mission = None if M is None else (float(delta_a), int(M))
+        #: the fewest particles for which the conformal top-p exists (p <= N, Lemma 1); a
+        #: belief with fewer is refused by `constraints` / `certify`
+        self.min_particles = _min_particles(dbar)
         self.alpha = _as_alpha(_problem_alpha(problem, alpha))
         self._dyn = _Dynamics(problem, self.alpha)
         self._lo = np.ascontiguousarray(problem.u_low, dtype=float)
@@ -408,6 +437,8 @@ class BeliefCBF:
         the selected ones first.
         """
         xi = self._history(belief)
+        if xi.shape[0] < self.min_particles:
+            raise InvalidParameterError(self._too_few(xi.shape[0]))
         x_p, C, p = self._threshold(xi)
         X = belief.X
         if 2 * p >= X.shape[0]:
@@ -417,6 +448,23 @@ class BeliefCBF:
             A, b, index, nu, _ = self._dyn.rows(np.take(X, sel, axis=0), xi[sel], -math.inf, True)
             index = sel[index]
         return FilterConstraints(A, b, index, p, C, nu)
+
+    def _too_few(self, N: int) -> str:
+        """Why a belief of N particles can never be certified, and how to fix it."""
+        need, d = self.min_particles, self.delta_a_bar
+        d_min = 1.0 / (N + 1)
+        if self._mission is not None:
+            delta_a, M = self._mission
+            src = f" (mission risk delta_a = {delta_a:g} over M = {M} intervals, Proposition 1)"
+            fix = (f"a mission risk delta_a >= {-math.expm1(M * math.log1p(-d_min)):.4g} over M = {M}, "
+                   f"fewer intervals (horizon_intervals), or the per-interval risk delta_a_bar >= {d_min:.4g}")
+        else:
+            src = ""
+            fix = f"a per-interval risk delta_a_bar >= {d_min:.4g}"
+        return (f"{self.problem.name}: the BCBF's per-interval risk delta_a_bar = {d:.4g}{src} needs "
+                f"N >= {need} particles (conformal rank p = ceil((N+1)(1 - delta_a_bar)) <= N, "
+                f"Lemma 1); the belief has N = {N}, so every step would be uncertified (bound "
+                f"C = inf). Use at least {need} particles, or {fix}")
 
     # -------------------------------------------------------------- the verb
     def certify(self, belief, u_nominal) -> SafeAction:
@@ -457,17 +505,25 @@ def make_ref_bcbf(problem, *, delta_a_bar: float | None = None, delta_a: float |
     The simulator runs the filter at every fine step and holds the nominal (reference) input
     between information-gathering updates (Table comparison_detailed, column u_ref + BCBF).
     """
+    from .registry import check_options
+
+    delta_a_bar, delta_a, horizon_intervals, gamma = check_options(
+        make_ref_bcbf.options, "ref+bcbf", delta_a_bar=delta_a_bar, delta_a=delta_a,
+        horizon_intervals=horizon_intervals, gamma=gamma).values()
     filt = BeliefCBF(problem, delta_a_bar=delta_a_bar, delta_a=delta_a,
                      horizon_intervals=horizon_intervals, alpha=gamma)
     return ControlStack(name="ref+bcbf", filter=filt)
 
 
 make_ref_bcbf.options = {
-    "delta_a_bar": Option(float, None, "per-interval avoid risk (default: the problem's, 0.01 or 0.1 on bumper)"),
-    "delta_a": Option(float, None, "mission avoid risk; converted per interval by Proposition 1 "
-                                   "(exclusive with delta_a_bar)"),
-    "horizon_intervals": Option(int, None, "number M of measurement intervals for delta_a "
-                                           "(default: horizon / meas_period)"),
-    "gamma": Option(float, None, "slope of the class-kappa alpha_3(h) = gamma h of the RCBF "
-                             "(default: the problem's cbf_gamma, else 10)"),
+    "delta_a_bar": Option(float, None, "per-interval avoid risk in (0, 1) (default: the problem's, "
+                          "0.01 or 0.1 on bumper)", lo=0.0, hi=1.0, lo_open=True, hi_open=True),
+    "delta_a": Option(float, None, "mission avoid risk in (0, 1); converted per interval by "
+                      "Proposition 1 (exclusive with delta_a_bar)",
+                      lo=0.0, hi=1.0, lo_open=True, hi_open=True),
+    "horizon_intervals": Option(int, None, "number M >= 1 of measurement intervals for delta_a "
+                                "(default: horizon / meas_period)", lo=1, hi=MAX_INTERVALS),
+    "gamma": Option(float, None, "slope gamma > 0 of the class-kappa alpha_3(h) = gamma h of the "
+                    "RCBF (default: the problem's cbf_gamma, else 10)", lo=0.0, hi=MAX_GAMMA,
+                    lo_open=True),
 }

@@ -312,22 +312,35 @@ def _load_cached(problem, model: str | None):
 _BCLF_OPTIONS = {
     "bclf": Option(str, "finite", "decrease condition: finite-time (Def. FTBCLF, uses eta) or "
                    "asymptotic (Def. BCLF, uses c)", choices=CONDITIONS),
-    "eta": Option(float, 1.5, "finite-time coefficient eta > 0 (larger: more information gathering)"),
-    "c": Option(float, 0.95, "asymptotic coefficient c in (0, 1) (smaller: more information gathering)"),
+    "eta": Option(float, 1.5, "finite-time coefficient eta > 0 (larger: more information gathering)",
+                  lo=0.0, lo_open=True),
+    "c": Option(float, 0.95, "asymptotic coefficient c in (0, 1) (smaller: more information gathering)",
+                lo=0.0, hi=1.0, lo_open=True, hi_open=True),
     "model": Option(str, None, "checkpoint path (default: shipped models/<env>.pt)"),
-    "conflict_time": Option(float, 1.0, "seconds without a W_b decrease before switching to the "
-                            "max-decrease input (Section conflict; 0: off)"),
-    "conflict_tol": Option(float, 0.02, "relative W_b drop that counts as progress for the monitor"),
-    "act_particles": Option(int, 0, "particles fed to the BCLF per decision (0: all)"),
-    "relocalize": Option(float, None, "hysteresis in metres: once localised, gather information "
-                         "again only when R_eps > relocalize (0: the per-step rule of Eq. "
-                         "LyapControl; inf: never; default: the problem's ig_hysteresis)"),
+    "conflict_time": Option(float, 1.0, "seconds >= 0 without a W_b decrease before switching to "
+                            "the max-decrease input (Section conflict; 0: off)", lo=0.0),
+    "conflict_tol": Option(float, 0.02, "relative W_b drop in [0, 1] that counts as progress for "
+                           "the monitor", lo=0.0, hi=1.0),
+    "act_particles": Option(int, 0, "particles >= 0 fed to the BCLF per decision (0: all)", lo=0),
+    "relocalize": Option(float, None, "hysteresis in metres, >= 0 or inf: once localised, gather "
+                         "information again only when R_eps > relocalize (0: the per-step rule of "
+                         "Eq. LyapControl; inf: never; default: the problem's ig_hysteresis)",
+                         lo=0.0, inf_ok=True),
 }
 _FILTER_OPTIONS = {
-    "delta_a_bar": Option(float, None, "per-interval avoid risk of the BCBF (default: the problem's)"),
-    "gamma": Option(float, None, "slope of the BCBF's class-kappa alpha_3(h) = gamma h "
-                                 "(default: the problem's cbf_gamma, else 10)"),
+    "delta_a_bar": Option(float, None, "per-interval avoid risk of the BCBF in (0, 1) (default: "
+                          "the problem's)", lo=0.0, hi=1.0, lo_open=True, hi_open=True),
+    "gamma": Option(float, None, "slope gamma > 0 of the BCBF's class-kappa alpha_3(h) = gamma h "
+                    "(default: the problem's cbf_gamma, else 10)", lo=0.0, hi=1e12, lo_open=True),
 }
+
+
+def _checked(table: dict, controller: str, **values) -> dict:
+    """The factory's keyword arguments checked against its option table (the registry does
+    this for the CLI and `simulate`; a direct Python call gets the same checks)."""
+    from .registry import check_options
+
+    return check_options(table, controller, **values)
 
 
 def _hysteresis(problem, relocalize) -> float:
@@ -345,6 +358,10 @@ def _controller(problem, bclf, eta, c, model, conflict_time, conflict_tol, act_p
 def make_ref_bclf(problem, *, bclf="finite", eta=1.5, c=0.95, model=None, conflict_time=1.0,
                   conflict_tol=0.02, act_particles=0, relocalize=None) -> ControlStack:
     """ref+bclf: reference + minimum-deviation BCLF information gathering, no safety filter."""
+    bclf, eta, c, model, conflict_time, conflict_tol, act_particles, relocalize = _checked(
+        make_ref_bclf.options, "ref+bclf", bclf=bclf, eta=eta, c=c, model=model,
+        conflict_time=conflict_time, conflict_tol=conflict_tol, act_particles=act_particles,
+        relocalize=relocalize).values()
     ig = _controller(problem, bclf, eta, c, model, conflict_time, conflict_tol, act_particles,
                      relocalize)
     return ControlStack(name="ref+bclf", ig=ig, filter=None, ig_period=None)
@@ -356,6 +373,12 @@ def make_ours(problem, *, bclf="finite", eta=1.5, c=0.95, model=None, conflict_t
     """ours: reference + BCLF (IG period) + BCBF safety filter (every fine step)."""
     from .barrier import BeliefCBF
 
+    (bclf, eta, c, model, conflict_time, conflict_tol, act_particles, relocalize, delta_a_bar,
+     gamma) = _checked(make_ours.options, "ours", bclf=bclf, eta=eta, c=c, model=model,
+                       conflict_time=conflict_time, conflict_tol=conflict_tol,
+                       act_particles=act_particles, relocalize=relocalize,
+                       delta_a_bar=delta_a_bar, gamma=gamma).values()
+
     ig = _controller(problem, bclf, eta, c, model, conflict_time, conflict_tol, act_particles,
                      relocalize)
     ig.safety = BeliefCBF(problem, delta_a_bar=delta_a_bar, alpha=gamma)   # previewed by the monitor
@@ -366,6 +389,10 @@ def make_sc(problem, *, model=None, act_particles=0, relocalize=None,
             delta_a_bar=None, gamma=None) -> ControlStack:
     """sc: max-information policy until R_eps <= 0, then the reference; behind the BCBF."""
     from .barrier import BeliefCBF
+
+    model, act_particles, relocalize, delta_a_bar, gamma = _checked(
+        make_sc.options, "sc", model=model, act_particles=act_particles, relocalize=relocalize,
+        delta_a_bar=delta_a_bar, gamma=gamma).values()
 
     ig = SwitchingController(LearnedBCLF.for_problem(problem, model, act_particles=act_particles),
                              relocalize=_hysteresis(problem, relocalize))

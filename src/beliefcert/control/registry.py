@@ -8,9 +8,12 @@ Options are declared with type, default and help; unknown or ill-typed options r
 from __future__ import annotations
 
 import importlib
+import math
+import os
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+from .. import validate
 from ..errors import InvalidParameterError, UnknownNameError
 from .reference import reference_input  # noqa: F401  (re-exported for convenience)
 from .types import ControlStack
@@ -18,10 +21,72 @@ from .types import ControlStack
 
 @dataclass(frozen=True)
 class Option:
+    """One controller option: converter, default, help and its documented valid values.
+
+    ``type`` float: a finite number in [lo, hi] (open ends as flagged; ``inf_ok`` also admits
+    +inf); ``type`` int: an integer in [lo, hi] (a float only when integral: 2.0, not 1.5);
+    ``type`` str: a string (one of ``choices`` if given); any other ``type`` is a converter
+    (e.g. a boolean flag).  ``None`` always means "the default" (which may be resolved from
+    the problem by the factory).  `check` raises `InvalidParameterError` naming the option,
+    the value and the range.
+    """
+
     type: Callable[[Any], Any]
     default: Any
     help: str
     choices: tuple | None = None
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    inf_ok: bool = False
+
+    def describe(self) -> str:
+        """The valid values in words."""
+        if self.choices is not None:
+            return "one of " + ", ".join(map(str, self.choices))
+        if self.type is float:
+            text = validate._range_text(self.lo, self.hi, self.lo_open, self.hi_open, "a finite number")
+            return text + (" or inf" if self.inf_ok else "")
+        if self.type is int:
+            return validate._range_text(self.lo, self.hi, False, False, "an integer")
+        if self.type is str:
+            return "a string"
+        return f"a value for {getattr(self.type, '__name__', self.type)}"
+
+    def check(self, label: str, value):
+        """``value`` converted and checked (`InvalidParameterError` otherwise)."""
+        if self.type is float:
+            if self.inf_ok and not isinstance(value, bool):
+                try:
+                    if float(value) == math.inf:
+                        return math.inf
+                except (TypeError, ValueError):
+                    pass
+            value = validate.real(label, value, lo=self.lo, hi=self.hi, lo_open=self.lo_open,
+                                  hi_open=self.hi_open)
+        elif self.type is int:
+            value = validate.integer(label, value, lo=self.lo, hi=self.hi)
+        elif self.type is str:
+            if isinstance(value, os.PathLike):
+                value = os.fspath(value)
+            if not isinstance(value, str):
+                raise InvalidParameterError(f"{label} must be {self.describe()}, got {value!r}")
+        else:
+            try:
+                value = self.type(value)
+            except (TypeError, ValueError) as exc:
+                raise InvalidParameterError(f"{label}: invalid value {value!r}") from exc
+        if self.choices is not None and value not in self.choices:
+            raise InvalidParameterError(f"{label} must be {self.describe()}, got {value!r}")
+        return value
+
+
+def check_options(table: dict, controller: str, **values) -> dict:
+    """Keyword arguments of a controller factory checked against its option table (for
+    factories called directly from Python; None passes through as 'the default')."""
+    return {k: (None if v is None or k not in table else table[k].check(f"option {k!r} of {controller!r}", v))
+            if k in table else v for k, v in values.items()}
 
 
 @dataclass(frozen=True)
@@ -62,8 +127,11 @@ def spec(name: str) -> ControllerSpec:
     return _REGISTRY[name]
 
 
-def resolve_options(name: str, **options) -> dict:
-    """Defaults merged with validated user options (None values mean 'use the default')."""
+def resolve_options(name: str, /, **options) -> dict:
+    """Defaults merged with validated user options (None values mean 'use the default').
+
+    Every value is checked against its `Option` (type and documented range); an unknown name,
+    NaN, inf, a wrong type or a value out of range raises `InvalidParameterError`."""
     table = spec(name).options
     out = {k: o.default for k, o in table.items()}
     for key, value in options.items():
@@ -72,19 +140,12 @@ def resolve_options(name: str, **options) -> dict:
         if key not in table:
             valid = ", ".join(sorted(table)) or "(none)"
             raise InvalidParameterError(f"controller {name!r} has no option {key!r}; valid: {valid}")
-        opt = table[key]
-        try:
-            value = opt.type(value)
-        except (TypeError, ValueError) as exc:
-            raise InvalidParameterError(f"option {key!r} of {name!r}: invalid value {value!r}") from exc
-        if opt.choices is not None and value not in opt.choices:
-            raise InvalidParameterError(
-                f"option {key!r} of {name!r} must be one of {', '.join(map(str, opt.choices))}, got {value!r}")
+        value = table[key].check(f"option {key!r} of {name!r}", value)
         out[key] = value
     return out
 
 
-def make(name: str, problem, **options) -> ControlStack:
+def make(name: str, problem, /, **options) -> ControlStack:
     """Build the named controller stack for a problem."""
     s = spec(name)
     opts = resolve_options(name, **options)

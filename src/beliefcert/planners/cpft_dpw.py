@@ -228,5 +228,6 @@ def make_cpft_dpw(problem, **options):
 
 make_cpft_dpw.options = {
     **COMMON_OPTIONS,
-    "n_belief": Option(int, 10, "particles per belief node (bootstrap filter size)"),
+    "n_belief": Option(int, 10, "particles per belief node (bootstrap filter size), in [1, 1e5]",
+                       lo=1, hi=100_000),
 }

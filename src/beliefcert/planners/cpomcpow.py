@@ -194,5 +194,6 @@ def make_cpomcpow(problem, **options):
 
 make_cpomcpow.options = {
     **COMMON_OPTIONS,
-    "final_tol": Option(float, 0.1, "final action: uniform among root scores within this of the best"),
+    "final_tol": Option(float, 0.1, "final action: uniform among root scores within this (>= 0) of "
+                        "the best", lo=0.0),
 }

@@ -30,9 +30,14 @@ PAPER_SETTINGS = {
     "antenna": {"queries": 1_000, "depth": 20, "n_particles": 10_000},
 }
 DEFAULT_DT = 0.1   #: the planning step of the authors' scripts (the paper also runs dt = 1)
+#: largest accepted queries per planning call and tree depth (the planners preallocate
+#: queries x depth particle slots)
+MAX_QUERIES = 1_000_000
+MAX_DEPTH = 100
 
 
 def flag(value) -> bool:
+    """A boolean option: True/False, 1/0, or the strings 1/true/yes/on and 0/false/no/off."""
     if isinstance(value, str):
         v = value.strip().lower()
         if v in ("1", "true", "yes", "on"):
@@ -40,27 +45,36 @@ def flag(value) -> bool:
         if v in ("0", "false", "no", "off"):
             return False
         raise ValueError(value)
-    return bool(value)
+    if isinstance(value, (bool, np.bool_)) or (isinstance(value, (int, np.integer)) and value in (0, 1)):
+        return bool(value)
+    raise ValueError(value)
 
 
 COMMON_OPTIONS = {
-    "dt": Option(float, DEFAULT_DT, "planning time step [s] (the paper compares 1 and 0.1); "
-                 "the planner re-plans every dt, the outer filter still updates at the sensor rate"),
-    "queries": Option(int, None, "simulations per planning call (default: paper, 1e4 Lightdark / 1e3 Antenna)"),
-    "depth": Option(int, None, "max tree depth (default: paper, 10 Lightdark / 20 Antenna)"),
-    "c": Option(float, 90.0, "UCB exploration constant"),
-    "k_obs": Option(float, 5.0, "progressive widening k: a new child while #children <= k n^alpha"),
-    "alpha_obs": Option(float, 1.0 / 15, "progressive widening alpha"),
-    "dual_step": Option(float, 0.5, "constant dual-ascent step size on lambda"),
-    "budget": Option(float, None, "expected discounted cost budget tau_0 (default 0.5 Lightdark / 0 Antenna)"),
-    "budget_eps": Option(float, 1e-3, "eps added to the budget after every real step"),
-    "gamma": Option(float, None, "discount per planning step (default 0.95 Lightdark / 0.99 Antenna)"),
+    "dt": Option(float, DEFAULT_DT, "planning time step [s] > 0, a whole multiple of the "
+                 "problem's dt (the paper compares 1 and 0.1); the planner re-plans every dt, the "
+                 "outer filter still updates at the sensor rate", lo=0.0, hi=1e6, lo_open=True),
+    "queries": Option(int, None, "simulations per planning call, in [1, 1e6] (default: paper, 1e4 "
+                      "Lightdark / 1e3 Antenna)", lo=1, hi=MAX_QUERIES),
+    "depth": Option(int, None, "max tree depth in [1, 100] (default: paper, 10 Lightdark / 20 Antenna)",
+                    lo=1, hi=MAX_DEPTH),
+    "c": Option(float, 90.0, "UCB exploration constant >= 0", lo=0.0),
+    "k_obs": Option(float, 5.0, "progressive widening k > 0: a new child while #children <= k n^alpha",
+                    lo=0.0, lo_open=True),
+    "alpha_obs": Option(float, 1.0 / 15, "progressive widening alpha in [0, 1)", lo=0.0, hi=1.0,
+                        hi_open=True),
+    "dual_step": Option(float, 0.5, "constant dual-ascent step size on lambda, >= 0", lo=0.0),
+    "budget": Option(float, None, "expected discounted cost budget tau_0 >= 0 (default 0.5 "
+                     "Lightdark / 0 Antenna)", lo=0.0),
+    "budget_eps": Option(float, 1e-3, "eps >= 0 added to the budget after every real step", lo=0.0),
+    "gamma": Option(float, None, "discount per planning step in (0, 1) (default 0.95 Lightdark / "
+                    "0.99 Antenna)", lo=0.0, hi=1.0, lo_open=True, hi_open=True),
     "cost": Option(str, "indicator", "cost per step: indicator of S_a, or depth inside S_a",
                    choices=("indicator", "depth")),
     "leaf": Option(str, "auto", "leaf estimator (auto: the anchors' choice per environment)",
                    choices=("auto", "zero", "true-cost", "heuristic", "random")),
     "stop": Option(flag, True, "offer the terminal stop action where the environment has one"),
-    "time_limit": Option(float, 0.0, "wall-clock budget per planning call [s]; 0 = none"),
+    "time_limit": Option(float, 0.0, "wall-clock budget per planning call [s], >= 0; 0 = none", lo=0.0),
 }
 
 
