@@ -334,8 +334,13 @@ def test_too_few_particles_for_delta():
     P = problems.make("antenna")
     rng = np.random.default_rng(12)
     b = ParticleBelief(P, rng.uniform(-1.0, 0.0, (50, 2)), rng)   # p = ceil(51 * 0.99) = 51 > 50
-    act = BeliefCBF(P).certify(b, np.array([0.5, 0.0]))
-    assert act.status == "infeasible" and act.bound == math.inf and act.p == 51
+    f = BeliefCBF(P)
+    assert f.min_particles == 99
+    _, C, p = f.select(b)                                       # the diagnostic still reports it
+    assert C == math.inf and p == 51
+    # no step of such a belief could be certified: refused, naming the number needed
+    with pytest.raises(InvalidParameterError, match=r"needs N >= 99 particles.*N = 50"):
+        f.certify(b, np.array([0.5, 0.0]))
 
 
 # ----------------------------------------------------------------------------- risk, options

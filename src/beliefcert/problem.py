@@ -358,7 +358,7 @@ def with_overrides(problem: Any, **overrides: Any):
         if spec is not None and spec.kind == "derived":
             raise InvalidParameterError(
                 f"{name}: {key} is derived from {', '.join(spec.source)} and cannot be overridden "
-                f"(got {value!r}); set {' / '.join(spec.source)} instead")
+                f"(got {_short(value)}); set {' / '.join(spec.source)} instead")
         if spec is not None and spec.kind == "identity":
             raise InvalidParameterError(
                 f"{name}: the name is the environment's identity (it selects the shipped BCLF and "
@@ -381,6 +381,12 @@ def with_overrides(problem: Any, **overrides: Any):
     new = replace(problem, **clean)
     validate_parameters(new)
     return new
+
+
+def _short(value) -> str:
+    """A one-line repr of an override value for messages (arrays as lists, at most 80 chars)."""
+    text = repr(value.tolist() if isinstance(value, np.ndarray) else value).replace("\n", " ")
+    return text if len(text) <= 80 else text[:77] + "..."
 
 
 def _override_equal(cur, value) -> bool:
