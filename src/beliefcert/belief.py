@@ -87,7 +87,11 @@ class ParticleBelief:
 
     def __init__(self, problem: ReachAvoidProblem, particles: np.ndarray,
                  rng: np.random.Generator, *, track_history: bool = True):
-        X = np.array(particles, dtype=float, order="C")
+        try:
+            X = np.array(particles, dtype=float, order="C")
+        except (TypeError, ValueError):
+            raise InvalidParameterError(
+                f"particles must be an (N, {problem.n}) array of numbers, got {type(particles).__name__}") from None
         if X.ndim != 2 or X.shape[1] != problem.n:
             raise InvalidParameterError(
                 f"particles must have shape (N, {problem.n}), got {X.shape}")
@@ -114,7 +118,7 @@ class ParticleBelief:
         Raises `InvalidParameterError` if N is too small for the conformal statements the
         problem asks for (N >= (1 - delta)/delta for delta_l and delta_a_bar, Lemma 1).
         """
-        N = int(problem.n_particles if n_particles is None else n_particles)
+        N = validate.count("n_particles", problem.n_particles if n_particles is None else n_particles)
         need = max(min_samples(problem.delta_l), min_samples(problem.delta_a_bar))
         if N < need:
             raise InvalidParameterError(

@@ -15,10 +15,16 @@ from .errors import InvalidParameterError, require_finite
 
 
 def _check_delta(delta: float, name: str = "delta") -> float:
-    delta = float(delta)
-    if not (0.0 < delta < 1.0):
+    """A risk in the open interval (0, 1) (`InvalidParameterError` otherwise, NaN included)."""
+    if type(delta) is float and 0.0 < delta < 1.0:        # the hot path
+        return delta
+    try:
+        d = float(delta) if not isinstance(delta, (bool, str)) else math.nan
+    except (TypeError, ValueError):
+        d = math.nan
+    if not (0.0 < d < 1.0):
         raise InvalidParameterError(f"{name} must lie in the open interval (0, 1), got {delta!r}")
-    return delta
+    return d
 
 
 def conformal_rank(k: int, delta: float) -> int:
@@ -110,6 +116,7 @@ def top_p(scores, delta: float) -> tuple[np.ndarray, float, int]:
     all N particles are returned).  Partial selection, O(N).
     """
     s = np.asarray(scores, dtype=float).ravel()
+    require_finite("scores", s)
     N = s.size
     p = conformal_rank(N, delta)
     if p > N:

@@ -170,6 +170,8 @@ class Param:
             return "the environment's name (set on construction)"
         what = "an integer" if self.kind == "int" else "a finite number"
         text = validate._range_text(self.lo, self.hi, self.lo_open, self.hi_open, what)
+        if self.kind == "real" and self.hi is None:
+            text += f" (|v| <= {MAX_MAGNITUDE:g})"
         if self.inf_ok:
             text += " or inf"
         if self.nan_ok:
@@ -242,6 +244,12 @@ def parameter_table(problem) -> dict[str, Param]:
     if not is_dataclass(problem):
         return {}
     return {f.name: f.metadata["param"] for f in fields(problem) if "param" in f.metadata}
+
+
+def describe_parameters(problem) -> list[tuple[str, Any, str]]:
+    """``(field, current value, valid values in words)`` for every declared field, in order
+    (the documentation of a problem's parameters, generated from the declarations)."""
+    return [(k, getattr(problem, k), spec.describe()) for k, spec in parameter_table(problem).items()]
 
 
 def _dims(problem, shape: tuple) -> tuple:
