@@ -25,7 +25,7 @@ from beliefcert.errors import BeliefCertError  # noqa: E402
 from beliefcert.problem import parameter_table, with_overrides  # noqa: E402
 from beliefcert.sim import simulate  # noqa: E402
 
-SETTINGS = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
+SETTINGS = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True, database=None)
 
 #: hand-picked hostile values (every one is tried on every field and option below)
 HOSTILE = [math.nan, math.inf, -math.inf, -1.0, 0.0, -0.0, 1e-300, 1e300, -1e300, 2**70, 1.5, 7,

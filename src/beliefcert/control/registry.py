@@ -85,8 +85,8 @@ class Option:
 def check_options(table: dict, controller: str, **values) -> dict:
     """Keyword arguments of a controller factory checked against its option table (for
     factories called directly from Python; None passes through as 'the default')."""
-    return {k: (None if v is None or k not in table else table[k].check(f"option {k!r} of {controller!r}", v))
-            if k in table else v for k, v in values.items()}
+    return {k: v if v is None or k not in table else table[k].check(f"option {k!r} of {controller!r}", v)
+            for k, v in values.items()}
 
 
 @dataclass(frozen=True)
