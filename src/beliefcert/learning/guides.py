@@ -47,8 +47,9 @@ class GuidedDiscrete(gym.spaces.Discrete):
     """A `Discrete` space whose ``sample()`` asks the guide with probability ``prob``.
 
     SB3 draws every exploratory action (warm-up and epsilon-greedy) from the model's
-    ``action_space.sample()``; installing this space guides exactly those.  It pickles as a
-    plain `Discrete` (the saved model does not carry the environment).
+    ``action_space.sample()``; installing this space guides exactly those.  A training resume
+    state stores its two generators (the space's ``np_random`` and the guide's coin,
+    `state_dict`) as JSON; it pickles as a plain `Discrete` (never with the environment).
     """
 
     def __init__(self, n: int, env, guide: Callable, prob: float, seed: int = 0):
@@ -60,6 +61,20 @@ class GuidedDiscrete(gym.spaces.Discrete):
         if self._rng.random() < self.prob and getattr(self.env, "belief", None) is not None:
             return np.int64(self.guide(self.env))
         return super().sample(mask=mask, probability=probability)
+
+    def state_dict(self) -> dict:
+        """The guide's coin generator state (plain JSON types: what a resume state stores;
+        the space's own ``np_random`` is saved like any action space's)."""
+        s = self._rng.bit_generator.state
+        return {"bit_generator": str(s["bit_generator"]),
+                "state": {k: int(v) for k, v in s["state"].items()},
+                "has_uint32": int(s["has_uint32"]), "uinteger": int(s["uinteger"])}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore the coin generator from `state_dict` (numpy validates the state)."""
+        if not isinstance(state, dict) or state.get("bit_generator") != type(self._rng.bit_generator).__name__:
+            raise ValueError(f"not a {type(self._rng.bit_generator).__name__} state")
+        self._rng.bit_generator.state = state
 
     def __reduce__(self):
         return (gym.spaces.Discrete, (int(self.n),))

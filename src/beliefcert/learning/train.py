@@ -3,8 +3,9 @@
 ``train(env, steps, seed, out)`` builds the belief MDP (`BeliefEnv`), a stable-baselines3 DQN
 whose Q-network is the permutation-invariant `SetQNet` (a custom features extractor holding
 the set encoder + max-pool, ``net_arch`` = the Q head), trains it with gamma = 0.99, evaluates
-the greedy policy periodically, keeps a resumable training state (SB3 model + replay buffer)
-in a work folder, and exports the learned Q-network to a safe, versioned checkpoint
+the greedy policy periodically, keeps an exact resume state in a run folder (`resume_state`:
+JSON, tensors and plain arrays, never a pickle; every ``checkpoint_every`` steps, at the end
+and on Ctrl-C), and exports the learned Q-network to a safe, versioned checkpoint
 (`checkpoint.py`).  The two-particle analysis trains through the same loop
 (``env="two-particle"``, an MLP without encoder).
 
@@ -15,7 +16,6 @@ from __future__ import annotations
 import json
 import os
 import time
-import warnings
 from collections import deque
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -143,6 +143,72 @@ def default_work_dir(env: str, seed: int) -> Path:
     return Path("runs") / f"train-{env}-s{seed}"
 
 
+#: settings that may change when a run is resumed: they decide what is logged, evaluated and
+#: saved, not what is learnt (``steps`` extends or shortens the run; the exploration schedule
+#: follows the new total, so only the same ``steps`` reproduces an uninterrupted run exactly)
+RESUMABLE_CHANGES = ("steps", "eval_every", "eval_episodes", "checkpoint_every", "save_replay",
+                     "log_every", "threads")
+
+
+def check_config(cfg: TrainConfig) -> TrainConfig:
+    """Raise `InvalidParameterError` naming the field, value and range of a bad setting."""
+    from .. import validate as V
+
+    V.count("steps", cfg.steps)
+    V.real("gamma", cfg.gamma, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
+    V.real("learning_rate", cfg.learning_rate, lo=0.0, lo_open=True)
+    V.count("buffer_size", cfg.buffer_size)
+    V.count("batch_size", cfg.batch_size)
+    V.count("learning_starts", cfg.learning_starts, lo=0)
+    V.count("train_freq", cfg.train_freq)
+    V.integer("gradient_steps", cfg.gradient_steps, lo=-1)
+    V.count("target_update_interval", cfg.target_update_interval)
+    V.count("n_steps", cfg.n_steps)
+    V.real("exploration_fraction", cfg.exploration_fraction, lo=0.0, hi=1.0)
+    V.real("exploration_final_eps", cfg.exploration_final_eps, lo=0.0, hi=1.0)
+    V.real("max_grad_norm", cfg.max_grad_norm, lo=0.0, lo_open=True)
+    for name in ("head_hidden", "enc_hidden"):
+        widths = getattr(cfg, name)
+        if not isinstance(widths, (tuple, list)) or (name == "head_hidden" and not widths):
+            raise InvalidParameterError(f"{name} must be a sequence of layer widths, got {widths!r}")
+        for w in widths:
+            V.count(f"{name} width", w, hi=65_536)
+    V.count("latent", cfg.latent, hi=65_536)
+    V.count("obs_particles", cfg.obs_particles)
+    if cfg.train_particles is not None:
+        V.count("train_particles", cfg.train_particles)
+    if cfg.max_episode_steps is not None:
+        V.count("max_episode_steps", cfg.max_episode_steps)
+    V.count("eval_every", cfg.eval_every, lo=0)
+    V.count("eval_episodes", cfg.eval_episodes)
+    V.count("checkpoint_every", cfg.checkpoint_every, lo=0)
+    V.count("log_every", cfg.log_every, lo=0)
+    V.count("threads", cfg.threads)
+    if not isinstance(cfg.save_replay, bool):
+        raise InvalidParameterError(f"save_replay must be true or false, got {cfg.save_replay!r}")
+    if cfg.guide is not None and not isinstance(cfg.guide, str):
+        raise InvalidParameterError(f"guide must be a guide name or None, got {cfg.guide!r}")
+    if isinstance(cfg.guide_prob, bool) or not isinstance(cfg.guide_prob, (int, float)) \
+            or not 0.0 <= cfg.guide_prob <= 1.0:
+        raise InvalidParameterError(f"guide_prob must lie in [0, 1], got {cfg.guide_prob}")
+    return cfg
+
+
+def config_from_json(d, where: str) -> TrainConfig:
+    """The `TrainConfig` stored in a resume state (lists back to tuples), checked."""
+    from ..errors import CheckpointError
+
+    fields = TrainConfig.__dataclass_fields__
+    if not isinstance(d, dict) or set(d) - set(fields):
+        extra = sorted(set(d) - set(fields)) if isinstance(d, dict) else d
+        raise CheckpointError(f"{where!r}: run.config is not a training config ({extra!r})")
+    d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+    try:
+        return check_config(replace(TrainConfig(), **d))
+    except InvalidParameterError as exc:
+        raise CheckpointError(f"{where!r}: run.config: {exc}") from None
+
+
 def train(env: str, steps: int | None = None, seed: int = 0, out: str | os.PathLike | None = None,
           *, config: TrainConfig | None = None, resume: bool = False,
           work_dir: str | os.PathLike | None = None, progress: bool = True,
@@ -153,60 +219,104 @@ def train(env: str, steps: int | None = None, seed: int = 0, out: str | os.PathL
     ``config`` defaults to ``CONFIGS[env]`` (or `TrainConfig()`); keyword ``overrides`` replace
     its fields (e.g. ``eval_every=0``); ``env_overrides`` are problem parameters (as
     ``beliefcert.make(env, **env_overrides)``; eps and delta_l are recorded in the checkpoint
-    and checked when it is loaded).  ``resume=True`` continues the run kept in ``work_dir``
-    (default ``runs/train-<env>-s<seed>``) up to ``steps`` total.  Progress lines go to
-    ``log`` (default print) when ``progress`` is true.
+    and checked when it is loaded).  Progress lines go to ``log`` (default print) when
+    ``progress`` is true.
+
+    The run folder ``work_dir`` (default ``runs/train-<env>-s<seed>``, locked while a run uses
+    it) keeps a resume state (`resume_state`: JSON, ``torch.save`` tensors read with
+    ``weights_only=True`` and a plain ``.npz``; no pickle) every ``checkpoint_every`` steps, at
+    the end, and on the first Ctrl-C (at the next step boundary; a second Ctrl-C stops at once,
+    keeping the last save).  ``resume=True`` continues that run up to ``steps`` total; with
+    the same ``steps`` the exported weights are bitwise identical to an uninterrupted run's.
+    The run's recorded config is used; only the settings in `RESUMABLE_CHANGES` may differ
+    (others raise `InvalidParameterError`).  ``resume=True`` on a folder without a resume state
+    starts a fresh run (and says so); a damaged, truncated or foreign state, or the pickled
+    state of an earlier version, raises `CheckpointError` naming the file.
     """
-    import torch
-    from stable_baselines3 import DQN
+    from ..io import FolderLock, check_output_path
+    from .checkpoint import default_model_dir
+    from . import resume_state
 
-    from .checkpoint import default_model_dir, save_checkpoint
+    from .. import validate as V
 
-    cfg = config or CONFIGS.get(env, TrainConfig())
+    seed = V.seed(seed)
+    base = config or CONFIGS.get(env, TrainConfig())
     if steps is not None:
-        overrides["steps"] = int(steps)
+        overrides["steps"] = V.count("steps", steps)
     bad = set(overrides) - set(TrainConfig.__dataclass_fields__)
     if bad:
         raise InvalidParameterError(f"unknown training setting(s) {sorted(bad)}; valid: "
                                     f"{', '.join(TrainConfig.__dataclass_fields__)}")
-    cfg = replace(cfg, **overrides)
-    if cfg.steps < 1:
-        raise InvalidParameterError(f"steps must be >= 1, got {cfg.steps}")
-    if not 0.0 <= cfg.guide_prob <= 1.0:
-        raise InvalidParameterError(f"guide_prob must lie in [0, 1], got {cfg.guide_prob}")
+    cfg = check_config(replace(base, **overrides))
+    say = (log or (lambda s: print(s, flush=True))) if progress else (lambda s: None)
+    out = Path(out) if out is not None else default_model_dir() / f"{env}.pt"
+    check_output_path(out, what="checkpoint", suffixes=(".pt", ".pth"))
+    work = Path(work_dir) if work_dir is not None else default_work_dir(env, seed)
+    if work.exists() and not work.is_dir():
+        raise InvalidParameterError(f"work folder {str(work)!r} exists and is not a folder")
+    with FolderLock(work):
+        state = resume_state.read(work) if resume else None
+        if resume and state is None:
+            say(f"[train {env}] nothing to resume in {work}: starting a fresh run")
+        if state is not None:
+            cfg = _resumed_config(state, env, seed, env_overrides, config, overrides, cfg)
+        return _train(env, seed, out, work, cfg, state, say, env_overrides)
+
+
+def _resumed_config(state, env, seed, env_overrides, config, overrides, cfg) -> TrainConfig:
+    """The config of a resumed run: the recorded one, with the allowed changes asked for."""
+    from ..errors import CheckpointError
+
+    where = str(state.path)
+    run = state.run
+    if run.get("env") != env:
+        raise CheckpointError(f"{where!r} holds a run of {run.get('env')!r}, not {env!r}")
+    if run.get("seed") != seed:
+        raise InvalidParameterError(f"{where!r} holds a run with seed {run.get('seed')!r}, not "
+                                    f"{seed} (resume with --seed {run.get('seed')})")
+    if json.loads(json.dumps(_plain(env_overrides or {}))) != run.get("env_overrides"):
+        raise InvalidParameterError(f"{where!r} was trained with problem overrides "
+                                    f"{run.get('env_overrides')!r}, not {dict(env_overrides or {})!r}")
+    saved = config_from_json(run.get("config"), where)
+    asked = check_config(replace(config, **overrides)) if config is not None else \
+        replace(saved, **overrides)
+    differ = [f"{k} (recorded {getattr(saved, k)!r}, asked {getattr(asked, k)!r})"
+              for k in TrainConfig.__dataclass_fields__
+              if k not in RESUMABLE_CHANGES and _plain(getattr(saved, k)) != _plain(getattr(asked, k))]
+    if differ:
+        raise InvalidParameterError(
+            f"cannot resume {where!r} with other learning settings: {'; '.join(differ)}; resume "
+            f"with the recorded settings or start a fresh run in another work folder")
+    return asked
+
+
+def _train(env, seed, out, work, cfg, state, say, env_overrides) -> TrainResult:
+    import torch
+    from stable_baselines3 import DQN
+
+    from .checkpoint import save_checkpoint
+    from . import resume_state
+    from ..io import atomic_write_json
+
     if cfg.guide is not None:
         from .guides import get_guide
         guide = get_guide(cfg.guide)
-    say = (log or (lambda s: print(s, flush=True))) if progress else (lambda s: None)
     torch.set_num_threads(max(1, int(cfg.threads)))
     task = _task(env, cfg, env_overrides)
-    out = Path(out) if out is not None else default_model_dir() / f"{env}.pt"
-    work = Path(work_dir) if work_dir is not None else default_work_dir(env, seed)
-    work.mkdir(parents=True, exist_ok=True)
-    state_path, replay_path, record_path = work / "dqn.zip", work / "replay.pkl", work / "record.json"
+    record_path = work / resume_state.RECORD_FILE
 
     train_env = task.make_env()
     train_env.reset(seed=int(seed))
     train_env.action_space.seed(int(seed))
-    record = {"wall_time_s": 0.0, "evaluations": [], "sessions": 0}
-    if resume and state_path.exists():
-        with warnings.catch_warnings():   # SB3 warns that n_steps is "ignored": the saved
-            warnings.filterwarnings("ignore", message=".*n_steps.*")   # buffer kwargs carry it
-            model = DQN.load(state_path, env=train_env, device="cpu")
-        if replay_path.exists():
-            model.load_replay_buffer(replay_path)
-        if record_path.exists():
-            record = json.loads(record_path.read_text())
-        say(f"[train {env}] resuming from {state_path} at step {model.num_timesteps}")
-    else:
-        model = DQN(
-            "MlpPolicy", train_env, learning_rate=cfg.learning_rate, buffer_size=cfg.buffer_size,
-            learning_starts=cfg.learning_starts, batch_size=cfg.batch_size, gamma=cfg.gamma,
-            train_freq=cfg.train_freq, gradient_steps=cfg.gradient_steps,
-            target_update_interval=cfg.target_update_interval, n_steps=cfg.n_steps,
-            exploration_fraction=cfg.exploration_fraction,
-            exploration_final_eps=cfg.exploration_final_eps, max_grad_norm=cfg.max_grad_norm,
-            policy_kwargs=task.policy_kwargs, seed=int(seed), device="cpu", verbose=0)
+    # the same construction for a fresh and a resumed run; a resume then loads its state
+    model = DQN(
+        "MlpPolicy", train_env, learning_rate=cfg.learning_rate, buffer_size=cfg.buffer_size,
+        learning_starts=cfg.learning_starts, batch_size=cfg.batch_size, gamma=cfg.gamma,
+        train_freq=cfg.train_freq, gradient_steps=cfg.gradient_steps,
+        target_update_interval=cfg.target_update_interval, n_steps=cfg.n_steps,
+        exploration_fraction=cfg.exploration_fraction,
+        exploration_final_eps=cfg.exploration_final_eps, max_grad_norm=cfg.max_grad_norm,
+        policy_kwargs=task.policy_kwargs, seed=int(seed), device="cpu", verbose=0)
     if cfg.guide is not None:            # exploratory actions: guide w.p. guide_prob
         from .guides import GuidedDiscrete
         try:                             # fail now, not deep inside SB3, if it does not fit
@@ -214,7 +324,17 @@ def train(env: str, steps: int | None = None, seed: int = 0, out: str | os.PathL
         except (AttributeError, TypeError) as exc:
             raise InvalidParameterError(f"guide {cfg.guide!r} does not fit {env!r}: {exc}") from None
         model.action_space = GuidedDiscrete(train_env.action_space.n, train_env, guide,
-                                            cfg.guide_prob, seed=int(seed) + int(model.num_timesteps))
+                                            cfg.guide_prob, seed=int(seed))
+    record = {"wall_time_s": 0.0, "evaluations": [], "sessions": 0}
+    stats = {}
+    if state is not None:
+        resume_state.apply(state, model)
+        record = _record_from(state)
+        stats = state.run.get("progress") or {}
+        if not state.meta["replay"].get("saved", False):
+            say(f"[train {env}] the resume state has no replay buffer (save_replay=False): the "
+                f"continuation starts with an empty buffer and differs from an uninterrupted run")
+        say(f"[train {env}] resuming from {state.path} at step {model.num_timesteps}")
     record["sessions"] = int(record.get("sessions", 0)) + 1
     eval_env = task.make_env()
     t_session = time.perf_counter()
@@ -235,27 +355,85 @@ def train(env: str, steps: int | None = None, seed: int = 0, out: str | os.PathL
                                extra=task.extra)
 
     def save_state() -> None:
-        model.save(state_path)
-        if cfg.save_replay:
-            model.save_replay_buffer(replay_path)
+        """Resume state at a rollout boundary (all of SB3's per-step work done)."""
         record["wall_time_s"] = wall()
-        record_path.write_text(json.dumps(record, indent=1))
+        run = {"env": env, "seed": int(seed), "env_overrides": _plain(env_overrides or {}),
+               "config": _plain(asdict(cfg)), "record": _plain(record),
+               "progress": callback.state_dict()}
+        resume_state.save(work, model, run, replay=cfg.save_replay)
+        atomic_write_json(record_path, _plain(record), indent=1)
 
-    callback = _progress_callback(cfg, task, eval_env, seed, say, record, wall, save_state)
+    interrupts = {"n": 0}
+    callback = _progress_callback(cfg, task, eval_env, seed, say, record, wall, save_state,
+                                  interrupts, stats)
     remaining = cfg.steps - int(model.num_timesteps)
     if remaining > 0:
-        try:
-            model.learn(total_timesteps=remaining, reset_num_timesteps=not (resume and model.num_timesteps > 0),
-                        callback=callback)
-        except KeyboardInterrupt:
-            say(f"[train {env}] interrupted at step {model.num_timesteps}; saving resume state")
-            save_state()
-            raise
+        with _sigint_to_flag(interrupts, lambda: say(
+                f"[train {env}] interrupt: saving the resume state at the next step boundary "
+                f"(Ctrl-C again to stop at once and keep the last save)")):
+            try:
+                model.learn(total_timesteps=remaining, reset_num_timesteps=state is None,
+                            callback=callback)
+            except _Interrupted:
+                say(f"[train {env}] interrupted: resume state saved at step {model.num_timesteps} "
+                    f"in {work} (continue with resume=True / --resume)")
+                raise KeyboardInterrupt from None
     save_state()
     path = export(out, int(model.num_timesteps))
     say(f"[train {env}] done: {model.num_timesteps} steps, {wall():.0f} s wall -> {path}")
     return TrainResult(path=str(path), env=env, steps=int(model.num_timesteps), seed=int(seed),
                        wall_time_s=wall(), evaluations=list(record["evaluations"]))
+
+
+class _Interrupted(Exception):
+    """Raised by the progress callback after the interrupt save (a clean stop of learn)."""
+
+
+class _sigint_to_flag:
+    """While active, the first SIGINT only sets a flag (the callback saves and stops at the
+    next rollout boundary); a second one raises KeyboardInterrupt at once.  Outside the main
+    thread signals cannot be caught: plain KeyboardInterrupt semantics (last save kept)."""
+
+    def __init__(self, flag: dict, announce: Callable[[], None]):
+        self.flag, self.announce, self.old = flag, announce, None
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            def handler(signum, frame):
+                self.flag["n"] += 1
+                if self.flag["n"] >= 2:
+                    raise KeyboardInterrupt
+                self.announce()
+            self.old = signal.signal(signal.SIGINT, handler)
+        return self
+
+    def __exit__(self, *exc):
+        import signal
+
+        if self.old is not None:
+            signal.signal(signal.SIGINT, self.old)
+
+
+def _record_from(state) -> dict:
+    from ..errors import CheckpointError
+
+    rec = state.run.get("record")
+    if not isinstance(rec, dict) or not isinstance(rec.get("evaluations"), list) \
+            or isinstance(rec.get("wall_time_s"), bool) \
+            or not isinstance(rec.get("wall_time_s"), (int, float)) \
+            or not np.isfinite(rec["wall_time_s"]) or rec["wall_time_s"] < 0 \
+            or type(rec.get("sessions")) is not int:
+        raise CheckpointError(f"{str(state.path)!r}: run.record is damaged")
+    return rec
+
+
+def _plain(obj):
+    from .checkpoint import _plain as plain
+
+    return plain(obj)
 
 
 def extract_qnet(model, arch: dict):
@@ -286,16 +464,43 @@ def evaluate_greedy(model, env, episodes: int, seed: int) -> dict:
             "localized": float(np.mean(loc))}
 
 
-def _progress_callback(cfg, task, eval_env, seed, say, record, wall, save_state):
+def _progress_callback(cfg, task, eval_env, seed, say, record, wall, save_state, interrupts,
+                       stats):
+    """Progress lines, greedy evaluations and the resume-state save points.
+
+    Evaluations run inside a step (``_on_step``, every ``eval_every`` steps) with their own
+    environment, re-seeded per episode, and draw from no training random stream.  Saves run
+    at the start of a rollout (``_on_rollout_start``), where SB3 has finished the previous
+    steps and their gradient updates: the state there is one the learn loop resumes exactly.
+    """
     from stable_baselines3.common.callbacks import BaseCallback
 
     class Progress(BaseCallback):
         def __init__(self):
             super().__init__()
-            self.returns = deque(maxlen=50)
-            self.lengths = deque(maxlen=50)
-            self.loc = deque(maxlen=50)
+            self.returns = deque(stats.get("returns", []), maxlen=50)
+            self.lengths = deque(stats.get("lengths", []), maxlen=50)
+            self.loc = deque(stats.get("loc", []), maxlen=50)
             self.t_last, self.n_last = time.perf_counter(), None
+            self.next_save = None
+
+        def state_dict(self) -> dict:
+            return {"returns": [float(v) for v in self.returns],
+                    "lengths": [int(v) for v in self.lengths],
+                    "loc": [bool(v) for v in self.loc]}
+
+        def _on_rollout_start(self) -> None:
+            n = self.num_timesteps
+            if interrupts["n"]:
+                save_state()
+                raise _Interrupted
+            every = cfg.checkpoint_every
+            if every:
+                if self.next_save is None:
+                    self.next_save = (n // every + 1) * every
+                elif n >= self.next_save:
+                    save_state()
+                    self.next_save = (n // every + 1) * every
 
         def _on_step(self) -> bool:
             for info, done in zip(self.locals["infos"], self.locals["dones"]):
@@ -321,8 +526,6 @@ def _progress_callback(cfg, task, eval_env, seed, say, record, wall, save_state)
                 record["evaluations"].append(ev)
                 say(f"[train {task.env}] eval @ {n}: return {ev['return']:.2f} length "
                     f"{ev['length']:.1f} localized {ev['localized']:.2f}")
-            if cfg.checkpoint_every and n % cfg.checkpoint_every == 0:
-                save_state()
             return True
 
     return Progress()
