@@ -245,3 +245,11 @@ def test_resume_refuses_other_learning_settings_or_seed(tmp_path):
     # what is logged / evaluated / saved may change, and steps extends the run
     res = _run(work, tmp_path / "x.pt", steps=80, resume=True, eval_every=40, log_every=0)
     assert res.steps == 80 and [e["step"] for e in res.evaluations] == [80]
+
+
+def test_a_run_folder_in_use_is_refused(tmp_path):
+    from beliefcert.io import FolderLock, FolderLockedError
+
+    with FolderLock(tmp_path / "work"):
+        with pytest.raises(FolderLockedError, match="in use"):
+            _run(tmp_path / "work", tmp_path / "x.pt", steps=10)

@@ -11,9 +11,10 @@ A checkpoint is one ``torch.save`` file holding only tensors and plain Python ty
               "training": {"steps": int, "seed": int, "wall_time_s": float, ...}}}
 
 `load_checkpoint` raises `CheckpointError` with a clear message for a missing, unreadable,
-corrupt or foreign file, an unknown format version, weights that do not fit the declared
-architecture, and (given a problem) an environment, action set, state dimension or
-normalisation that does not match.
+corrupt or foreign file (or a folder), an unknown format version, an implausible architecture,
+weights that are not finite or do not fit the declared architecture, a gamma outside (0, 1),
+bad obs_particles, actions or bounds, and (given a problem) an environment, action set, state
+dimension or normalisation that does not match.
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CheckpointError
+from ..io import atomic_path
 
 FORMAT = "beliefcert-bclf"
 FORMAT_VERSION = 1
@@ -86,20 +88,32 @@ def save_checkpoint(path, net, *, env: str, arch: dict, actions, bounds, gamma: 
     state = {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}
     obj = {"format": FORMAT, "format_version": FORMAT_VERSION, "state_dict": state, "meta": meta}
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            torch.save(obj, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
     return path
 
 
 def load_checkpoint(path, problem=None) -> BCLFCheckpoint:
-    """Load and validate a checkpoint; with ``problem``, also check that it fits it."""
+    """Load and validate a checkpoint; with ``problem``, also check that it fits it.
+
+    Validated before anything is built from it: the format tag and version, the recorded
+    architecture (known kind, positive layer widths, at most `MAX_PARAMETERS` weights), every
+    weight tensor (finite, floating, exactly the shapes of that architecture), gamma (finite,
+    in (0, 1)), obs_particles (an integer >= 1), the action set (finite, (n_actions, m)), the
+    normalisation bounds (finite, (in_dim, 2), lo < hi) and the recorded eps, delta_l and
+    periods.  Any defect raises `CheckpointError` naming the file and the entry.
+    """
     import torch
 
     from .network import build_qnet
 
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(f"BCLF checkpoint {str(path)!r} is a folder, not a checkpoint "
+                              f"file (give the .pt file itself, e.g. {str(path / 'lightdark.pt')!r})")
     if not path.is_file():
         raise CheckpointError(f"BCLF checkpoint {str(path)!r} does not exist"
                               + (" (train one with `beliefcert train --env ENV`)" if problem is None
@@ -120,26 +134,136 @@ def load_checkpoint(path, problem=None) -> BCLFCheckpoint:
     meta, state = obj.get("meta"), obj.get("state_dict")
     if not isinstance(meta, dict) or not isinstance(state, dict):
         raise CheckpointError(f"{str(path)!r} lacks its 'meta' or 'state_dict' entry")
-    try:
-        arch = meta["arch"]
-        net = build_qnet(arch)
-        net.load_state_dict(state, strict=True)
-        actions = np.asarray(meta["actions"], dtype=float)
-        bounds = np.asarray(meta["bounds"], dtype=float)
-        ck = BCLFCheckpoint(net=net.float().eval(), env=str(meta["env"]), arch=dict(arch),
-                            actions=actions.reshape(actions.shape[0], -1), bounds=bounds,
-                            gamma=float(meta["gamma"]), obs_particles=int(meta["obs_particles"]),
-                            meta=meta, path=str(path))
-    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        raise CheckpointError(f"{str(path)!r} is damaged: {type(exc).__name__}: {exc}") from exc
-    if ck.actions.shape[0] != arch["n_actions"]:
-        raise CheckpointError(f"{str(path)!r}: {ck.actions.shape[0]} actions but the network has "
-                              f"{arch['n_actions']} outputs")
+    where = str(path)
+    arch = check_arch(meta.get("arch"), where)
+    for k, v in state.items():
+        if not isinstance(k, str) or not isinstance(v, torch.Tensor) or not v.is_floating_point():
+            raise CheckpointError(f"{where!r} is damaged: weight {k!r} is not a floating-point tensor")
+        bad = int((~torch.isfinite(v)).sum())
+        if bad:
+            raise CheckpointError(f"{where!r} is damaged: weight tensor {k!r} holds {bad} "
+                                  f"non-finite value(s) (NaN or inf)")
+    net = build_qnet(arch)
+    own = net.state_dict()
+    missing, extra = sorted(set(own) - set(state)), sorted(set(state) - set(own))
+    wrong = [f"{k!r} is {tuple(state[k].shape)}, the architecture needs {tuple(own[k].shape)}"
+             for k in own if k in state and tuple(state[k].shape) != tuple(own[k].shape)]
+    if missing or extra or wrong:
+        parts = ([f"missing {missing[:4]}"] if missing else []) + \
+                ([f"unexpected {extra[:4]}"] if extra else []) + wrong[:3]
+        raise CheckpointError(f"{where!r} is damaged: its weights do not fit the recorded "
+                              f"architecture {arch}: {'; '.join(parts)}")
+    net.load_state_dict(state, strict=True)
+    gamma = _meta_real(meta, "gamma", where, lo=0.0, hi=1.0, open_=True)
+    obs_particles = _meta_int(meta, "obs_particles", where)
+    if meta.get("train_particles") is not None:
+        _meta_int(meta, "train_particles", where)
+    for key, lo, hi in (("eps", 0.0, None), ("delta_l", 0.0, 1.0), ("meas_period", 0.0, None),
+                        ("ig_period", 0.0, None)):
+        if meta.get(key) is not None:
+            _meta_real(meta, key, where, lo=lo, hi=hi, open_=True)
+    env = meta.get("env")
+    if not isinstance(env, str) or not env:
+        raise CheckpointError(f"{where!r} is damaged: 'env' must be an environment name, got {env!r}")
+    if not isinstance(meta.get("training", {}), dict):
+        raise CheckpointError(f"{where!r} is damaged: 'training' must be a record")
+    actions = _meta_array(meta, "actions", where)
+    if actions.ndim == 1:
+        actions = actions.reshape(-1, 1)
+    if actions.ndim != 2 or actions.shape[0] != arch["n_actions"] or actions.shape[1] < 1:
+        raise CheckpointError(f"{where!r}: {actions.shape[0] if actions.ndim else 0} actions of "
+                              f"shape {actions.shape} but the network has {arch['n_actions']} "
+                              f"outputs (expected ({arch['n_actions']}, m))")
+    bounds = _meta_array(meta, "bounds", where)
+    if bounds.shape != (arch["in_dim"], 2):
+        raise CheckpointError(f"{where!r} is damaged: 'bounds' has shape {bounds.shape}, the "
+                              f"network takes {arch['in_dim']}-D inputs (expected "
+                              f"({arch['in_dim']}, 2))")
+    if not (bounds[:, 0] < bounds[:, 1]).all():
+        raise CheckpointError(f"{where!r} is damaged: 'bounds' {bounds.tolist()} needs lo < hi "
+                              f"in every coordinate")
+    ck = BCLFCheckpoint(net=net.float().eval(), env=env, arch=dict(arch), actions=actions,
+                        bounds=bounds, gamma=gamma, obs_particles=obs_particles, meta=meta,
+                        path=str(path))
     if problem is not None:
         check_compatible(ck, problem)
     for p in net.parameters():
         p.requires_grad_(False)
     return ck
+
+
+#: the most weights a checkpoint's architecture may declare (the shipped ones have < 0.2 M):
+#: a hostile file cannot make `load_checkpoint` allocate gigabytes
+MAX_PARAMETERS = 50_000_000
+_MAX_WIDTH = 65_536
+
+
+def check_arch(arch, where: str) -> dict:
+    """The recorded architecture, checked: a known kind and positive integer sizes."""
+    if not isinstance(arch, dict):
+        raise CheckpointError(f"{where!r} is damaged: 'arch' must be a record, got {arch!r}")
+    kind = arch.get("kind")
+    keys = {"set": ("in_dim", "n_actions", "latent"), "mlp": ("in_dim", "n_actions")}.get(kind)
+    lists = {"set": ("enc_hidden", "head_hidden"), "mlp": ("hidden",)}.get(kind)
+    if keys is None:
+        raise CheckpointError(f"{where!r} is damaged: unknown network kind {kind!r} "
+                              f"(expected 'set' or 'mlp')")
+    for k in keys:
+        v = arch.get(k)
+        if type(v) is not int or not 1 <= v <= _MAX_WIDTH:
+            raise CheckpointError(f"{where!r} is damaged: arch.{k} must be an integer in "
+                                  f"[1, {_MAX_WIDTH}], got {v!r}")
+    for k in lists:
+        v = arch.get(k)
+        if not isinstance(v, list) or len(v) > 64 or not all(
+                type(w) is int and 1 <= w <= _MAX_WIDTH for w in v):
+            raise CheckpointError(f"{where!r} is damaged: arch.{k} must be a list of layer "
+                                  f"widths in [1, {_MAX_WIDTH}], got {v!r}")
+    if kind == "set":
+        n = _mlp_size(arch["in_dim"], arch["enc_hidden"], arch["latent"]) + \
+            _mlp_size(arch["latent"], arch["head_hidden"], arch["n_actions"])
+    else:
+        n = _mlp_size(arch["in_dim"], arch["hidden"], arch["n_actions"])
+    if n > MAX_PARAMETERS:
+        raise CheckpointError(f"{where!r}: its architecture declares {n} weights, more than "
+                              f"{MAX_PARAMETERS} (not a BCLF checkpoint)")
+    return arch
+
+
+def _mlp_size(d: int, hidden, out: int) -> int:
+    n = 0
+    for h in [*hidden, out]:
+        n += (d + 1) * h
+        d = h
+    return n
+
+
+def _meta_real(meta: dict, key: str, where: str, lo=None, hi=None, open_: bool = False) -> float:
+    v = meta.get(key)
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and \
+        (lo is None or (v > lo if open_ else v >= lo)) and (hi is None or (v < hi if open_ else v <= hi))
+    if not ok:
+        rng = "" if lo is None else (f" in ({lo:g}, {hi:g})" if hi is not None else f" > {lo:g}")
+        raise CheckpointError(f"{where!r} is damaged: {key!r} must be a finite number{rng}, got {v!r}")
+    return float(v)
+
+
+def _meta_int(meta: dict, key: str, where: str, lo: int = 1) -> int:
+    v = meta.get(key)
+    if type(v) is not int or v < lo:
+        raise CheckpointError(f"{where!r} is damaged: {key!r} must be an integer >= {lo}, got {v!r}")
+    return v
+
+
+def _meta_array(meta: dict, key: str, where: str) -> np.ndarray:
+    try:
+        a = np.asarray(meta[key], dtype=float)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{where!r} is damaged: {key!r} is missing or not an array of "
+                              f"numbers ({type(exc).__name__})") from exc
+    if not np.isfinite(a).all():
+        raise CheckpointError(f"{where!r} is damaged: {key!r} holds non-finite values: {a.tolist()}")
+    return a
 
 
 def check_compatible(ck: BCLFCheckpoint, problem) -> None:

@@ -83,6 +83,34 @@ def transition(X: np.ndarray, true_idx: np.ndarray, a: np.ndarray,
     return Xn
 
 
+#: valid ranges of the recorded `TwoParticle` constants: (lo, hi, lo open, hi open)
+_SPEC_RANGES = {"half_width": (0.0, None, True, False), "sensing": (0.0, None, True, False),
+                "dt": (0.0, None, True, False), "speed": (0.0, None, True, False),
+                "goal_tol": (0.0, None, True, False), "gamma": (0.0, 1.0, True, True),
+                "max_steps": (1, None, False, False), "goal_start_fraction": (0.0, 1.0, False, False)}
+
+
+def _spec_from_meta(d, where: str) -> TwoParticle:
+    """The `TwoParticle` constants recorded in a checkpoint, each checked (finite, in range)."""
+    from ..errors import CheckpointError
+
+    if not isinstance(d, dict) or set(d) - set(_SPEC_RANGES):
+        extra = sorted(set(d) - set(_SPEC_RANGES)) if isinstance(d, dict) else d
+        raise CheckpointError(f"{where} is damaged: 'two_particle' holds unknown constants {extra!r}")
+    for k, v in d.items():
+        lo, hi, lo_open, hi_open = _SPEC_RANGES[k]
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        ok = ok and (v > lo if lo_open else v >= lo) and (hi is None or (v < hi if hi_open else v <= hi))
+        if k == "max_steps":
+            ok = ok and type(v) is int
+        if not ok:
+            rng = f"{'(' if lo_open else '['}{lo:g}, {'inf' if hi is None else format(hi, 'g')}" \
+                  f"{')' if hi_open or hi is None else ']'}"
+            raise CheckpointError(f"{where} is damaged: two_particle.{k} must be a finite number "
+                                  f"in {rng}, got {v!r}")
+    return TwoParticle(**d)
+
+
 def sample_beliefs(n: int, rng: np.random.Generator, spec: TwoParticle = SPEC) -> np.ndarray:
     return rng.uniform(-spec.half_width, spec.half_width, (int(n), 2))
 
@@ -145,16 +173,23 @@ class TwoParticleBCLF:
     """Q and W_b = -max Q of a trained two-particle checkpoint, batched."""
 
     def __init__(self, checkpoint):
+        from ..errors import CheckpointError
+
+        where = repr(checkpoint.path)
         if checkpoint.env != "two-particle":
-            from ..errors import CheckpointError
-            raise CheckpointError(f"{checkpoint.path!r} was trained on {checkpoint.env!r}, "
-                                  "not 'two-particle'")
+            raise CheckpointError(f"{where} was trained on {checkpoint.env!r}, not 'two-particle'")
+        arch = checkpoint.arch
+        if arch.get("kind") != "mlp" or arch.get("in_dim") != 2 or arch.get("n_actions") != 3:
+            raise CheckpointError(f"{where}: a two-particle BCLF is an MLP from (x1, x2) to 3 "
+                                  f"inputs; the checkpoint holds {arch}")
         self.checkpoint = checkpoint
-        self.spec = TwoParticle(**checkpoint.meta.get("two_particle", {}))
+        self.spec = _spec_from_meta(checkpoint.meta.get("two_particle", {}), where)
         self.gamma = float(checkpoint.gamma)
 
     @classmethod
     def load(cls, path=None) -> "TwoParticleBCLF":
+        """Load and validate a two-particle checkpoint (`checkpoint.load_checkpoint`, then the
+        recorded `TwoParticle` constants); defects raise `CheckpointError` naming the file."""
         from .checkpoint import default_model_dir, load_checkpoint
 
         return cls(load_checkpoint(path or default_model_dir() / "two-particle.pt"))
