@@ -178,11 +178,15 @@ def _interrupt_at(step: int):
 
 
 @pytest.mark.parametrize("variant", [
-    pytest.param(dict(n_steps=3, steps=150, eval_every=0), id="n-step"),
+    # a 64-transition buffer: full and wrapped around when interrupted (n-step windows cross pos)
+    pytest.param(dict(n_steps=3, steps=150, eval_every=0, buffer_size=64), id="n-step-full-buffer"),
     pytest.param(dict(env="antenna", guide="range-descent", n_steps=3, steps=120, eval_every=0,
                       checkpoint_every=40, env_overrides={}), id="antenna-guide"),
+    # still exploring when interrupted (eps ~ 0.66): the first resumed action depends on the
+    # restored exploration rate
     pytest.param(dict(env="two-particle", steps=200, save_replay=True, env_overrides=None,
-                      eval_every=50, eval_episodes=2), id="two-particle"),
+                      eval_every=50, eval_episodes=2, exploration_fraction=1.0,
+                      exploration_final_eps=0.5), id="two-particle-exploring"),
 ])
 def test_interrupted_variants_resume_exactly(tmp_path, variant):
     """n-step returns, the guided Antenna run and the two-particle system, interrupted in
@@ -197,6 +201,8 @@ def test_interrupted_variants_resume_exactly(tmp_path, variant):
     assert state.meta["sb3"]["num_timesteps"] > state.meta["sb3"]["n_updates"] > 0
     if changes.get("guide"):
         assert state.meta["rng"]["guide"] is not None
+    if changes.get("buffer_size") == 64:
+        assert state.meta["replay"]["full"] and state.meta["replay"]["pos"] > 0
     res = _run(tmp_path / "b", tmp_path / "b.pt", resume=True, log=lambda s: None, **changes)
     assert res.steps == ref.steps
     _assert_same_weights(ref.path, res.path)
@@ -253,3 +259,19 @@ def test_a_run_folder_in_use_is_refused(tmp_path):
     with FolderLock(tmp_path / "work"):
         with pytest.raises(FolderLockedError, match="in use"):
             _run(tmp_path / "work", tmp_path / "x.pt", steps=10)
+
+
+@pytest.mark.parametrize("bad, field", [
+    (dict(gamma=1.0), "gamma"), (dict(learning_rate=float("nan")), "learning_rate"),
+    (dict(buffer_size=0), "buffer_size"), (dict(n_steps=0), "n_steps"),
+    (dict(exploration_fraction=1.5), "exploration_fraction"), (dict(head_hidden=()), "head_hidden"),
+    (dict(enc_hidden=(8, -1)), "enc_hidden width"), (dict(obs_particles=0), "obs_particles"),
+    (dict(checkpoint_every=-5), "checkpoint_every"), (dict(seed=-1), "seed"),
+    (dict(save_replay="yes"), "save_replay"), (dict(out="model.txt"), "unsupported format"),
+])
+def test_bad_training_settings_are_refused_before_any_work(tmp_path, bad, field):
+    kw = dict(steps=10, out=tmp_path / "x.pt", work_dir=tmp_path / "work")
+    kw.update(bad)
+    with pytest.raises(beliefcert.InvalidParameterError, match=field):
+        train("lightdark", progress=False, **kw)
+    assert not (tmp_path / "work").exists()
