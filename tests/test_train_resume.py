@@ -146,6 +146,8 @@ def test_sigkill_at_random_points_then_resume_gives_identical_weights(tmp_path, 
     res = _run(work, out, resume=True)
     assert res.steps == ref.steps == BASE["steps"]
     _assert_same_weights(ref.path, res.path)
+    from beliefcert.learning.checkpoint import load_checkpoint
+    assert load_checkpoint(res.path).training["steps"] == load_checkpoint(ref.path).training["steps"]
     _assert_same_state(ref_dir / "work", work)
     rec = json.loads((work / resume_state.RECORD_FILE).read_text())
     assert rec["sessions"] == 3 and [e["step"] for e in rec["evaluations"]] == [60, 120, 180, 240]
