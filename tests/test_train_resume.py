@@ -186,7 +186,7 @@ def _interrupt_at(step: int):
                       checkpoint_every=40, env_overrides={}), id="antenna-guide"),
     # still exploring when interrupted (eps ~ 0.66): the first resumed action depends on the
     # restored exploration rate
-    pytest.param(dict(env="two-particle", steps=200, save_replay=True, env_overrides=None,
+    pytest.param(dict(env="two-particle", steps=200, env_overrides=None,
                       eval_every=50, eval_episodes=2, exploration_fraction=1.0,
                       exploration_final_eps=0.5), id="two-particle-exploring"),
 ])
@@ -277,3 +277,16 @@ def test_bad_training_settings_are_refused_before_any_work(tmp_path, bad, field)
     with pytest.raises(beliefcert.InvalidParameterError, match=field):
         train("lightdark", progress=False, **kw)
     assert not (tmp_path / "work").exists()
+
+
+def test_resume_without_a_saved_replay_buffer_says_it_is_not_exact(tmp_path):
+    work = tmp_path / "work"
+    _run(work, tmp_path / "x.pt", steps=60, eval_every=0, save_replay=False)
+    state = resume_state.read(work)
+    assert not state.meta["replay"]["saved"]
+    assert not any(k.startswith("replay.") for k in state.arrays)
+    lines = []
+    res = _run(work, tmp_path / "x.pt", steps=80, eval_every=0, save_replay=False, resume=True,
+               log=lines.append)
+    assert res.steps == 80
+    assert any("no replay buffer" in s and "differs from an uninterrupted run" in s for s in lines)

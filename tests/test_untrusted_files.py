@@ -25,7 +25,6 @@ import torch
 
 import beliefcert as bc
 from beliefcert.errors import BeliefCertError, CheckpointError
-from beliefcert.learning import resume_state
 from beliefcert.learning.checkpoint import default_model_dir, load_checkpoint
 from beliefcert.learning.train import train
 from beliefcert.learning.two_particle import TwoParticleBCLF

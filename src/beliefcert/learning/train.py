@@ -52,7 +52,8 @@ class TrainConfig:
     eval_every: int = 10_000            #: env steps between greedy evaluations (0: never)
     eval_episodes: int = 10
     checkpoint_every: int = 25_000      #: env steps between resumable checkpoints (0: end only)
-    save_replay: bool = True            #: keep the replay buffer in the resume state
+    save_replay: bool = True            #: keep the replay buffer in the resume state (False:
+                                        #: a resumed run starts with an empty buffer, not exact)
     log_every: int = 5_000
     threads: int = 1                    #: torch threads (2 cores shared: 1)
     guide: str | None = None            #: heuristic for exploratory actions (`learning.guides`)
@@ -76,7 +77,7 @@ CONFIGS: dict[str, TrainConfig] = {
                          max_episode_steps=300),
     "two-particle": TrainConfig(steps=150_000, buffer_size=100_000, learning_starts=1_000,
                                 eval_every=10_000, eval_episodes=50, exploration_fraction=0.2,
-                                learning_rate=5e-4, checkpoint_every=0, save_replay=False),
+                                learning_rate=5e-4, checkpoint_every=0),   # replay: 1.6 MB
 }
 
 
