@@ -260,11 +260,11 @@ def train(env: str, steps: int | None = None, seed: int = 0, out: str | os.PathL
         if resume and state is None:
             say(f"[train {env}] nothing to resume in {work}: starting a fresh run")
         if state is not None:
-            cfg = _resumed_config(state, env, seed, env_overrides, config, overrides, cfg)
+            cfg = _resumed_config(state, env, seed, env_overrides, config, overrides)
         return _train(env, seed, out, work, cfg, state, say, env_overrides)
 
 
-def _resumed_config(state, env, seed, env_overrides, config, overrides, cfg) -> TrainConfig:
+def _resumed_config(state, env, seed, env_overrides, config, overrides) -> TrainConfig:
     """The config of a resumed run: the recorded one, with the allowed changes asked for."""
     from ..errors import CheckpointError
 
@@ -279,8 +279,7 @@ def _resumed_config(state, env, seed, env_overrides, config, overrides, cfg) -> 
         raise InvalidParameterError(f"{where!r} was trained with problem overrides "
                                     f"{run.get('env_overrides')!r}, not {dict(env_overrides or {})!r}")
     saved = config_from_json(run.get("config"), where)
-    asked = check_config(replace(config, **overrides)) if config is not None else \
-        replace(saved, **overrides)
+    asked = check_config(replace(config if config is not None else saved, **overrides))
     differ = [f"{k} (recorded {getattr(saved, k)!r}, asked {getattr(asked, k)!r})"
               for k in TrainConfig.__dataclass_fields__
               if k not in RESUMABLE_CHANGES and _plain(getattr(saved, k)) != _plain(getattr(asked, k))]
