@@ -112,8 +112,10 @@ def load_checkpoint(path, problem=None) -> BCLFCheckpoint:
 
     path = Path(path)
     if path.is_dir():
+        inside = sorted(p.name for p in path.glob("*.pt"))[:4]
         raise CheckpointError(f"BCLF checkpoint {str(path)!r} is a folder, not a checkpoint "
-                              f"file (give the .pt file itself, e.g. {str(path / 'lightdark.pt')!r})")
+                              f"file (give the .pt file itself"
+                              + (f"; it holds {', '.join(inside)})" if inside else ")"))
     if not path.is_file():
         raise CheckpointError(f"BCLF checkpoint {str(path)!r} does not exist"
                               + (" (train one with `beliefcert train --env ENV`)" if problem is None
