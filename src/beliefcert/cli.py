@@ -2,15 +2,31 @@
 
 Thin over the library: every command builds typed objects and calls one library function.
 Unknown names and invalid values exit with status 2 and a message listing what is valid.
+
+Nothing is lost and nothing runs in vain:
+
+* every output (``--json``, ``--plot``, ``--animate``, ``--out``, ``--work-dir``) is checked
+  *before* the work (writable place, supported format: `PLOT_FORMATS`, `ANIMATION_FORMATS`),
+  and written atomically (temporary file + rename) afterwards;
+* numeric flags are parsed strictly (integers as integers, floats finite) and range-checked
+  (seeds in [0, 2**63 - 1], counts >= 1) before the command starts;
+* `beliefcert.BeliefCertError` -> exit 2 with one line; Ctrl-C -> ``interrupted``, exit 130;
+  an operating-system error while writing -> one line, exit 1;
+* warnings (e.g. a capped worker count) are printed as one ``beliefcert: warning:`` line.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+import warnings
 from pathlib import Path
 
-from .errors import BeliefCertError
+from . import validate
+from .errors import BeliefCertError, InvalidParameterError
+from .io import (ANIMATION_FORMATS, atomic_path, atomic_write_text, check_output_dir,
+                 check_output_path, plot_formats)
 
 EPILOG = """examples:
   beliefcert list
@@ -35,6 +51,34 @@ def _kv(items: list[str] | None, what: str) -> dict:
     return out
 
 
+def _finite_float(text: str) -> float:
+    """argparse type: a finite float ('nan' and 'inf' are refused at parse time)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid number: {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return v
+
+
+def _check_plot(path: str | None, flag: str) -> None:
+    if path is not None:
+        check_output_path(path, what=flag, suffixes=plot_formats())
+
+
+def _check_args(args) -> None:
+    """Range checks of the numeric flags every command shares, before any work."""
+    if getattr(args, "seed", None) is not None:
+        validate.seed(args.seed, "--seed")
+    for flag in ("episodes", "workers", "particles", "samples", "steps"):
+        value = getattr(args, flag, None)
+        if value is not None:
+            validate.count(f"--{flag}", value)
+    if getattr(args, "record_particles", None) is not None:
+        validate.count("--record-particles", args.record_particles, lo=0)
+
+
 def _controller_options(args) -> dict:
     opts = _kv(args.opt, "--opt")
     for flag in ("bclf", "eta", "c", "dt", "queries", "depth", "delta_a_bar", "model"):
@@ -55,13 +99,13 @@ def _add_env_ctrl(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("controller options (each controller accepts a subset; "
                              "`beliefcert list` shows which)")
     g.add_argument("--bclf", choices=("finite", "asymptotic"), help="BCLF decrease condition")
-    g.add_argument("--eta", type=float, help="finite-time BCLF coefficient eta (Def. FTBCLF)")
-    g.add_argument("--c", type=float, help="asymptotic BCLF coefficient c in (0, 1) (Def. BCLF) for the BCLF "
+    g.add_argument("--eta", type=_finite_float, help="finite-time BCLF coefficient eta (Def. FTBCLF)")
+    g.add_argument("--c", type=_finite_float, help="asymptotic BCLF coefficient c in (0, 1) (Def. BCLF) for the BCLF "
                    "controllers; UCB exploration constant for the MCTS planners")
-    g.add_argument("--delta-a-bar", dest="delta_a_bar", type=float,
+    g.add_argument("--delta-a-bar", dest="delta_a_bar", type=_finite_float,
                    help="per-interval avoid risk of the BCBF (default: the environment's)")
     g.add_argument("--model", help="BCLF checkpoint (default: the shipped models/<env>.pt)")
-    g.add_argument("--dt", type=float, help="planning time step of the MCTS baselines [s]")
+    g.add_argument("--dt", type=_finite_float, help="planning time step of the MCTS baselines [s]")
     g.add_argument("--queries", type=int, help="tree queries / iterations per planning call")
     g.add_argument("--depth", type=int, help="maximum tree depth")
     g.add_argument("--opt", action="append", metavar="KEY=VALUE", help="any other controller option")
@@ -95,6 +139,14 @@ def cmd_list(args) -> int:
 def cmd_simulate(args) -> int:
     from .sim import simulate
 
+    if args.json is not None:
+        check_output_path(args.json, what="--json")
+    _check_plot(args.plot, "--plot")
+    if args.animate is not None:
+        check_output_path(args.animate, what="--animate", suffixes=ANIMATION_FORMATS)
+        if args.record_particles == 0:
+            raise InvalidParameterError("--animate needs particle snapshots; --record-particles "
+                                        "must be >= 1, got 0")
     problem = _problem(args)
     record = args.record_particles if (args.plot or args.animate) else 0
     traj = simulate(problem, args.controller, seed=args.seed, n_particles=args.particles,
@@ -108,12 +160,14 @@ def cmd_simulate(args) -> int:
     if args.plot:
         from .plots import plot_episode
 
-        plot_episode(traj, args.plot)
+        with atomic_path(args.plot) as tmp:      # same suffix: matplotlib keeps the format
+            plot_episode(traj, str(tmp))
         print(f"wrote {args.plot}")
     if args.animate:
         from .plots import animate_episode
 
-        animate_episode(traj, args.animate)
+        with atomic_path(args.animate) as tmp:
+            animate_episode(traj, str(tmp))
         print(f"wrote {args.animate}")
     return 0
 
@@ -121,6 +175,8 @@ def cmd_simulate(args) -> int:
 def cmd_evaluate(args) -> int:
     from .evaluate import evaluate
 
+    if args.json is not None:
+        check_output_path(args.json, what="--json")
     res = evaluate(args.env, args.controller, episodes=args.episodes, seed=args.seed,
                    workers=args.workers, n_particles=args.particles,
                    options=_controller_options(args), env_overrides=_kv(args.set, "--set"),
@@ -139,6 +195,8 @@ def cmd_evaluate(args) -> int:
 def cmd_bench(args) -> int:
     from . import bench
 
+    if args.json is not None:
+        check_output_path(args.json, what="--json")
     bench.run(args.only, args.json)
     if args.json:
         print(f"wrote {args.json}")
@@ -166,6 +224,10 @@ def cmd_reproduce(args) -> int:
 def cmd_train(args) -> int:
     from .learning.train import train
 
+    if args.out is not None:
+        check_output_path(args.out, what="--out")
+    if args.work_dir is not None:
+        check_output_dir(args.work_dir, what="--work-dir")
     extra = {}
     if args.guide is not None:
         extra["guide"] = None if args.guide.lower() == "none" else args.guide
@@ -180,6 +242,9 @@ def cmd_train(args) -> int:
 def cmd_analyze(args) -> int:
     from .learning.two_particle import analyze
 
+    _check_plot(args.plot, "--plot")
+    if args.json is not None:
+        check_output_path(args.json, what="--json")
     res = analyze(args.model, plot=args.plot, json_path=args.json, n=args.samples, eta=args.eta,
                   c=args.c, seed=args.seed)
     print(res.markdown())
@@ -191,8 +256,8 @@ def cmd_analyze(args) -> int:
 
 def cmd_demo(args) -> int:
     """The main job on its defaults: Fig. UQ and a small evaluation of each controller."""
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output_dir(args.out, what="--out")
+    from .control import registry
     from .evaluate import evaluate
     from .plots import plot_episode
     from .sim import simulate
@@ -200,17 +265,24 @@ def cmd_demo(args) -> int:
 
     from .experiments import FIGURES
 
+    controllers = [c.strip() for c in args.controllers.split(",")]
+    for ctrl in controllers:
+        registry.spec(ctrl)                      # unknown names fail now, not after Fig. UQ
+    out.mkdir(parents=True, exist_ok=True)
+
     uq = FIGURES["fig-uq"]
     traj = simulate(problems.make(uq.env), uq.controller, seed=uq.seed, record_particles=200)
-    plot_episode(traj, str(out / "toy1d_uq.png"))
+    with atomic_path(out / "toy1d_uq.png") as tmp:
+        plot_episode(traj, str(tmp))
     print(f"wrote {out / 'toy1d_uq.png'} (Fig. UQ: R_0.1 and the empirical std over time)")
     rows = []
     for env in ("lightdark", "antenna"):
-        for ctrl in args.controllers.split(","):
+        for ctrl in controllers:
             res = evaluate(env, ctrl, episodes=args.episodes, seed=0, workers=args.workers, progress=True)
             rows.append((env, ctrl, res.reach, res.avoid, res.success))
             traj = simulate(problems.make(env), ctrl, seed=1, record_particles=300)
-            plot_episode(traj, str(out / f"{env}_{ctrl.replace('+', '_')}.png"))
+            with atomic_path(out / f"{env}_{ctrl.replace('+', '_')}.png") as tmp:
+                plot_episode(traj, str(tmp))
     print(f"\n{'env':<10} {'controller':<10} {'reach':>6} {'avoid':>6} {'success':>8}   ({args.episodes} episodes)")
     for env, ctrl, r, a, s in rows:
         print(f"{env:<10} {ctrl:<10} {r:6.2f} {a:6.2f} {s:8.2f}")
@@ -219,8 +291,7 @@ def cmd_demo(args) -> int:
 
 
 def _write(path: str, text: str) -> None:
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(text)
+    atomic_write_text(path, text)
     print(f"wrote {path}")
 
 
@@ -289,7 +360,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="heuristic that takes a share of the exploratory actions (guided "
                         "exploration: 'range-descent'; 'none' = plain epsilon-greedy; default: "
                         "the environment's config, range-descent on antenna)")
-    p.add_argument("--guide-prob", type=float, default=None,
+    p.add_argument("--guide-prob", type=_finite_float, default=None,
                    help="share of exploratory actions the guide takes, in [0, 1] (default 0.5)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=cmd_train)
@@ -300,8 +371,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="FILE.png", help="plot of W_b over (x1, x2) with its sub-zero set")
     p.add_argument("--json", metavar="FILE", help="write the table as JSON")
     p.add_argument("--samples", type=int, default=10_000, help="sampled beliefs (default 10000)")
-    p.add_argument("--eta", type=float, default=0.4, help="finite-time coefficient (default 0.4)")
-    p.add_argument("--c", type=float, default=None, help="asymptotic coefficient (default c_min)")
+    p.add_argument("--eta", type=_finite_float, default=0.4, help="finite-time coefficient (default 0.4)")
+    p.add_argument("--c", type=_finite_float, default=None, help="asymptotic coefficient (default c_min)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.set_defaults(func=cmd_analyze)
 
@@ -315,17 +386,29 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"beliefcert: warning: {message}", file=sys.stderr if file is None else file)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; returns the exit status (0 ok, 2 bad input, 130 interrupted, 1 an
+    operating-system error while writing).  argparse itself exits 2 on a malformed flag."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except BeliefCertError as exc:
-        print(f"beliefcert: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    with warnings.catch_warnings():
+        warnings.showwarning = _one_line_warning
+        try:
+            _check_args(args)
+            return int(args.func(args) or 0)
+        except BeliefCertError as exc:
+            print(f"beliefcert: error: {exc}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print("interrupted", file=sys.stderr)
+            return 130
+        except OSError as exc:
+            print(f"beliefcert: error: {exc}", file=sys.stderr)
+            return 1
 
 
 if __name__ == "__main__":

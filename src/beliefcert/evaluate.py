@@ -4,25 +4,62 @@ Episode seeds come from ``SeedSequence(seed).spawn(episodes)`` (one 32-bit integ
 reported per episode so that ``beliefcert simulate --seed S`` replays any episode).  Episodes
 are independent, so the results are identical for any number of worker processes: workers
 only change *where* an episode runs, never its seed.
+
+Episode i's seed is computed on its own, as ``SeedSequence(seed, spawn_key=(i,))`` (the i-th
+child of ``SeedSequence(seed).spawn(K)``, bit for bit), so an evaluation streams through its
+episodes without a K-sized list of seeds; at most ``2 x workers`` chunks are in flight.
+
+Guards (`beliefcert.resources`): the seed, counts and argument types are checked first; an
+evaluation whose results or running episodes cannot fit in memory is refused before any
+episode runs; the number of worker processes is capped at ``min(episodes, 4 x cores)`` (a
+`WorkerCountWarning` when the core cap applies).
+
+Interrupts: workers ignore SIGINT (the parent alone decides); on ``KeyboardInterrupt`` the
+parent cancels the pending chunks, terminates and joins the workers and re-raises, so Ctrl-C
+leaves no process behind and prints no worker tracebacks.
 """
 from __future__ import annotations
 
+import collections
+import contextlib
 import math
 import multiprocessing as mp
 import os
+import signal
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from typing import Iterator
 
 import numpy as np
 
+from . import resources, validate
 from .errors import InvalidParameterError
 from .sim import EpisodeMetrics, simulate
 
 
+def episode_seed(seed: int, index: int) -> int:
+    """The seed of episode ``index`` of an evaluation with base ``seed``.
+
+    ``SeedSequence(seed, spawn_key=(index,))`` is exactly the ``index``-th child of
+    ``SeedSequence(seed).spawn(K)`` for any K > index, so this equals
+    ``episode_seeds(seed, K)[index]`` without building the other K - 1 seeds."""
+    s = validate.seed(seed)
+    i = validate.integer("episode index", index, lo=0)
+    child = np.random.SeedSequence(s, spawn_key=(i,))
+    return int(child.generate_state(1, dtype=np.uint32)[0])
+
+
+def iter_episode_seeds(seed: int, episodes: int, start: int = 0) -> Iterator[int]:
+    """The seeds of episodes ``start .. episodes - 1``, one at a time (no list of K seeds)."""
+    s = validate.seed(seed)
+    k = validate.count("episodes", episodes, lo=0)
+    for i in range(int(start), k):
+        yield int(np.random.SeedSequence(s, spawn_key=(i,)).generate_state(1, dtype=np.uint32)[0])
+
+
 def episode_seeds(seed: int, episodes: int) -> list[int]:
-    """The per-episode seeds of an evaluation (deterministic in ``seed``)."""
-    children = np.random.SeedSequence(int(seed)).spawn(int(episodes))
-    return [int(c.generate_state(1, dtype=np.uint32)[0]) for c in children]
+    """The per-episode seeds of an evaluation (deterministic in ``seed``), as a list."""
+    return list(iter_episode_seeds(seed, episodes))
 
 
 @dataclass(frozen=True)
@@ -80,20 +117,31 @@ _WORKER: dict = {}
 
 
 def _init_worker(env: str, env_overrides: dict, controller: str, options: dict,
-                 n_particles: int | None) -> None:
+                 n_particles: int | None, seed: int = 0, in_worker: bool = False) -> None:
+    """Build the problem and controller once per process (``seed``: the evaluation's base
+    seed).  In a worker process SIGINT is ignored: an interrupt is the parent's to handle."""
+    if in_worker:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        if hasattr(signal, "pthread_sigmask"):   # started with SIGINT blocked: see _sigint_deferred
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from . import problems
     from .control import registry
 
     problem = problems.make(env, **env_overrides)
     _WORKER.update(problem=problem, controller=controller, options=options,
-                   n_particles=n_particles,
+                   n_particles=n_particles, seed=seed,
                    stack=registry.make(controller, problem, **options))
 
 
 def _run_episode(seed: int) -> EpisodeMetrics:
     w = _WORKER
     return simulate(w["problem"], w["stack"], seed=seed, n_particles=w["n_particles"]).metrics
+
+
+def _run_range(start: int, stop: int) -> list[EpisodeMetrics]:
+    """Episodes ``start .. stop - 1`` of the evaluation (seeds computed here, lazily)."""
+    return [_run_episode(s) for s in iter_episode_seeds(_WORKER["seed"], stop, start)]
 
 
 def _start_method() -> str:
@@ -109,42 +157,134 @@ def _start_method() -> str:
     return "fork"
 
 
+@contextlib.contextmanager
+def _sigint_deferred() -> Iterator[None]:
+    """Block SIGINT in this thread while worker processes are started.
+
+    A blocked signal stays pending instead of being lost: the workers start with SIGINT
+    blocked (the mask survives fork and exec), so a Ctrl-C that reaches the whole process
+    group while they boot cannot interrupt them before their initializer ignores SIGINT; the
+    parent receives it as soon as it unblocks, as a ``KeyboardInterrupt`` here.  (Threads
+    started meanwhile, such as the executor's manager thread, keep SIGINT blocked, so it is
+    always the main thread that handles it.)  A no-op where ``pthread_sigmask`` is missing."""
+    mask = getattr(signal, "pthread_sigmask", None)
+    if mask is None:
+        yield
+        return
+    mask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        mask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+def _stop_pool(ex: ProcessPoolExecutor, pending) -> None:
+    """Cancel pending chunks, terminate the workers and wait for them (on an interrupt)."""
+    for fut in pending:
+        fut.cancel()
+    procs = list((getattr(ex, "_processes", None) or {}).values())
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.terminate()
+    ex.shutdown(wait=True, cancel_futures=True)
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.join(timeout=5)
+            if p.is_alive():
+                p.kill()
+                p.join(timeout=5)
+
+
+def _run_pool(workers: int, episodes: int, init_args: tuple, collect) -> None:
+    """Run episodes 0 .. episodes-1 in ``workers`` processes, handing each chunk's results to
+    ``collect`` in episode order; at most 2 x workers chunks are queued at a time."""
+    ctx = mp.get_context(_start_method())
+    chunk = max(1, min(episodes // (8 * workers), 256))
+    starts = iter(range(0, episodes, chunk))
+    pending: collections.deque = collections.deque()
+    ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                             initargs=init_args + (True,))
+
+    def submit_next() -> bool:
+        start = next(starts, None)
+        if start is None:
+            return False
+        pending.append(ex.submit(_run_range, start, min(start + chunk, episodes)))
+        return True
+
+    try:
+        with _sigint_deferred():                  # workers are started here
+            for _ in range(2 * workers):
+                if not submit_next():
+                    break
+        while pending:
+            results = pending.popleft().result()
+            submit_next()
+            collect(results)
+    except BaseException:
+        _stop_pool(ex, pending)
+        raise
+    ex.shutdown(wait=True)
+
+
+def _as_dict(name: str, value) -> dict:
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise InvalidParameterError(f"{name} must be a dict of name -> value, got {value!r}")
+    return dict(value)
+
+
 def evaluate(env: str, controller: str = "ref", *, episodes: int = 100, seed: int = 0,
              workers: int = 1, n_particles: int | None = None, options: dict | None = None,
              env_overrides: dict | None = None, progress: bool = False) -> EvaluationResult:
-    """Run ``episodes`` episodes; returns an `EvaluationResult` (same for any ``workers``)."""
-    if int(episodes) < 1:
-        raise InvalidParameterError(f"episodes must be >= 1, got {episodes}")
-    if int(workers) < 1:
-        raise InvalidParameterError(f"workers must be >= 1, got {workers}")
+    """Run ``episodes`` episodes; returns an `EvaluationResult` (same for any ``workers``).
+
+    Raises `InvalidParameterError` for a bad seed (not an integer in [0, 2**63 - 1]), bad
+    counts (episodes, workers >= 1; n_particles >= 1 or None), non-string names, and for an
+    evaluation that cannot fit in memory (`beliefcert.resources.check_evaluation`).  Workers
+    are capped at ``min(episodes, 4 x cores)``.
+    """
+    if not isinstance(env, str):
+        raise InvalidParameterError(f"env must be an environment name (a string), got {env!r}")
+    if not isinstance(controller, str):
+        raise InvalidParameterError(
+            f"controller must be a controller name (a string; see `beliefcert list`), got {controller!r}")
+    episodes = validate.count("episodes", episodes)
+    workers = validate.count("workers", workers)
+    seed = validate.seed(seed)
+    if n_particles is not None:
+        n_particles = validate.count("n_particles", n_particles)
     from . import problems
     from .control import registry
 
-    env_overrides = dict(env_overrides or {})
-    problems.make(env, **env_overrides)                       # validate early, in the parent
-    opts = registry.resolve_options(controller, **(options or {}))
-    seeds = episode_seeds(seed, episodes)
+    env_overrides = _as_dict("env_overrides", env_overrides)
+    problem = problems.make(env, **env_overrides)             # validate early, in the parent
+    opts = registry.resolve_options(controller, **_as_dict("options", options))
+    in_process = workers == 1          # as asked: a pool even when capped to one worker, so
+    workers = resources.worker_count(workers, episodes)   # torch never loads in the caller
+    resources.check_evaluation(problem, episodes, workers, n_particles, in_process=in_process)
     bar = None
     if progress:
         from tqdm.auto import tqdm
-        bar = tqdm(total=len(seeds), desc=f"{env}/{controller}", unit="ep")
+        bar = tqdm(total=episodes, desc=f"{env}/{controller}", unit="ep")
     results: list[EpisodeMetrics] = []
-    init_args = (env, env_overrides, controller, opts, n_particles)
-    if workers == 1:
-        _init_worker(*init_args)
-        for s in seeds:
-            results.append(_run_episode(s))
-            if bar is not None:
-                bar.update(1)
-    else:
-        ctx = mp.get_context(_start_method())
-        with ProcessPoolExecutor(max_workers=int(workers), mp_context=ctx,
-                                 initializer=_init_worker, initargs=init_args) as ex:
-            for m in ex.map(_run_episode, seeds, chunksize=max(1, len(seeds) // (8 * workers))):
-                results.append(m)
-                if bar is not None:
-                    bar.update(1)
-    if bar is not None:
-        bar.close()
-    return EvaluationResult(env=env, controller=controller, episodes=len(seeds), seed=int(seed),
+
+    def collect(chunk: list[EpisodeMetrics]) -> None:
+        results.extend(chunk)
+        if bar is not None:
+            bar.update(len(chunk))
+
+    init_args = (env, env_overrides, controller, opts, n_particles, seed)
+    try:
+        if in_process:
+            _init_worker(*init_args)
+            for s in iter_episode_seeds(seed, episodes):
+                collect([_run_episode(s)])
+        else:
+            _run_pool(workers, episodes, init_args, collect)
+    finally:
+        if bar is not None:
+            bar.close()
+    return EvaluationResult(env=env, controller=controller, episodes=episodes, seed=seed,
                             options=opts, env_overrides=env_overrides, per_episode=results)

@@ -116,6 +116,29 @@ def _check_writable_parent(parent: Path, what: str, target: Path) -> None:
         raise InvalidParameterError(f"{what} {str(target)!r}: {str(q)!r} is not writable")
 
 
+#: file suffixes an animation may have: `beliefcert.plots.animate_episode` writes with
+#: matplotlib's PillowWriter as a GIF
+ANIMATION_FORMATS = (".gif",)
+
+
+def plot_formats() -> tuple[str, ...]:
+    """File suffixes a figure may have: what ``Figure.savefig`` of this matplotlib can write
+    (``.pgf`` only when its TeX system is installed, since it fails without one).  Used by
+    the preflight of ``--plot``: a name without one of these suffixes is refused, never
+    completed with a guessed ``.png``."""
+    import shutil
+
+    import matplotlib
+    from matplotlib.figure import Figure
+
+    out = []
+    for ext in sorted(Figure().canvas.get_supported_filetypes()):
+        if ext == "pgf" and shutil.which(str(matplotlib.rcParams.get("pgf.texsystem", "xelatex"))) is None:
+            continue
+        out.append("." + ext)
+    return tuple(out)
+
+
 class FolderLock:
     """An exclusive, non-blocking lock on a folder (``<folder>/.lock``, ``fcntl.flock``).
 

@@ -29,6 +29,7 @@ from .belief import ParticleBelief
 from .control import registry
 from .control.reference import reference_input
 from .control.types import ControlStack, Decision
+from . import resources, validate
 from .errors import InvalidParameterError
 from .problem import ReachAvoidProblem, em_step, rate_steps
 
@@ -106,11 +107,40 @@ def simulate(problem: ReachAvoidProblem, controller: ControlStack | str = "ref",
 
     ``record_particles`` > 0 stores that many particles per record for plots/animations.
     ``initial_state`` / ``initial_particles`` override the problem's samplers.
+
+    Checked before the episode starts (`InvalidParameterError`): ``problem`` is a
+    `ReachAvoidProblem`; ``controller`` a registered name or a `ControlStack` (and
+    ``controller_options`` only go with a name); ``seed`` an integer in [0, 2**63 - 1];
+    ``n_particles`` >= 1 or None; ``record_particles`` >= 0; and the episode's estimated
+    memory (`beliefcert.resources.check_episode`) fits in the memory available.
     """
+    if not isinstance(problem, ReachAvoidProblem):
+        raise InvalidParameterError(
+            f"problem must be a ReachAvoidProblem (e.g. beliefcert.make('lightdark')), got {problem!r}")
+    if not isinstance(controller, (str, ControlStack)):
+        raise InvalidParameterError(
+            "controller must be a controller name (a string, see `beliefcert list`) or a "
+            f"beliefcert.control.types.ControlStack, got {controller!r}")
+    if controller_options is not None and not isinstance(controller_options, dict):
+        raise InvalidParameterError(
+            f"controller_options must be a dict of option -> value, got {controller_options!r}")
+    if controller_options and not isinstance(controller, str):
+        raise InvalidParameterError(
+            "controller_options apply only to a controller given by name; a ControlStack is "
+            f"already built (got options {sorted(controller_options)})")
+    seed = validate.seed(seed)
+    if n_particles is not None:
+        n_particles = validate.count("n_particles", n_particles)
+    record_particles = validate.count("record_particles", record_particles, lo=0)
+    N = (n_particles if initial_particles is None
+         else int(np.shape(initial_particles)[0]) if np.ndim(initial_particles) else 0)
+    resources.check_episode(problem, N, filtered=False, record_particles=record_particles)
     if isinstance(controller, str):
         stack = registry.make(controller, problem, **(controller_options or {}))
     else:
         stack = controller
+    if stack.filter is not None:   # the safety filter's rows need more memory per particle
+        resources.check_episode(problem, N, filtered=True, record_particles=record_particles)
     wall0 = time.perf_counter()
     r_true, r_meas, r_belief, r_ctrl = episode_streams(seed)
     dt = problem.dt

@@ -351,7 +351,26 @@ def plot_bclf(path, model=None, *, resolution: int = 241) -> Path:
 
 def analyze(model=None, *, plot: str | None = None, json_path: str | None = None,
             n: int = 10_000, eta: float = 0.4, c: float | None = None, seed: int = 0) -> BCLFConditions:
-    """What ``beliefcert analyze two-particle`` runs: the table, optionally the figure / JSON."""
+    """What ``beliefcert analyze two-particle`` runs: the table, optionally the figure / JSON.
+
+    Checked before the work (`InvalidParameterError`): ``n`` >= 1 sampled beliefs whose
+    memory fits (`beliefcert.resources.TWO_PARTICLE_SAMPLE_BYTES` each); ``eta`` > 0 (Def.
+    FTBCLF); ``c`` in (0, 1) or None (Def. BCLF); ``seed`` in [0, 2**63 - 1]; ``plot`` a
+    writable file in a format matplotlib writes, ``json_path`` a writable file."""
+    from .. import resources, validate
+    from ..io import check_output_path, plot_formats
+
+    n = validate.count("samples", n)
+    eta = validate.real("eta", eta, lo=0.0, lo_open=True)
+    if c is not None:
+        c = validate.real("c", c, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
+    seed = validate.seed(seed)
+    if plot:
+        check_output_path(plot, what="plot", suffixes=plot_formats())
+    if json_path:
+        check_output_path(json_path, what="json_path")
+    resources.require_memory(n * resources.TWO_PARTICLE_SAMPLE_BYTES,
+                             f"the two-particle analysis of {n:,} samples", hint="use fewer samples")
     f = TwoParticleBCLF.load(model)
     res = bclf_conditions(f, n=n, eta=eta, c=c, seed=seed)
     if plot:
