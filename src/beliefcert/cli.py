@@ -112,9 +112,9 @@ def _add_env_ctrl(p: argparse.ArgumentParser) -> None:
 
 
 def _problem(args):
-    from . import problems
+    from .evaluate import make_problem
 
-    return problems.make(args.env, **_kv(args.set, "--set"))
+    return make_problem(args.env, _kv(args.set, "--set"))
 
 
 # ------------------------------------------------------------------------ commands

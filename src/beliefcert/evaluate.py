@@ -235,6 +235,20 @@ def _as_dict(name: str, value) -> dict:
     return dict(value)
 
 
+def make_problem(env: str, overrides: dict | None = None):
+    """``problems.make(env, **overrides)`` for the entry points: ``name`` is not a parameter
+    that can be overridden (the environment is chosen by ``env``; passing it on would collide
+    with the name argument of `beliefcert.problems.make`, a raw ``TypeError``)."""
+    from . import problems
+
+    overrides = _as_dict("env_overrides", overrides)
+    if "name" in overrides:
+        raise InvalidParameterError(
+            f"the environment's name cannot be overridden (got name={overrides['name']!r}); "
+            f"choose the environment itself (--env / env=)")
+    return problems.make(env, **overrides)
+
+
 def evaluate(env: str, controller: str = "ref", *, episodes: int = 100, seed: int = 0,
              workers: int = 1, n_particles: int | None = None, options: dict | None = None,
              env_overrides: dict | None = None, progress: bool = False) -> EvaluationResult:
@@ -255,11 +269,10 @@ def evaluate(env: str, controller: str = "ref", *, episodes: int = 100, seed: in
     seed = validate.seed(seed)
     if n_particles is not None:
         n_particles = validate.count("n_particles", n_particles)
-    from . import problems
     from .control import registry
 
     env_overrides = _as_dict("env_overrides", env_overrides)
-    problem = problems.make(env, **env_overrides)             # validate early, in the parent
+    problem = make_problem(env, env_overrides)                # validate early, in the parent
     opts = registry.resolve_options(controller, **_as_dict("options", options))
     in_process = workers == 1          # as asked: a pool even when capped to one worker, so
     workers = resources.worker_count(workers, episodes)   # torch never loads in the caller

@@ -151,6 +151,8 @@ def _steps(horizon, step) -> int:
 
 
 def _gb(b: float) -> str:
+    if b >= 1e14:
+        return f"{b / 1e9:.3g} GB"
     return f"{b / 1e9:.2f} GB" if b >= 1e8 else f"{b / 1e6:.1f} MB"
 
 
@@ -212,9 +214,10 @@ def worker_count(workers: int, episodes: int, *, cores: int | None = None) -> in
     `WorkerCountWarning`.  Results do not depend on the count."""
     cores = usable_cores() if cores is None else int(cores)
     cap = WORKERS_PER_CORE * cores
-    w = int(workers)
-    if w > cap:
-        warnings.warn(f"workers={w} capped at {cap} ({WORKERS_PER_CORE} per core, {cores} "
-                      f"usable core(s))", WorkerCountWarning, stacklevel=3)
-        w = cap
-    return max(1, min(w, int(episodes)))
+    asked = int(workers)
+    used = max(1, min(asked, cap, int(episodes)))
+    if asked > cap:
+        warnings.warn(f"workers={asked} capped at {used} (at most {WORKERS_PER_CORE} per core on "
+                      f"{cores} usable core(s), and no more than the {int(episodes)} episode(s))",
+                      WorkerCountWarning, stacklevel=3)
+    return used
