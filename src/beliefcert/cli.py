@@ -197,9 +197,12 @@ def cmd_bench(args) -> int:
 
     if args.json is not None:
         check_output_path(args.json, what="--json")
-    bench.run(args.only, args.json)
+    if args.only is not None and any(not name.strip() for name in args.only):
+        raise InvalidParameterError("--only: empty benchmark name (it would select every "
+                                    "benchmark); give names or prefixes")
+    records = bench.run(args.only, None)
     if args.json:
-        print(f"wrote {args.json}")
+        _write(args.json, json.dumps(records, indent=2, default=str))
     return 0
 
 

@@ -78,6 +78,7 @@ def check_output_path(path: str | os.PathLike, *, what: str = "output",
     not one of ``suffixes`` (lower-case, with the dot), or when the nearest existing parent is
     not a writable folder.  Nothing is created.
     """
+    _check_name(path, what)
     p = Path(path)
     if str(path) == "" or p.name == "":
         raise InvalidParameterError(f"{what}: empty file name")
@@ -93,15 +94,62 @@ def check_output_path(path: str | os.PathLike, *, what: str = "output",
 
 def check_output_dir(path: str | os.PathLike, *, what: str = "output folder") -> Path:
     """Check that ``path`` is (or can be created as) a writable folder."""
+    _check_name(path, what)
     p = Path(path)
+    if str(path) == "":
+        raise InvalidParameterError(f"{what}: empty folder name")
     if p.exists() and not p.is_dir():
         raise InvalidParameterError(f"{what} {str(p)!r} exists and is not a folder")
     if p.is_dir():
         if not os.access(p, os.W_OK | os.X_OK):
             raise InvalidParameterError(f"{what} {str(p)!r} is not writable")
+        _probe(p, what, p)
         return p
     _check_writable_parent(p.parent, what, p)
     return p
+
+
+#: room a temporary name beside a file needs (``.<name>.<8 random>.tmp<suffix>``, `_tmp_in`)
+_TMP_EXTRA = 16
+
+
+def _check_name(path, what: str) -> None:
+    """Names the operating system would refuse later: NUL bytes, names too long (with the
+    temporary name `atomic_path` writes first), characters the file system cannot encode."""
+    text = os.fspath(path) if isinstance(path, os.PathLike) else path
+    if not isinstance(text, str):
+        raise InvalidParameterError(f"{what} must be a path (a string), got {path!r}")
+    if "\0" in text:
+        raise InvalidParameterError(f"{what} {text!r}: a path cannot contain a NUL character")
+    try:
+        os.fsencode(text)
+    except UnicodeError:
+        raise InvalidParameterError(f"{what} {text!r}: not encodable as a file name") from None
+    p = Path(text)
+    try:
+        name_max = os.pathconf(".", "PC_NAME_MAX")
+        path_max = os.pathconf(".", "PC_PATH_MAX")
+    except (OSError, ValueError, AttributeError):
+        name_max, path_max = 255, 4096
+    for part in p.parts:
+        if len(os.fsencode(part)) + _TMP_EXTRA + len(os.fsencode(p.suffix)) > name_max:
+            raise InvalidParameterError(
+                f"{what}: the name {part[:40]!r}... is too long (at most about "
+                f"{name_max - _TMP_EXTRA - len(p.suffix)} bytes)")
+    if len(os.fsencode(str(p.absolute()))) + _TMP_EXTRA > path_max:
+        raise InvalidParameterError(f"{what}: the path is too long (at most {path_max} bytes)")
+
+
+def _probe(q: Path, what: str, target: Path) -> None:
+    """Create and remove a file in folder ``q``: `os.access` trusts permission bits (and says
+    yes to root everywhere, /proc included); the disk has the last word."""
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".beliefcert-probe.", dir=str(q))
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise InvalidParameterError(
+            f"{what} {str(target)!r}: cannot create files in {str(q)!r} ({exc.strerror})") from None
 
 
 def _check_writable_parent(parent: Path, what: str, target: Path) -> None:
@@ -114,6 +162,7 @@ def _check_writable_parent(parent: Path, what: str, target: Path) -> None:
         raise InvalidParameterError(f"{what} {str(target)!r}: {str(q)!r} is not a folder")
     if not os.access(q, os.W_OK | os.X_OK):
         raise InvalidParameterError(f"{what} {str(target)!r}: {str(q)!r} is not writable")
+    _probe(q, what, target)
 
 
 #: file suffixes an animation may have: `beliefcert.plots.animate_episode` writes with
