@@ -159,7 +159,7 @@ def test_an_os_error_after_the_preflight_is_one_line_not_a_traceback(tmp_path, c
 
     monkeypatch.setattr(beliefcert.cli, "atomic_write_text", full)
     assert main(["simulate", "--env", "toy1d", "--set", "horizon=0.2",
-                 "--json", str(tmp_path / "x.json")]) == 1
+                 "--json", str(tmp_path / "x.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["beliefcert: error: [Errno 28] No space left on device"]
 

@@ -6,12 +6,13 @@ Unknown names and invalid values exit with status 2 and a message listing what i
 Nothing is lost and nothing runs in vain:
 
 * every output (``--json``, ``--plot``, ``--animate``, ``--out``, ``--work-dir``) is checked
-  *before* the work (writable place, supported format: `PLOT_FORMATS`, `ANIMATION_FORMATS`),
+  *before* the work (writable place, supported format: `beliefcert.io.plot_formats`, `ANIMATION_FORMATS`),
   and written atomically (temporary file + rename) afterwards;
 * numeric flags are parsed strictly (integers as integers, floats finite) and range-checked
   (seeds in [0, 2**63 - 1], counts >= 1) before the command starts;
 * `beliefcert.BeliefCertError` -> exit 2 with one line; Ctrl-C -> ``interrupted``, exit 130;
-  an operating-system error while writing -> one line, exit 1;
+  an operating-system error (reading an input, or writing after the preflight: a full
+  disk) -> one line, exit 2;
 * warnings (e.g. a capped worker count) are printed as one ``beliefcert: warning:`` line.
 """
 from __future__ import annotations
@@ -394,9 +395,13 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run one command; returns the exit status (0 ok, 2 bad input, 130 interrupted, 1 an
-    operating-system error while writing).  argparse itself exits 2 on a malformed flag."""
+    """Run one command; returns the exit status (0 ok, 2 bad input or an operating-system
+    error, 130 interrupted).  argparse itself exits 2 on a malformed flag."""
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    for tok in argv:      # argparse turns "--flag=--" into [] and skips the flag's type check
+        if isinstance(tok, str) and tok.startswith("-") and tok.partition("=")[2] == "--":
+            parser.error(f"argument {tok.partition('=')[0]}: '--' is not a value")
     args = parser.parse_args(argv)
     with warnings.catch_warnings():
         warnings.showwarning = _one_line_warning
@@ -409,9 +414,9 @@ def main(argv: list[str] | None = None) -> int:
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)
             return 130
-        except OSError as exc:
+        except OSError as exc:      # e.g. an input file name too long, a full disk
             print(f"beliefcert: error: {exc}", file=sys.stderr)
-            return 1
+            return 2
 
 
 if __name__ == "__main__":

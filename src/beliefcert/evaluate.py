@@ -33,7 +33,7 @@ from typing import Iterator
 import numpy as np
 
 from . import resources, validate
-from .errors import InvalidParameterError
+from .errors import BeliefCertError, InvalidParameterError
 from .sim import EpisodeMetrics, simulate
 
 
@@ -241,12 +241,19 @@ def make_problem(env: str, overrides: dict | None = None):
     with the name argument of `beliefcert.problems.make`, a raw ``TypeError``)."""
     from . import problems
 
+    if not isinstance(env, str):
+        raise InvalidParameterError(f"env must be an environment name (a string), got {env!r}")
     overrides = _as_dict("env_overrides", overrides)
     if "name" in overrides:
         raise InvalidParameterError(
             f"the environment's name cannot be overridden (got name={overrides['name']!r}); "
             f"choose the environment itself (--env / env=)")
-    return problems.make(env, **overrides)
+    try:
+        return problems.make(env, **overrides)
+    except BeliefCertError:
+        raise
+    except (ValueError, OverflowError) as exc:    # a value no field conversion accepts
+        raise InvalidParameterError(f"{env}: invalid parameter value in {overrides}: {exc}") from None
 
 
 def evaluate(env: str, controller: str = "ref", *, episodes: int = 100, seed: int = 0,
