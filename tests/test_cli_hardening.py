@@ -277,6 +277,9 @@ def test_bad_counts_exit_2_before_the_work(argv, needle, capsys, no_run):
     ["train", "--env", "lightdark", "--guide-prob", "nan"],
     ["analyze", "two-particle", "--eta", "-inf"],
     ["simulate", "--env", "lightdark", "--seed", "1.5"],
+    ["simulate", "--env", "lightdark", "--seed=--"],     # argparse would hand on [] unchecked
+    ["simulate", "--env=--"],
+    ["simulate", "--env", "lightdark", "--controller", "ref+bclf", "--model", "m\x00.pt"],
 ])
 def test_non_finite_or_non_integer_flags_are_parse_errors(argv, capsys):
     with pytest.raises(SystemExit) as e:

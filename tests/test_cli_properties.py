@@ -205,3 +205,19 @@ def test_bench_flags(scratch, flag, data):
     else:
         value = data.draw(paths)
         run(["bench", "--only", "pf_step_space_N8000", f"--json={value}"], scratch)
+
+
+#: planner flags; a valid huge --queries is a request for a long run, so counts stay small
+NOT_INTEGERS = [h for h in HOSTILE if not h.lstrip("-").isdigit()]
+PLANNER_FLAGS = {"--queries": st.one_of(st.sampled_from(NOT_INTEGERS), st.integers(-3, 12).map(str)),
+                 "--depth": st.one_of(st.sampled_from(NOT_INTEGERS), st.integers(-3, 12).map(str)),
+                 "--dt": hostile, "--c": hostile}
+
+
+@settings(max_examples=examples(8), **SETTINGS)
+@given(controller=st.sampled_from(["cpomcpow", "cpft-dpw"]),
+       flag=st.sampled_from(sorted(PLANNER_FLAGS)), data=st.data())
+def test_planner_flags(scratch, controller, flag, data):
+    value = data.draw(PLANNER_FLAGS[flag], label="value")
+    run(["simulate", "--env", "lightdark", "--controller", controller, "--queries", "4",
+         "--depth", "3", "--set", "horizon=0.2", f"{flag}={value}"], scratch)

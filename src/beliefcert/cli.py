@@ -402,6 +402,8 @@ def main(argv: list[str] | None = None) -> int:
     for tok in argv:      # argparse turns "--flag=--" into [] and skips the flag's type check
         if isinstance(tok, str) and tok.startswith("-") and tok.partition("=")[2] == "--":
             parser.error(f"argument {tok.partition('=')[0]}: '--' is not a value")
+        if isinstance(tok, str) and "\0" in tok:   # (a shell cannot pass one; a caller can)
+            parser.error(f"argument {tok!r} contains a NUL character")
     args = parser.parse_args(argv)
     with warnings.catch_warnings():
         warnings.showwarning = _one_line_warning
