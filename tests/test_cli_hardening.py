@@ -367,6 +367,38 @@ def test_ctrl_c_with_workers_prints_one_line_and_leaves_no_worker(controller, de
     assert [c for c in seen if _running(c)] == []
 
 
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs /proc")
+def test_ctrl_c_during_reproduce_prints_one_line_besides_progress(tmp_path):
+    import re
+
+    env = dict(os.environ, PYTHONPATH=str(Path(bc.__file__).parents[1]))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "beliefcert", "reproduce", "table-comparison", "--episodes", "400",
+         "--workers", "2", "--only", "u_ref", "--out", str(tmp_path / "rep")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, env=env)
+    seen: set[int] = set()
+    try:
+        t0 = time.time()
+        while len(seen) < 2 and time.time() - t0 < 60 and proc.poll() is None:
+            seen |= _children(proc.pid)
+            time.sleep(0.02)
+        time.sleep(0.5)
+        seen |= _children(proc.pid)
+        assert proc.poll() is None
+        os.killpg(proc.pid, signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130
+    progress = re.compile(r"\d+/\d+ \[")                 # tqdm's "12/400 [00:01<...]"
+    lines = [ln for ln in re.split(r"[\r\n]", err.decode()) if ln.strip() and not progress.search(ln)]
+    assert lines == ["interrupted"], err.decode()
+    assert len(seen) >= 2
+    time.sleep(0.2)
+    assert [c for c in seen if _running(c)] == []
+
+
 def test_workers_ignore_sigint_and_the_parent_terminates_them_on_interrupt(monkeypatch):
     """In-process: a KeyboardInterrupt in the parent's collection loop cancels the queue and
     terminates every worker; the interrupt is re-raised."""

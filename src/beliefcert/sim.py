@@ -132,8 +132,12 @@ def simulate(problem: ReachAvoidProblem, controller: ControlStack | str = "ref",
     if n_particles is not None:
         n_particles = validate.count("n_particles", n_particles)
     record_particles = validate.count("record_particles", record_particles, lo=0)
-    N = (n_particles if initial_particles is None
-         else int(np.shape(initial_particles)[0]) if np.ndim(initial_particles) else 0)
+    N = n_particles
+    if initial_particles is not None:     # (its shape is checked by ParticleBelief)
+        try:
+            N = len(initial_particles)
+        except TypeError:
+            N = 0
     resources.check_episode(problem, N, filtered=False, record_particles=record_particles)
     if isinstance(controller, str):
         stack = registry.make(controller, problem, **(controller_options or {}))
