@@ -165,12 +165,13 @@ def test_an_os_error_after_the_preflight_is_one_line_not_a_traceback(tmp_path, c
 
 
 # ------------------------------------------------------------ resource guards
-def test_a_billion_particles_is_refused_at_once(capsys):
+def test_a_billion_particles_is_refused_at_once(capsys, monkeypatch):
+    monkeypatch.setattr(resources, "available_memory", lambda: 16 * 10**9)   # any machine < 64 GB
     t0 = time.perf_counter()
     assert main(["simulate", "--env", "lightdark", "--particles", "1000000000"]) == 2
     assert time.perf_counter() - t0 < 10
     msg = _err(capsys)
-    assert "needs about 64.00 GB" in msg and "available" in msg
+    assert "needs about 64.00 GB of memory, but only 16.00 GB is available" in msg
 
 
 def test_particle_guard_uses_the_available_memory(monkeypatch):

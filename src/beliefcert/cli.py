@@ -22,7 +22,6 @@ import json
 import math
 import sys
 import warnings
-from pathlib import Path
 
 from . import validate
 from .errors import BeliefCertError, InvalidParameterError
