@@ -408,7 +408,7 @@ def test_plots_check_the_format_and_write_atomically(tmp_path, monkeypatch):
     from beliefcert.plots import animate_episode, plot_episode
 
     traj = _traj()
-    for bad in ("x.xyz", "noext", "x.gif"):
+    for bad in ("x.xyz", "noext", "x.mp4"):
         with pytest.raises(InvalidParameterError, match="format"):
             plot_episode(traj, str(tmp_path / bad))
     with pytest.raises(InvalidParameterError, match="format"):

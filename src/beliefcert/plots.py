@@ -12,12 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InvalidParameterError
-from .io import atomic_path, check_output_path
-
-#: extensions `plot_episode` writes (matplotlib's Agg, PDF, SVG and PS back ends)
-PLOT_FORMATS = (".png", ".pdf", ".svg", ".jpg", ".jpeg", ".eps", ".ps", ".tif", ".tiff")
-#: extensions `animate_episode` writes (Pillow)
-ANIMATION_FORMATS = (".gif",)
+from .io import ANIMATION_FORMATS, atomic_path, check_output_path, plot_formats
 
 
 def _plt():
@@ -66,8 +61,9 @@ def _rect(x, y, w, h):
 def plot_episode(traj, path: str) -> None:
     """Static figure of one episode: state/belief and R_eps over time (Fig. UQ style in 1-D).
 
-    ``path`` must end in one of `PLOT_FORMATS`; it is written atomically."""
-    path = check_output_path(path, what="plot", suffixes=PLOT_FORMATS)
+    ``path`` must end in one of `beliefcert.io.plot_formats()` (what this matplotlib can
+    write); it is written atomically."""
+    path = check_output_path(path, what="plot", suffixes=plot_formats())
     plt = _plt()
     p = traj.problem
     if p.n == 1 or len(p.loc_dims) == 1:
