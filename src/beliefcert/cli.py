@@ -25,7 +25,7 @@ import warnings
 
 from . import validate
 from .errors import BeliefCertError, InvalidParameterError
-from .io import (ANIMATION_FORMATS, atomic_path, atomic_write_text, check_output_dir,
+from .io import (ANIMATION_FORMATS, atomic_write_text, check_output_dir,
                  check_output_path, plot_formats)
 
 EPILOG = """examples:
@@ -160,14 +160,12 @@ def cmd_simulate(args) -> int:
     if args.plot:
         from .plots import plot_episode
 
-        with atomic_path(args.plot) as tmp:      # same suffix: matplotlib keeps the format
-            plot_episode(traj, str(tmp))
+        plot_episode(traj, args.plot)            # written atomically by plots.py
         print(f"wrote {args.plot}")
     if args.animate:
         from .plots import animate_episode
 
-        with atomic_path(args.animate) as tmp:
-            animate_episode(traj, str(tmp))
+        animate_episode(traj, args.animate)
         print(f"wrote {args.animate}")
     return 0
 
@@ -274,8 +272,7 @@ def cmd_demo(args) -> int:
 
     uq = FIGURES["fig-uq"]
     traj = simulate(problems.make(uq.env), uq.controller, seed=uq.seed, record_particles=200)
-    with atomic_path(out / "toy1d_uq.png") as tmp:
-        plot_episode(traj, str(tmp))
+    plot_episode(traj, str(out / "toy1d_uq.png"))
     print(f"wrote {out / 'toy1d_uq.png'} (Fig. UQ: R_0.1 and the empirical std over time)")
     rows = []
     for env in ("lightdark", "antenna"):
@@ -283,8 +280,7 @@ def cmd_demo(args) -> int:
             res = evaluate(env, ctrl, episodes=args.episodes, seed=0, workers=args.workers, progress=True)
             rows.append((env, ctrl, res.reach, res.avoid, res.success))
             traj = simulate(problems.make(env), ctrl, seed=1, record_particles=300)
-            with atomic_path(out / f"{env}_{ctrl.replace('+', '_')}.png") as tmp:
-                plot_episode(traj, str(tmp))
+            plot_episode(traj, str(out / f"{env}_{ctrl.replace('+', '_')}.png"))
     print(f"\n{'env':<10} {'controller':<10} {'reach':>6} {'avoid':>6} {'success':>8}   ({args.episodes} episodes)")
     for env, ctrl, r, a, s in rows:
         print(f"{env:<10} {ctrl:<10} {r:6.2f} {a:6.2f} {s:8.2f}")

@@ -413,6 +413,7 @@ def analyze(model=None, *, plot: str | None = None, json_path: str | None = None
     if plot:
         plot_bclf(plot, f)
     if json_path:
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_path).write_text(json.dumps(res.to_dict(), indent=2))
+        from ..io import atomic_write_text
+
+        atomic_write_text(json_path, json.dumps(res.to_dict(), indent=2))
     return res
