@@ -265,7 +265,7 @@ def test_analyze_samples_zero_is_a_clear_error(capsys):
     (["reproduce", "table-comparison", "--episodes", "0"], "--episodes must be an integer >= 1"),
     (["demo", "--workers", "-1"], "--workers"),
     (["train", "--env", "lightdark", "--steps", "0"], "--steps"),
-    (["simulate", "--env", "lightdark", "--set", "name=foo"], "name cannot be overridden"),
+    (["simulate", "--env", "lightdark", "--set", "name=foo"], "cannot be overridden"),
 ])
 def test_bad_counts_exit_2_before_the_work(argv, needle, capsys, no_run):
     assert main(argv) == 2

@@ -70,7 +70,7 @@ def test_streamed_chunks_come_back_in_episode_order():
     ({"episodes": 0}, "episodes"), ({"episodes": 2.5}, "episodes"), ({"episodes": "many"}, "episodes"),
     ({"workers": 0}, "workers"), ({"workers": -2}, "workers"), ({"n_particles": 0}, "n_particles"),
     ({"options": ["eta"]}, "options"), ({"env_overrides": "horizon=1"}, "env_overrides"),
-    ({"env_overrides": {"name": "x"}}, "name cannot be overridden"),
+    ({"env_overrides": {"name": "x"}}, "cannot be overridden"),
 ])
 def test_evaluate_refuses_bad_arguments(kw, field):
     with pytest.raises(bc.InvalidParameterError, match=field):

@@ -236,18 +236,14 @@ def _as_dict(name: str, value) -> dict:
 
 
 def make_problem(env: str, overrides: dict | None = None):
-    """``problems.make(env, **overrides)`` for the entry points: ``name`` is not a parameter
-    that can be overridden (the environment is chosen by ``env``; passing it on would collide
-    with the name argument of `beliefcert.problems.make`, a raw ``TypeError``)."""
+    """``problems.make(env, **overrides)`` for the entry points, with every failure an
+    `InvalidParameterError` (``name`` itself is refused by `problems.make`: the environment is
+    chosen by ``env``)."""
     from . import problems
 
     if not isinstance(env, str):
         raise InvalidParameterError(f"env must be an environment name (a string), got {env!r}")
     overrides = _as_dict("env_overrides", overrides)
-    if "name" in overrides:
-        raise InvalidParameterError(
-            f"the environment's name cannot be overridden (got name={overrides['name']!r}); "
-            f"choose the environment itself (--env / env=)")
     try:
         return problems.make(env, **overrides)
     except BeliefCertError:
