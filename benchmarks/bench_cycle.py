@@ -1,0 +1,94 @@
+"""The full control cycle on the space platform at 8000 particles, as a rate (issue 11 item 4).
+
+One fine cycle is what the robot runs at 50 Hz (DESIGN.md's data flow): the BCBF
+``certify`` of the held input, the Euler-Maruyama propagation of every particle (and of the
+true state in simulation), the measurement update at its rate (``meas_period / dt`` cycles)
+and the BCLF information-gathering decision amortised over its period (``ig_period / dt``
+cycles).  It is measured on the real code path, ``simulate(space, "ours")`` over a short
+horizon, so nothing is left out; the record also gives each part's median per call and its
+amortised share.
+
+The comparison in the same run is the same cycle with the problem's declared fast paths hidden
+(``fused_step``, ``barrier_with_trace``, ``barrier_all``), i.e. the generic numpy paths a
+problem without compiled kernels gets: ``ratio_generic_vs_fast``.
+
+    beliefcert bench --only control_cycle
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from beliefcert import ParticleBelief, make, simulate
+from beliefcert.bench import measure
+from beliefcert.control import registry
+from beliefcert.control.reference import reference_input
+
+FAST_PATHS = ("fused_step", "barrier_with_trace", "barrier_all")
+N = 8000
+HORIZON = 1.0           #: simulated seconds per timed episode (50 fine cycles)
+
+
+class GenericPaths:
+    """The same problem with its optional compiled fast paths hidden (generic numpy paths)."""
+
+    def __init__(self, problem):
+        self._p = problem
+
+    def __getattr__(self, name):
+        if name in FAST_PATHS:
+            raise AttributeError(name)
+        return getattr(self._p, name)
+
+
+def _cycle_rate(problem, repeat: int) -> tuple[float, int]:
+    stack = registry.make("ours", problem)
+    steps = round(problem.horizon / problem.dt)
+
+    def episode():
+        simulate(problem, stack, seed=0, n_particles=N)
+
+    rec = measure(episode, repeat=repeat, warmup=1, max_time=30.0)
+    return rec["median_s"] / steps, steps
+
+
+def _parts(problem) -> dict:
+    """Median of each part of the cycle on a belief of N particles, and the amortisation."""
+    rng = np.random.default_rng(0)
+    b = ParticleBelief.initial(problem, rng, N)
+    x = problem.initial_state(rng)
+    z = problem.measure(x[None], rng)[0]
+    stack = registry.make("ours", problem)
+    u = reference_input(problem, b.mean)
+    k_meas = round(problem.meas_period / problem.dt)
+    k_ig = round(problem.ig_period / problem.dt)
+    out = {
+        "propagate_s": measure(lambda: b.propagate(u), repeat=50)["median_s"],
+        "update_s": measure(lambda: b.update(z), repeat=50)["median_s"],
+        "certify_s": measure(lambda: stack.filter.certify(b, u), repeat=50)["median_s"],
+        "ig_act_s": measure(lambda: stack.ig.act(b, u, 0.0), repeat=10)["median_s"],
+        "meas_every_cycles": k_meas, "ig_every_cycles": k_ig,
+    }
+    out["sum_of_parts_s"] = (out["propagate_s"] + out["certify_s"] + out["update_s"] / k_meas
+                             + out["ig_act_s"] / k_ig)
+    return out
+
+
+def control_cycle_space_N8000() -> dict:
+    """Closed-loop cycles per second of `ours` on the space platform with 8000 particles."""
+    problem = make("space", horizon=HORIZON)
+    per_cycle, steps = _cycle_rate(problem, repeat=5)
+    generic, _ = _cycle_rate(GenericPaths(problem), repeat=3)
+    rec = {"name": "control_cycle_space_N8000", "median_s": per_cycle,
+           "value": 1.0 / per_cycle, "unit": "Hz", "goal_value": 1000.0, "N": N,
+           "cycles_per_episode": steps, "generic_median_s": generic,
+           "generic_value": 1.0 / generic, "ratio_generic_vs_fast": generic / per_cycle}
+    rec.update(_parts(problem))
+    return rec
+
+
+BENCHMARKS = {"control_cycle_space_N8000": control_cycle_space_N8000}
+
+if __name__ == "__main__":
+    import json
+
+    print(json.dumps(control_cycle_space_N8000(), indent=1))
