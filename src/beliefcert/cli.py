@@ -18,10 +18,13 @@ Nothing is lost and nothing runs in vain:
 from __future__ import annotations
 
 import argparse
+import os
 import json
 import math
 import sys
 import warnings
+
+import numpy as np
 
 from . import validate
 from .errors import BeliefCertError, InvalidParameterError
@@ -122,6 +125,8 @@ def cmd_list(args) -> int:
     from . import problems
     from .control import registry
 
+    if args.name:
+        return _list_one(args.name)
     print("environments:")
     for name, summary in problems.summaries().items():
         print(f"  {name:<12} {summary}")
@@ -133,7 +138,34 @@ def cmd_list(args) -> int:
         except ImportError as exc:  # a controller whose optional dependency is missing
             opts = f"(unavailable: {exc})"
         print(f"  {name:<10} {s.summary}\n  {'':<10} options: {opts}")
+    print("\n`beliefcert list NAME` shows one environment's parameters or one controller's "
+          "options with their valid values")
     return 0
+
+
+def _list_one(name: str) -> int:
+    """The parameters of one environment or the options of one controller, with valid values."""
+    from . import problems
+    from .control import registry
+    from .errors import UnknownNameError
+    from .problem import describe_parameters
+
+    if name in problems.names():
+        print(f"{name}: {problems.summaries()[name]}\nparameters (--set KEY=VALUE):")
+        for key, value, rule in describe_parameters(problems.make(name)):
+            shown = np.array2string(np.asarray(value), threshold=8, precision=4) \
+                if isinstance(value, np.ndarray) else repr(value)
+            print(f"  {key:<16} = {shown:<24} {rule}")
+        return 0
+    if name in registry.names():
+        s = registry.spec(name)
+        print(f"{name}: {s.summary}\noptions (--opt KEY=VALUE):")
+        for key, opt in sorted(s.options.items()):
+            print(f"  {key:<18} default {opt.default!r:<10} {opt.describe()}\n  {'':<18} {opt.help}")
+        if not s.options:
+            print("  (none)")
+        return 0
+    raise UnknownNameError("environment or controller", name, problems.names() + registry.names())
 
 
 def cmd_simulate(args) -> int:
@@ -304,7 +336,12 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
-    p = sub.add_parser("list", help="list environments and controllers (with their options)")
+    p = sub.add_parser("list", help="list environments and controllers (with their options)",
+                       description="List the environments and controllers; with NAME, one "
+                                   "environment's parameters or one controller's options, each "
+                                   "with its default and valid values.")
+    p.add_argument("name", nargs="?", default=None, metavar="NAME",
+                   help="an environment or controller name (optional)")
     p.set_defaults(func=cmd_list)
 
     p = sub.add_parser("simulate", help="run one episode; optional plot, animation and JSON",
@@ -403,13 +440,18 @@ def main(argv: list[str] | None = None) -> int:
         warnings.showwarning = _one_line_warning
         try:
             _check_args(args)
-            return int(args.func(args) or 0)
+            status = int(args.func(args) or 0)
+            sys.stdout.flush()      # a closed pipe shows here, inside the handlers below
+            return status
         except BeliefCertError as exc:
             print(f"beliefcert: error: {exc}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)
             return 130
+        except BrokenPipeError:     # `beliefcert list | head`: the reader left, not an error
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return 0
         except OSError as exc:      # e.g. an input file name too long, a full disk
             print(f"beliefcert: error: {exc}", file=sys.stderr)
             return 2
