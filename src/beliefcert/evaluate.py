@@ -139,9 +139,10 @@ def _run_episode(seed: int) -> EpisodeMetrics:
     return simulate(w["problem"], w["stack"], seed=seed, n_particles=w["n_particles"]).metrics
 
 
-def _run_range(start: int, stop: int) -> list[EpisodeMetrics]:
-    """Episodes ``start .. stop - 1`` of the evaluation (seeds computed here, lazily)."""
-    return [_run_episode(s) for s in iter_episode_seeds(_WORKER["seed"], stop, start)]
+def _run_indices(indices: list[int]) -> list[tuple[int, EpisodeMetrics]]:
+    """Episodes ``indices`` of the evaluation as ``(index, metrics)`` (seeds computed here)."""
+    base = _WORKER["seed"]
+    return [(i, _run_episode(episode_seed(base, i))) for i in indices]
 
 
 def _start_method() -> str:
@@ -195,12 +196,16 @@ def _stop_pool(ex: ProcessPoolExecutor, pending) -> None:
                 p.join(timeout=5)
 
 
-def _run_pool(workers: int, episodes: int, init_args: tuple, collect) -> None:
-    """Run episodes 0 .. episodes-1 in ``workers`` processes, handing each chunk's results to
-    ``collect`` in episode order; at most 2 x workers chunks are queued at a time."""
+def _run_pool(workers: int, indices, init_args: tuple, collect) -> None:
+    """Run the episodes ``indices`` (a list, or a count n for 0 .. n-1) in ``workers``
+    processes, handing each chunk's ``(index, metrics)`` pairs to ``collect`` in the order of
+    ``indices``; at most 2 x workers chunks are queued at a time."""
+    if isinstance(indices, int):
+        indices = range(indices)
+    indices = list(indices)
     ctx = mp.get_context(_start_method())
-    chunk = max(1, min(episodes // (8 * workers), 256))
-    starts = iter(range(0, episodes, chunk))
+    chunk = max(1, min(len(indices) // (8 * workers), 256))
+    starts = iter(range(0, len(indices), chunk))
     pending: collections.deque = collections.deque()
     ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
                              initargs=init_args + (True,))
@@ -209,7 +214,7 @@ def _run_pool(workers: int, episodes: int, init_args: tuple, collect) -> None:
         start = next(starts, None)
         if start is None:
             return False
-        pending.append(ex.submit(_run_range, start, min(start + chunk, episodes)))
+        pending.append(ex.submit(_run_indices, indices[start:start + chunk]))
         return True
 
     try:
@@ -252,16 +257,52 @@ def make_problem(env: str, overrides: dict | None = None):
         raise InvalidParameterError(f"{env}: invalid parameter value in {overrides}: {exc}") from None
 
 
+def stream_config(env: str, controller: str, opts: dict, env_overrides: dict, seed: int,
+                  episodes: int, n_particles: int | None) -> dict:
+    """What a stream header records and a resumed stream must match: the names, the resolved
+    options, the overrides, seed, episodes, particles and the `fingerprint` (problem
+    parameters, checkpoint sha256 for BCLF controllers, package version)."""
+    import json
+    from types import SimpleNamespace
+
+    from .experiments.runner import fingerprint
+
+    fp = fingerprint(SimpleNamespace(env=env, env_overrides=env_overrides, controller=controller,
+                                     options=opts))
+    return json.loads(json.dumps(
+        {"env": env, "controller": controller, "options": opts, "env_overrides": env_overrides,
+         "seed": seed, "episodes": episodes, "n_particles": n_particles, "fingerprint": fp},
+        default=str))
+
+
 def evaluate(env: str, controller: str = "ref", *, episodes: int = 100, seed: int = 0,
              workers: int = 1, n_particles: int | None = None, options: dict | None = None,
-             env_overrides: dict | None = None, progress: bool = False) -> EvaluationResult:
-    """Run ``episodes`` episodes; returns an `EvaluationResult` (same for any ``workers``).
+             env_overrides: dict | None = None, progress: bool = False,
+             executor="local", address: str | None = None, stream=None,
+             restart_stream: bool = False) -> EvaluationResult:
+    """Run ``episodes`` episodes; returns an `EvaluationResult` (same for any ``workers`` and
+    any ``executor``).
+
+    ``executor``: ``"local"`` (this process when ``workers == 1``, else a process pool),
+    ``"ray"`` (episodes as Ray tasks; ``address`` joins a running cluster, else a local Ray
+    instance of ``workers`` CPUs (all usable cores when ``workers == 1``) is started and shut
+    down afterwards), or a `beliefcert.executors.Executor` object (kept open, for many
+    evaluations on one Ray instance).  See `beliefcert.executors`.
+
+    ``stream``: a JSON-lines file that receives one line per finished episode as it arrives
+    (`beliefcert.stream`); if it already holds episodes of the same configuration they are
+    reused and only the others run, so an interrupted evaluation resumes.  A stream of another
+    configuration (or a damaged one) raises `InvalidParameterError` unless ``restart_stream``
+    is true (then it is moved aside to ``<file>.old-<n>`` and a new one started).
 
     Raises `InvalidParameterError` for a bad seed (not an integer in [0, 2**63 - 1]), bad
-    counts (episodes, workers >= 1; n_particles >= 1 or None), non-string names, and for an
-    evaluation that cannot fit in memory (`beliefcert.resources.check_evaluation`).  Workers
-    are capped at ``min(episodes, 4 x cores)``.
+    counts (episodes, workers >= 1; n_particles >= 1 or None), non-string names, an unknown
+    executor or Ray missing, and for an evaluation that cannot fit in memory
+    (`beliefcert.resources.check_evaluation`).  Local workers are capped at
+    ``min(episodes, 4 x cores)``.
     """
+    from . import executors as X
+
     if not isinstance(env, str):
         raise InvalidParameterError(f"env must be an environment name (a string), got {env!r}")
     if not isinstance(controller, str):
@@ -272,35 +313,71 @@ def evaluate(env: str, controller: str = "ref", *, episodes: int = 100, seed: in
     seed = validate.seed(seed)
     if n_particles is not None:
         n_particles = validate.count("n_particles", n_particles)
+    if not isinstance(executor, X.Executor):
+        X.check_executor(executor, address)
+    if stream is not None:
+        from .io import check_output_path
+
+        if not isinstance(stream, (str, os.PathLike)) or str(stream) == "":
+            raise InvalidParameterError(f"stream must be a file path, got {stream!r}")
+        check_output_path(stream, what="stream file")
     from .control import registry
 
     env_overrides = _as_dict("env_overrides", env_overrides)
     problem = make_problem(env, env_overrides)                # validate early, in the parent
     opts = registry.resolve_options(controller, **_as_dict("options", options))
-    in_process = workers == 1          # as asked: a pool even when capped to one worker, so
-    workers = resources.worker_count(workers, episodes)   # torch never loads in the caller
-    resources.check_evaluation(problem, episodes, workers, n_particles, in_process=in_process)
+    is_local = isinstance(executor, X.LocalExecutor) or executor == "local"
+    in_process = workers == 1 and is_local  # as asked: a pool even when capped to one worker,
+    if is_local:                            # so torch never loads in the caller
+        workers = resources.worker_count(workers, episodes)
+    resources.check_evaluation(problem, episodes, workers if is_local else 1, n_particles,
+                               in_process=in_process)
+    spec = X.EvalSpec(env=env, env_overrides=env_overrides, controller=controller, options=opts,
+                      n_particles=n_particles, seed=seed)
+    results: dict[int, EpisodeMetrics] = {}
+    st = None
     bar = None
-    if progress:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=episodes, desc=f"{env}/{controller}", unit="ep")
-    results: list[EpisodeMetrics] = []
-
-    def collect(chunk: list[EpisodeMetrics]) -> None:
-        results.extend(chunk)
-        if bar is not None:
-            bar.update(len(chunk))
-
-    init_args = (env, env_overrides, controller, opts, n_particles, seed)
+    ex, owned = None, False
     try:
-        if in_process:
-            _init_worker(*init_args)
-            for s in iter_episode_seeds(seed, episodes):
-                collect([_run_episode(s)])
-        else:
-            _run_pool(workers, episodes, init_args, collect)
+        if stream is not None:
+            from .stream import EpisodeStream
+
+            st = EpisodeStream(stream, stream_config(env, controller, opts, env_overrides, seed,
+                                                     episodes, n_particles),
+                               restart=bool(restart_stream))
+            results.update(st.resumed)
+            if st.resumed and progress:
+                import sys
+                print(f"resuming {stream}: {len(st.resumed)} of {episodes} episodes done",
+                      file=sys.stderr, flush=True)
+        todo = [i for i in range(episodes) if i not in results]
+        if progress:
+            from tqdm.auto import tqdm
+            bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"{env}/{controller}",
+                       unit="ep")
+
+        def collect(chunk: list) -> None:
+            if st is not None:
+                st.write(chunk)
+            for i, m in chunk:
+                results[i] = m
+            if bar is not None:
+                bar.update(len(chunk))
+
+        if todo:
+            if is_local and not isinstance(executor, X.Executor):
+                ex, owned = X.LocalExecutor(), True
+            else:
+                num_cpus = min(workers, resources.usable_cores()) if workers > 1 else None
+                ex, owned = X.resolve(executor, address, num_cpus=num_cpus)
+            X.run_indices(ex, spec, todo, workers, collect, in_process=in_process if is_local else None)
     finally:
         if bar is not None:
             bar.close()
+        if st is not None:
+            st.close()
+        if owned:
+            ex.close()
     return EvaluationResult(env=env, controller=controller, episodes=episodes, seed=seed,
-                            options=opts, env_overrides=env_overrides, per_episode=results)
+                            options=opts, env_overrides=env_overrides,
+                            per_episode=[results[i] for i in range(episodes)])
