@@ -33,8 +33,11 @@ EPILOG = """examples:
   beliefcert simulate --env toy1d --controller ref --plot toy.png
   beliefcert simulate --env bumper --controller ours --plot run.png --animate run.gif
   beliefcert evaluate --env lightdark --controller ours --episodes 100 --workers 2 --json out.json
+  beliefcert evaluate --env antenna --controller ours --stream ant.jsonl   (rerun to resume)
   beliefcert reproduce table-comparison --workers 2
+  beliefcert reproduce table-comparison --executor ray --address HEAD:6379
   beliefcert train --env lightdark --steps 120000
+  beliefcert train --env antenna --seeds 0-3 --select-seeds 1000,2000 --select-episodes 20
   beliefcert analyze two-particle --plot bclf.png
   beliefcert bench --only pf_step
 """
@@ -71,10 +74,10 @@ def _check_args(args) -> None:
     """Range checks of the numeric flags every command shares, before any work."""
     if getattr(args, "seed", None) is not None:
         validate.seed(args.seed, "--seed")
-    for flag in ("episodes", "workers", "particles", "samples", "steps"):
+    for flag in ("episodes", "workers", "particles", "samples", "steps", "select_episodes"):
         value = getattr(args, flag, None)
         if value is not None:
-            validate.count(f"--{flag}", value)
+            validate.count(f"--{flag.replace('_', '-')}", value)
     if getattr(args, "record_particles", None) is not None:
         validate.count("--record-particles", args.record_particles, lo=0)
 
@@ -109,6 +112,22 @@ def _add_env_ctrl(p: argparse.ArgumentParser) -> None:
     g.add_argument("--queries", type=int, help="tree queries / iterations per planning call")
     g.add_argument("--depth", type=int, help="maximum tree depth")
     g.add_argument("--opt", action="append", metavar="KEY=VALUE", help="any other controller option")
+
+
+def _add_executor(p: argparse.ArgumentParser, what: str = "episodes") -> None:
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help=f"where the {what} run: local (this machine: a process pool) or ray "
+                        f"(Ray tasks; needs pip install 'beliefcert[ray]'); default local")
+    p.add_argument("--address", default=None, metavar="ADDR",
+                   help="Ray cluster address (e.g. HEAD:6379 or auto; with --executor ray; "
+                        "default: start a local Ray instance)")
+
+
+def _executor_args(args) -> dict:
+    from .executors import check_executor
+
+    name, address = check_executor(args.executor, args.address)
+    return {"executor": name, "address": address}
 
 
 def _problem(args):
@@ -175,10 +194,13 @@ def cmd_evaluate(args) -> int:
 
     if args.json is not None:
         check_output_path(args.json, what="--json")
+    if args.restart_stream and args.stream is None:
+        raise InvalidParameterError("--restart-stream needs --stream FILE")
     res = evaluate(args.env, args.controller, episodes=args.episodes, seed=args.seed,
                    workers=args.workers, n_particles=args.particles,
                    options=_controller_options(args), env_overrides=_kv(args.set, "--set"),
-                   progress=not args.quiet)
+                   progress=not args.quiet, stream=args.stream,
+                   restart_stream=args.restart_stream, **_executor_args(args))
     out = res.to_json()
     pl, sd = out["path_length_mean"], out["path_length_std"]
     pl_text = "n/a" if pl is None else f"{pl:.2f} +- {sd:.2f}"
@@ -212,8 +234,12 @@ def cmd_reproduce(args) -> int:
         print("\n".join(names()))
         return 0
     kw = {"episodes": args.episodes, "only": args.only}       # a figure refuses both
+    ex = _executor_args(args)
     if args.name not in FIGURES:
-        kw.update(workers=args.workers, seed=args.seed)
+        kw.update(workers=args.workers, seed=args.seed, **ex)
+    elif ex["executor"] != "local":
+        raise InvalidParameterError(f"{args.name} is a figure (one episode, run here); "
+                                    f"--executor applies to tables")
     res = reproduce(args.name, args.out, **kw)
     if "rows" in res:
         print(markdown(res, TABLES.get(args.name)))
@@ -224,6 +250,17 @@ def cmd_reproduce(args) -> int:
 def cmd_train(args) -> int:
     from .learning.train import train
 
+    ex = _executor_args(args)
+    if args.seeds is None:
+        for flag in ("select_seeds", "select_episodes", "select_controller"):
+            if getattr(args, flag) is not None:
+                raise InvalidParameterError(f"--{flag.replace('_', '-')} applies to a seed sweep "
+                                            f"(--seeds)")
+        if ex["executor"] != "local":
+            raise InvalidParameterError("--executor ray trains a seed sweep (--seeds); one "
+                                        "training run uses this machine")
+    else:
+        return _cmd_train_sweep(args, ex)
     if args.out is not None:
         check_output_path(args.out, what="--out")
     if args.work_dir is not None:
@@ -236,6 +273,27 @@ def cmd_train(args) -> int:
     r = train(args.env, steps=args.steps, seed=args.seed, out=args.out, resume=args.resume,
               work_dir=args.work_dir, progress=not args.quiet, **extra)
     print(f"wrote {r.path}: {r.env}, {r.steps} steps, seed {r.seed}, {r.wall_time_s:.0f} s")
+    return 0
+
+
+def _cmd_train_sweep(args, ex: dict) -> int:
+    from .learning.sweep import parse_seeds, train_sweep
+
+    seeds = parse_seeds(args.seeds, "--seeds")
+    select = parse_seeds(args.select_seeds if args.select_seeds is not None else "1000",
+                         "--select-seeds")
+    extra = {}
+    if args.guide is not None:
+        extra["guide"] = None if args.guide.lower() == "none" else args.guide
+    if args.guide_prob is not None:
+        extra["guide_prob"] = args.guide_prob
+    r = train_sweep(args.env, seeds, steps=args.steps, out=args.out, select_seeds=select,
+                    select_episodes=20 if args.select_episodes is None else args.select_episodes,
+                    controller=args.select_controller or "ours", resume=args.resume,
+                    work_root=args.work_dir, progress=not args.quiet, **ex, **extra)
+    print(f"wrote {r.path}: {args.env} seed {r.chosen_seed} chosen (success "
+          f"{r.report['success']:.3f} on selection seeds {r.report['select_seeds']}); report "
+          f"{r.report_path}")
     return 0
 
 
@@ -325,6 +383,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=100, metavar="K", help="number of episodes (default 100)")
     p.add_argument("--workers", type=int, default=1, metavar="W", help="worker processes (default 1)")
     p.add_argument("--json", metavar="FILE", help="write the summary and per-episode results")
+    p.add_argument("--stream", metavar="FILE.jsonl", default=None,
+                   help="append one JSON line per finished episode (with a header recording the "
+                        "configuration); rerunning the same command resumes from it")
+    p.add_argument("--restart-stream", action="store_true",
+                   help="if --stream holds another configuration's (or damaged) results, move it "
+                        "aside to FILE.old-N and start over (default: refuse, exit 2)")
+    _add_executor(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_evaluate)
 
@@ -343,6 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/reproduce", help="output folder (default out/reproduce)")
     p.add_argument("--only", nargs="+", metavar="TEXT",
                    help="only the cells whose env/controller/label contains one of these strings")
+    _add_executor(p, "episodes of a table")
     p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser("train", help="learn a BCLF by DQN (resumable, periodic evaluation)",
@@ -360,6 +426,17 @@ def build_parser() -> argparse.ArgumentParser:
                         "the environment's config, range-descent on antenna)")
     p.add_argument("--guide-prob", type=_finite_float, default=None,
                    help="share of exploratory actions the guide takes, in [0, 1] (default 0.5)")
+    p.add_argument("--seeds", default=None, metavar="SEEDS",
+                   help="train these seeds in parallel (0-3 or 0,2,5) into <out stem>-s<seed>.pt "
+                        "and copy the best (closed-loop success on --select-seeds) to --out")
+    p.add_argument("--select-seeds", default=None, metavar="SEEDS",
+                   help="evaluation seeds of the selection (default 1000; keep them apart from "
+                        "the seeds you report on)")
+    p.add_argument("--select-episodes", type=int, default=None, metavar="K",
+                   help="episodes per selection seed (default 20)")
+    p.add_argument("--select-controller", default=None, metavar="NAME",
+                   help="controller scored in the selection (default ours)")
+    _add_executor(p, "seeds of a sweep (and its selection episodes)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=cmd_train)
 

@@ -63,6 +63,39 @@ def cell_path(cell_dir: Path, cell, episodes: int, seed: int) -> Path:
     return Path(cell_dir) / f"{_slug(cell)}__e{int(episodes)}_s{int(seed)}.json"
 
 
+def stream_path(cell_dir: Path, cell, episodes: int, seed: int) -> Path:
+    """The per-episode JSON-lines stream of a cell being computed (removed once the cell file
+    is written; see `beliefcert.stream`)."""
+    return cell_path(cell_dir, cell, episodes, seed).with_suffix(".jsonl")
+
+
+class _LazyExecutor:
+    """The run's executor, made on first use (a table whose cells are all cached starts no
+    Ray instance) and closed when the run ends."""
+
+    def __init__(self, name: str, address: str | None, workers: int):
+        self.name, self.address, self.workers, self.ex = name, address, workers, None
+
+    def get(self):
+        if self.name == "local":
+            return "local"
+        if self.ex is None:
+            from ..executors import make_executor
+            from ..resources import usable_cores
+
+            ncpu = min(self.workers, usable_cores()) if self.workers > 1 else None
+            self.ex = make_executor(self.name, self.address, num_cpus=ncpu)
+        return self.ex
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.ex is not None:
+            self.ex.close()
+            self.ex = None
+
+
 def legacy_cell_path(cell_dir: Path, cell) -> Path:
     """The file name used before cells were keyed by episodes and seed (still read)."""
     return Path(cell_dir) / f"{_slug(cell)}.json"
@@ -301,7 +334,8 @@ def _is_complete_table(path: Path, name: str) -> bool:
 
 
 def run_table(table: Table, out: Path, *, episodes: int | None = None, workers: int = 1,
-              seed: int = 0, only: list[str] | None = None, echo=print) -> dict:
+              seed: int = 0, only: list[str] | None = None, echo=print,
+              executor: str = "local", address: str | None = None) -> dict:
     """Evaluate every cell (or those whose label/env/controller contains an ``only`` string)
     and write ``<out>/<table>.json`` and ``.md``; returns the table dictionary.
 
@@ -312,10 +346,22 @@ def run_table(table: Table, out: Path, *, episodes: int | None = None, workers: 
     where it stopped.  The table is rebuilt from every valid cached cell of this configuration,
     so a ``only`` run never drops the other cells; cells without a result are listed under
     ``"missing"``.  A code change that alters behaviour without changing the fingerprint needs
-    the stale cells deleted by hand."""
+    the stale cells deleted by hand.
+
+    While a cell runs, its finished episodes stream to ``cells/<cell>.jsonl`` beside the cell
+    file (`beliefcert.stream`), so a run killed inside a cell loses only the episodes in
+    flight: the rerun resumes that cell from its stream.  A stream of another configuration or
+    a damaged one is moved aside (``.old-<n>``) and the cell restarted; a truncated last line
+    is moved to ``.truncated-<n>``.  Once the cell file is written the stream is deleted (the
+    cell file holds every per-episode record).
+
+    ``executor`` (``local`` or ``ray``, with ``address``) says where the episodes run; one Ray
+    instance serves every cell of the run (see `beliefcert.executors`)."""
     from ..evaluate import evaluate
+    from ..executors import check_executor
 
     episodes, workers, seed = _check_table_args(table, episodes, workers, seed)
+    executor, address = check_executor(executor, address)
     chosen = _select(table, only)
     slugs = [_slug(c) for c in table.cells]
     if len(set(slugs)) != len(slugs):
@@ -330,7 +376,7 @@ def run_table(table: Table, out: Path, *, episodes: int | None = None, workers: 
     for d in (table_dir, cell_dir):
         check_output_dir(d, what="cell folder")
 
-    with FolderLock(out):
+    with FolderLock(out), _LazyExecutor(executor, address, workers) as lazy:
         for d in (out, table_dir, cell_dir):
             _remove_temps(d)
         cell_dir.mkdir(parents=True, exist_ok=True)
@@ -343,8 +389,10 @@ def run_table(table: Table, out: Path, *, episodes: int | None = None, workers: 
                 echo(f"  {cell.env:<10} {cell.label:<20} (cached) reach={js['reach']:.2f} "
                      f"avoid={js['avoid']:.2f} success={js['success']:.2f}")
             else:
+                live = stream_path(cell_dir, cell, episodes, seed)
                 res = evaluate(cell.env, cell.controller, episodes=episodes, seed=seed, workers=workers,
-                               options=cell.options, env_overrides=cell.env_overrides, progress=True)
+                               options=cell.options, env_overrides=cell.env_overrides, progress=True,
+                               executor=lazy.get(), stream=live, restart_stream=True)
                 js = json.loads(json.dumps(res.to_json(), default=str))
                 try:
                     check_cell_result(js, cell, key)
@@ -352,6 +400,7 @@ def run_table(table: Table, out: Path, *, episodes: int | None = None, workers: 
                     raise BeliefCertError(f"cell {cell.env}/{cell.label}: the evaluation gave an "
                                           f"invalid result ({exc}); not cached") from None
                 atomic_write_json(cell_path(cell_dir, cell, episodes, seed), {"key": key, "result": js})
+                live.unlink(missing_ok=True)         # the cell file now holds every episode
                 echo(f"  {cell.env:<10} {cell.label:<20} reach={res.reach:.2f} avoid={res.avoid:.2f} "
                      f"success={res.success:.2f}")
             results[i] = js
@@ -458,16 +507,18 @@ def run_figure(fig: Figure, out: Path, echo=print) -> dict:
 
 
 def reproduce(name: str, out: str = "out/reproduce", *, episodes: int | None = None,
-              workers: int = 1, seed: int = 0, only: list[str] | None = None, echo=print) -> dict:
+              workers: int = 1, seed: int = 0, only: list[str] | None = None, echo=print,
+              executor: str = "local", address: str | None = None) -> dict:
     """Run the named table or figure into the folder ``out``; returns its result dictionary.
 
     Everything is checked before the work (see `run_table`): an unknown name raises
     `UnknownNameError`, a bad count, seed, ``only`` or output folder `InvalidParameterError`,
     a folder in use by another run `beliefcert.io.FolderLockedError`.  ``episodes`` and
-    ``only`` apply to tables; a figure is one fixed episode and refuses them."""
+    ``only`` apply to tables; a figure is one fixed episode and refuses them.  ``executor`` and
+    ``address``: where a table's episodes run (`beliefcert.executors`); a figure runs here."""
     if name in TABLES:
         return run_table(TABLES[name], out, episodes=episodes, workers=workers, seed=seed,
-                         only=only, echo=echo)
+                         only=only, echo=echo, executor=executor, address=address)
     if name in FIGURES:
         if episodes is not None or only is not None:
             raise InvalidParameterError(
