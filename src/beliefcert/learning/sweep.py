@@ -109,6 +109,7 @@ def _train_one(job: dict) -> dict:
 def _train_local(jobs: list[dict], say) -> list[dict]:
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
 
     from ..evaluate import _sigint_deferred, _stop_pool
     from ..resources import usable_cores
@@ -134,6 +135,12 @@ def _train_local(jobs: list[dict], say) -> list[dict]:
                 r = f.result()
                 done_by_seed[r["seed"]] = r
                 say(f"[sweep] seed {r['seed']} trained -> {r['path']} ({r['wall_time_s']:.0f} s)")
+    except BrokenProcessPool:
+        _stop_pool(ex, pending)
+        from ..errors import BeliefCertError
+        raise BeliefCertError("a training process ended abruptly (killed, or out of memory); "
+                              "rerun with --resume to continue each seed from its last saved "
+                              "state") from None
     except BaseException:
         _stop_pool(ex, pending)
         raise
@@ -163,6 +170,25 @@ def _train_ray(jobs: list[dict], ex, say) -> list[dict]:
     return [done_by_seed[j["seed"]] for j in jobs]
 
 
+class _one_torch_thread:
+    """Selection episodes run here with one torch thread, as in a pool worker (a torch loaded
+    earlier would otherwise use every core per forward pass, much slower on a busy machine);
+    the caller's setting is restored afterwards."""
+
+    def __enter__(self):
+        import sys
+
+        self.torch = sys.modules.get("torch")
+        if self.torch is not None:
+            self.old = self.torch.get_num_threads()
+            self.torch.set_num_threads(1)
+        return self
+
+    def __exit__(self, *exc):
+        if self.torch is not None:
+            self.torch.set_num_threads(self.old)
+
+
 def _copy_with_selection(src: Path, dst: Path, selection: dict) -> None:
     """Copy a checkpoint atomically, recording ``selection`` in its metadata."""
     import torch
@@ -178,6 +204,29 @@ def _copy_with_selection(src: Path, dst: Path, selection: dict) -> None:
             torch.save(obj, fh)
             fh.flush()
             os.fsync(fh.fileno())
+
+
+def _score(r: dict, env, controller, select_seeds, select_episodes, eval_workers,
+           env_overrides, executor, say) -> dict:
+    """Closed-loop scores of one candidate on every selection seed."""
+    from ..evaluate import evaluate
+
+    per_seed = []
+    for s in select_seeds:
+        res = evaluate(env, controller, episodes=select_episodes, seed=s, workers=eval_workers,
+                       options={"model": r["path"]}, env_overrides=env_overrides,
+                       executor=executor)
+        per_seed.append({"seed": s, "reach": res.reach, "avoid": res.avoid,
+                         "success": res.success})
+    n = len(per_seed)
+    cand = {"seed": r["seed"], "path": r["path"], "steps": r["steps"],
+            "wall_time_s": r["wall_time_s"], "evaluations": per_seed,
+            "success": sum(p["success"] for p in per_seed) / n,
+            "reach": sum(p["reach"] for p in per_seed) / n,
+            "avoid": sum(p["avoid"] for p in per_seed) / n}
+    say(f"[sweep] seed {r['seed']}: success {cand['success']:.3f} reach {cand['reach']:.3f} "
+        f"on selection seeds {list(select_seeds)}")
+    return cand
 
 
 def train_sweep(env: str, seeds, *, steps: int | None = None, out=None,
@@ -231,26 +280,11 @@ def train_sweep(env: str, seeds, *, steps: int | None = None, out=None,
     try:
         say(f"[sweep] training {env} seeds {seeds} on the {executor} executor")
         trained = _train_ray(jobs, ex, say) if ex is not None else _train_local(jobs, say)
-        from ..evaluate import evaluate
 
-        candidates = []
-        for r in trained:
-            per_seed = []
-            for s in select_seeds:
-                res = evaluate(env, controller, episodes=select_episodes, seed=s,
-                               workers=eval_workers, options={"model": r["path"]},
-                               env_overrides=env_overrides, executor=ex or "local")
-                per_seed.append({"seed": s, "reach": res.reach, "avoid": res.avoid,
-                                 "success": res.success})
-            n = len(per_seed)
-            cand = {"seed": r["seed"], "path": r["path"], "steps": r["steps"],
-                    "wall_time_s": r["wall_time_s"], "evaluations": per_seed,
-                    "success": sum(p["success"] for p in per_seed) / n,
-                    "reach": sum(p["reach"] for p in per_seed) / n,
-                    "avoid": sum(p["avoid"] for p in per_seed) / n}
-            candidates.append(cand)
-            say(f"[sweep] seed {r['seed']}: success {cand['success']:.3f} reach "
-                f"{cand['reach']:.3f} on selection seeds {select_seeds}")
+        with _one_torch_thread():
+            candidates = [_score(r, env, controller, select_seeds, select_episodes,
+                                 eval_workers, env_overrides, ex or "local", say)
+                          for r in trained]
     finally:
         if ex is not None:
             ex.close()
