@@ -68,7 +68,40 @@ def evaluate_lightdark_ref_100() -> dict:
             "workers": 2, "estimated_1_worker_s": t1, "reach": res.reach, "avoid": res.avoid}
 
 
+def evaluate_lightdark_ref_100_ray() -> dict:
+    """The same 100 episodes on the Ray executor (a local instance of 2 CPUs), as a ratio to
+    the 2-worker process pool timed in the same run.  ``median_s`` excludes starting Ray
+    (``ray_start_s``); the per-episode results must equal the pool's."""
+    try:
+        import ray
+    except ImportError:
+        return {"name": "evaluate_lightdark_ref_100_ray", "median_s": float("nan"),
+                "skipped": "ray is not installed (pip install 'beliefcert[ray]')"}
+    from beliefcert.executors import make_executor
+
+    t0 = time.perf_counter()
+    pool = evaluate("lightdark", "ref", episodes=100, seed=0, workers=2)
+    t_pool = time.perf_counter() - t0
+    was_running = ray.is_initialized()
+    t0 = time.perf_counter()
+    ex = make_executor("ray", num_cpus=2)
+    t_start = time.perf_counter() - t0
+    try:
+        t0 = time.perf_counter()
+        res = evaluate("lightdark", "ref", episodes=100, seed=0, executor=ex)
+        t_ray = time.perf_counter() - t0
+    finally:
+        if not was_running:
+            ex.close()
+    same = res.to_json()["per_episode"] == pool.to_json()["per_episode"]
+    return {"name": "evaluate_lightdark_ref_100_ray", "median_s": t_ray, "repeats": 1,
+            "cpus": 2, "ray_start_s": t_start, "pool_2_workers_s": t_pool,
+            "ratio_ray_vs_pool": t_ray / t_pool, "same_per_episode_results": same,
+            "ray_version": ray.__version__}
+
+
 BENCHMARKS = {
     "pf_step_space_N8000": pf_step_space_N8000,
     "evaluate_lightdark_ref_100": evaluate_lightdark_ref_100,
+    "evaluate_lightdark_ref_100_ray": evaluate_lightdark_ref_100_ray,
 }
