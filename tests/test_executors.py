@@ -161,3 +161,28 @@ def test_ctrl_c_with_ray_is_one_line_and_leaves_nothing(tmp_path):
     while _session_processes(p.pid) and time.time() < deadline:
         time.sleep(0.2)
     assert _session_processes(p.pid) == []         # no raylet, no worker left
+
+
+@needs_ray
+def test_address_joins_a_running_cluster(ray_local, pool_result, tmp_path):
+    """`--address` connects to a running Ray (here the fixture's instance, as a cluster head)
+    instead of starting one, and leaves that cluster running."""
+    address = ray_local.get_runtime_context().gcs_address
+    js = tmp_path / "a.json"
+    r = subprocess.run([sys.executable, "-m", "beliefcert", "evaluate", "--env", "lightdark",
+                        "--episodes", "6", "--seed", "11", "--executor", "ray", "--address",
+                        address, "--quiet", "--json", str(js)], env=ENV, capture_output=True,
+                       text=True, timeout=180)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(js.read_text())["per_episode"] == _per(pool_result)
+    assert ray_local.is_initialized() and ray_local.cluster_resources().get("CPU") == 2
+
+
+def test_an_unreachable_address_fails_at_once(capsys):
+    pytest.importorskip("ray", reason="ray is not installed")
+    from beliefcert.cli import main
+    t0 = time.time()
+    assert main(["evaluate", "--env", "lightdark", "--episodes", "2", "--executor", "ray",
+                 "--address", "127.0.0.1:1", "--quiet"]) == 2
+    assert time.time() - t0 < 30
+    assert "cannot reach a Ray cluster at '127.0.0.1:1'" in capsys.readouterr().err

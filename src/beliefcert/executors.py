@@ -163,6 +163,14 @@ class RayExecutor(Executor):
         self.ray = import_ray()
         self.address = address
         self.started = False
+        if address:
+            _check_reachable(address)
+        if address and self.ray.is_initialized():
+            current = self.ray.get_runtime_context().gcs_address
+            if address.strip() not in (current, "auto"):
+                raise InvalidParameterError(
+                    f"Ray is already connected to {current!r} in this process, not {address!r}; "
+                    f"use the ray executor without an address, or call ray.shutdown() first")
         if not self.ray.is_initialized():
             import logging
             kw = dict(include_dashboard=False, logging_level=logging.WARNING,
@@ -225,6 +233,25 @@ class RayExecutor(Executor):
         if self.started and self.ray.is_initialized():
             self.ray.shutdown()
         self.started = False
+
+
+def _check_reachable(address: str, timeout: float = 10.0) -> None:
+    """Fail fast on a ``HOST:PORT`` (or ``ray://HOST:PORT``) nobody listens on: ``ray.init``
+    itself retries for minutes before giving up."""
+    import re
+    import socket
+
+    m = re.fullmatch(r"(?:ray://)?\[?([^\]\s]+?)\]?:(\d{1,5})", address.strip())
+    if m is None:
+        return                         # "auto", "local", ...: left to Ray
+    host, port = m.group(1), int(m.group(2))
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            pass
+    except OSError as exc:
+        raise InvalidParameterError(
+            f"cannot reach a Ray cluster at {address!r} ({exc.strerror or exc}); start its head "
+            f"node with `ray start --head --port {port}` or check the address") from None
 
 
 def _pythonpath() -> dict:
