@@ -186,3 +186,21 @@ def test_an_unreachable_address_fails_at_once(capsys):
                  "--address", "127.0.0.1:1", "--quiet"]) == 2
     assert time.time() - t0 < 30
     assert "cannot reach a Ray cluster at '127.0.0.1:1'" in capsys.readouterr().err
+
+
+@needs_ray
+def test_a_seed_sweep_on_ray_trains_what_a_local_run_trains(ray_local, tmp_path):
+    import torch
+
+    from beliefcert.learning.sweep import train_sweep
+    from beliefcert.learning.train import train
+
+    r = train_sweep("lightdark", "0,1", steps=200, out=tmp_path / "m" / "ld.pt",
+                    select_seeds=[1000], select_episodes=1, work_root=tmp_path / "runs",
+                    executor="ray", progress=False, eval_every=0)
+    assert r.report["executor"] == "ray" and [c["seed"] for c in r.report["candidates"]] == [0, 1]
+    here = train("lightdark", steps=200, seed=1, out=tmp_path / "here.pt",
+                 work_dir=tmp_path / "here", progress=False, eval_every=0)
+    a = torch.load(here.path, weights_only=True)["state_dict"]
+    b = torch.load(tmp_path / "m" / "ld-s1.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(a[k], b[k]) for k in a)

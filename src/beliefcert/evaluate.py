@@ -9,6 +9,12 @@ Episode i's seed is computed on its own, as ``SeedSequence(seed, spawn_key=(i,))
 child of ``SeedSequence(seed).spawn(K)``, bit for bit), so an evaluation streams through its
 episodes without a K-sized list of seeds; at most ``2 x workers`` chunks are in flight.
 
+Where episodes run is an executor (`beliefcert.executors`): ``local`` (this process, or the
+process pool below) or ``ray`` (one Ray task per episode, locally or on a cluster); episode i
+always has seed ``episode_seed(seed, i)``, so the per-episode results are the same on every
+executor.  ``stream=FILE.jsonl`` appends each finished episode to a JSON-lines file and
+resumes from it (`beliefcert.stream`).
+
 Guards (`beliefcert.resources`): the seed, counts and argument types are checked first; an
 evaluation whose results or running episodes cannot fit in memory is refused before any
 episode runs; the number of worker processes is capped at ``min(episodes, 4 x cores)`` (a
