@@ -73,6 +73,12 @@ def _check_complete(out: Path, *, temps_allowed: bool) -> None:
             json.loads(text, parse_constant=lambda c: pytest.fail(f"{p}: {c} in JSON"))
         elif p.suffix == ".md":
             assert text.startswith("**") and text.endswith("|\n"), p
+        elif p.suffix == ".jsonl":      # the episode stream of a cell cut short (issue 11)
+            assert temps_allowed, f"episode stream left after a full run: {p}"
+            for line in text.split("\n")[:-1]:         # complete lines parse; a last
+                json.loads(line)                         # line cut by SIGKILL may not
+        elif re.search(r"\.jsonl\.truncated-\d+$", p.name):
+            continue                    # a cut-off last stream line, set aside by a rerun
         else:
             pytest.fail(f"unexpected file {p}")
 

@@ -87,9 +87,6 @@ class LocalExecutor(Executor):
 
     name = "local"
 
-    def __init__(self, *, in_process: bool | None = None):
-        self.in_process = in_process
-
     def run(self, spec: EvalSpec, indices: list[int], workers: int, collect: Collect,
             in_process: bool | None = None) -> None:
         from .evaluate import _init_worker, _run_episode, _run_pool, episode_seed
