@@ -68,6 +68,100 @@ class ReachAvoidProblem(Protocol):
     def initial_state(self, rng: np.random.Generator) -> np.ndarray: ...           # (n,)
 
 
+# --------------------------------------------------------------------------- the rest of the contract
+class SingleIntegratorReference(Protocol):
+    """What the reference controller needs on a single integrator (n == m, G = I)."""
+
+    ref_gain: float          #: u_ref = ref_gain (goal_center - mean[loc_dims]), saturated
+
+
+class DoubleIntegratorReference(Protocol):
+    """What the reference controller needs on a double integrator (n == 2m: positions, then
+    velocities)."""
+
+    kp: float                #: u_ref = kp (goal_center - mean_p) - kd mean_v, saturated
+    kd: float
+
+
+def reference_law(problem) -> tuple[str, tuple[str, ...]]:
+    """``(law in words, the gain attributes it reads)`` of `beliefcert.control.reference_input`
+    for this problem's structure; `ProblemDefinitionError` where no law applies.
+
+    The simulator calls the reference at every IG period, for every controller, so a problem
+    without its law's gains cannot be simulated at all: they are part of the required contract."""
+    n, m = problem.n, problem.m
+    if n == m:
+        return ("the single-integrator reference law u = ref_gain (goal_center - mean) (n == m)",
+                ("ref_gain",))
+    if n == 2 * m:
+        return ("the double-integrator reference law u = kp (goal_center - mean_p) - kd mean_v "
+                "(n == 2m)", ("kp", "kd"))
+    raise ProblemDefinitionError(
+        f"{getattr(problem, 'name', problem)}: the reference controller has a law for single "
+        f"integrators (n == m, gain ref_gain) and double integrators (n == 2m, gains kp, kd) "
+        f"only; got n={n}, m={m}")
+
+
+@runtime_checkable
+class FusedStep(Protocol):
+    """Optional fast path: the Euler-Maruyama step and the walls in one (compiled) pass.
+
+    ``fused_step(X, u, dt, Z)`` must equal `generic_step` ``(problem, X, u, dt, Z)``
+    (drift, input, ``sqrt(dt) Z sigma^T``, then ``constrain``) for the same standard normals
+    ``Z`` (N, q); `em_step` uses it when present.  `check_problem` compares the two to 1e-10."""
+
+    def fused_step(self, X: np.ndarray, u: np.ndarray, dt: float, Z: np.ndarray) -> np.ndarray: ...
+
+
+@runtime_checkable
+class BarrierAll(Protocol):
+    """Optional fast path: ``barrier_all(X) -> (h (N,), grad (N, n), hess (N, n, n))`` in one
+    pass, equal to ``(barrier(X), barrier_grad(X), barrier_hess(X))``; the BCBF filter uses
+    it when present (checked to 1e-10)."""
+
+    def barrier_all(self, X: np.ndarray) -> tuple: ...
+
+
+@runtime_checkable
+class BarrierWithTrace(Protocol):
+    """Optional fast path: ``barrier_with_trace(X) -> (h (N,), grad (N, n), T (N,))`` with
+    ``T = tr(sigma sigma^T hess h)``, all the stochastic RCBF rows need (Def. RCBF), without
+    the (N, n, n) Hessian; preferred by the BCBF filter over `BarrierAll` (checked to 1e-10
+    against ``barrier``, ``barrier_grad`` and the trace of ``barrier_hess``)."""
+
+    def barrier_with_trace(self, X: np.ndarray) -> tuple: ...
+
+
+#: the optional fast paths: attribute -> the Protocol that declares it
+FAST_PATHS: dict[str, type] = {
+    "fused_step": FusedStep,
+    "barrier_all": BarrierAll,
+    "barrier_with_trace": BarrierWithTrace,
+}
+
+#: optional tuning attributes the library reads with a default: name -> (default, meaning)
+OPTIONAL_ATTRIBUTES: dict[str, tuple[Any, str]] = {
+    "cbf_gamma": (10.0, "BCBF class-K function alpha_3(h) = cbf_gamma h: a number > 0 (at most "
+                        "1e12) or a callable alpha_3; default beliefcert.control.barrier."
+                        "DEFAULT_GAMMA = 10"),
+    "ig_hysteresis": (0.0, "BCLF relocalisation margin of RelocalizationGate (>= 0, inf: never "
+                           "relocalise); default 0"),
+    "bclf_model": (None, "name of the shipped BCLF checkpoint this problem uses; default the "
+                         "problem's name"),
+    "dz": (None, "measurement dimension; default: the width of measure() on one initial "
+                 "sample (the check requires the two to agree)"),
+}
+
+#: environment-specific fields some tools read only on the environments they were written for
+#: (not part of the contract): the planners' compiled Lightdark / Antenna models
+#: (process_noise, light, noise_floor, goal_radius, speed, antenna_x, antenna_y, wall_x,
+#: corridor_half, goal_x, goal_y, selected by name) and the plot decorations drawn where
+#: present (notch_x, notch_y, width; antenna_x, antenna_y)
+ENVIRONMENT_SPECIFIC = ("process_noise", "light", "noise_floor", "goal_radius", "speed",
+                        "antenna_x", "antenna_y", "wall_x", "corridor_half", "goal_x", "goal_y",
+                        "notch_x", "notch_y", "width")
+
+
 def protocol_members(proto: type = ReachAvoidProblem) -> list[str]:
     """The attributes and methods a `ReachAvoidProblem` must have, in declaration order.
 
@@ -108,7 +202,15 @@ def em_step(problem: ReachAvoidProblem, X: np.ndarray, u: np.ndarray, dt: float,
     fused = getattr(problem, "fused_step", None)
     if fused is not None:
         return fused(X, u, dt, rng.standard_normal((X.shape[0], sig.shape[1])))
-    noise = rng.standard_normal((X.shape[0], sig.shape[1])) @ (sig.T * math.sqrt(dt))
+    return generic_step(problem, X, u, dt, rng.standard_normal((X.shape[0], sig.shape[1])))
+
+
+def generic_step(problem: ReachAvoidProblem, X: np.ndarray, u: np.ndarray, dt: float,
+                 Z: np.ndarray) -> np.ndarray:
+    """The generic Euler-Maruyama step of `em_step` with given standard normals ``Z`` (N, q):
+    ``constrain(X + (f(X) + g(X) u) dt + Z (sqrt(dt) sigma)^T)``.  What a `FusedStep` fast
+    path must reproduce (`check_problem` compares them)."""
+    noise = Z @ (problem.sigma.T * math.sqrt(dt))
     Xn = X + (problem.drift(X) + input_effect(problem, X, u)) * dt + noise
     return problem.constrain(Xn)
 
@@ -387,8 +489,25 @@ def with_overrides(problem: Any, **overrides: Any):
         else:
             clean[key] = _legacy_value(name, key, cur, value)
     new = replace(problem, **clean)
+    for key, value in clean.items():
+        if not _holds(getattr(new, key), value):
+            raise InvalidParameterError(
+                f"{name}: the override {key} = {_short(value)} is ignored (the problem holds "
+                f"{_short(getattr(new, key))}: its __post_init__ recomputes {key}); the class "
+                f"must declare {key} derived(...) from its sources, or honour the value")
     validate_parameters(new)
     return new
+
+
+def _holds(held, value) -> bool:
+    """Whether a rebuilt problem's field ``held`` is the override ``value`` it was built with."""
+    if isinstance(value, str) or isinstance(held, str):
+        return held == value
+    try:
+        a, b = np.asarray(held, dtype=float), np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        return held == value
+    return a.shape == b.shape and bool(np.allclose(a, b, rtol=1e-12, atol=0.0, equal_nan=True))
 
 
 def _short(value) -> str:
@@ -520,15 +639,239 @@ def _fd_grad(fun, X: np.ndarray, step: float) -> np.ndarray:
     return out
 
 
+# --------------------------------------------------------------------------- contract checks
+#: agreement required between a fast path and the generic path: |fast - generic| <= FAST_TOL
+#: (1 + the row's largest |generic| entry), i.e. absolute near 0 and relative for large values
+FAST_TOL = 1e-10
+
+
+def _agree(fast, ref) -> tuple[bool, float, int]:
+    """(all rows agree to `FAST_TOL`, worst relative error, index of the worst row)."""
+    fast = np.asarray(fast, dtype=float)
+    ref = np.asarray(ref, dtype=float)
+    if fast.shape != ref.shape:
+        return False, math.inf, -1
+    N = ref.shape[0]
+    err = np.abs(fast - ref).reshape(N, -1).max(axis=1, initial=0.0)
+    scale = 1.0 + np.abs(ref).reshape(N, -1).max(axis=1, initial=0.0)
+    rel = np.where(np.isnan(err), math.inf, err / scale)
+    worst = int(np.argmax(rel)) if N else -1
+    return bool(np.all(rel <= FAST_TOL)), float(rel[worst]) if N else 0.0, worst
+
+
+def _check_reference(problem, fail) -> None:
+    """The reference law's gains exist and are finite numbers >= 0 (see `reference_law`)."""
+    try:
+        law, gains = reference_law(problem)
+    except ProblemDefinitionError as exc:
+        fail(str(exc).split(": ", 1)[-1])
+    missing = [g for g in gains if not hasattr(problem, g)]
+    if missing:
+        fail(f"missing the reference gain{'s' if len(missing) > 1 else ''} {', '.join(missing)}: "
+             f"{law} reads {', '.join(gains)}, which this problem does not define")
+    for g in gains:
+        value = getattr(problem, g)
+        ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+        if not ok or not math.isfinite(float(value)) or float(value) < 0:
+            fail(f"the reference gain {g} must be a finite number >= 0 ({law}), got {value!r}")
+
+
+def _check_optional_attributes(problem, fail, dz_measured: int) -> None:
+    """The optional tuning attributes of `OPTIONAL_ATTRIBUTES`, where present, are valid."""
+    if hasattr(problem, "cbf_gamma"):
+        gamma = problem.cbf_gamma
+        if not callable(gamma):
+            ok = isinstance(gamma, (int, float, np.integer, np.floating)) and not isinstance(gamma, bool)
+            if not ok or not (0.0 < float(gamma) <= 1e12):
+                fail(f"cbf_gamma must be a number in (0, 1e12] or a callable alpha_3(h), got {gamma!r}")
+    if hasattr(problem, "ig_hysteresis"):
+        v = problem.ig_hysteresis
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            f = math.nan
+        if isinstance(v, bool) or not (f >= 0.0):
+            fail(f"ig_hysteresis must be a number >= 0 (inf: never relocalise), got {v!r}")
+    if getattr(problem, "bclf_model", None) is not None:
+        v = problem.bclf_model
+        if not isinstance(v, str) or not _NAME_RE.fullmatch(v):
+            fail(f"bclf_model must be a checkpoint name [A-Za-z0-9_.+-] or None, got {v!r}")
+    if getattr(problem, "dz", None) is not None:
+        v = problem.dz
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or int(v) != dz_measured:
+            fail(f"dz = {v!r} disagrees with measure(), which returns {dz_measured} entries per state")
+
+
+def _check_fast_paths(problem, fail, X: np.ndarray, rng: np.random.Generator) -> None:
+    """Every optional fast path the problem has agrees with the generic path on ``X``."""
+    for attr in FAST_PATHS:
+        if hasattr(problem, attr) and getattr(problem, attr) is not None \
+                and not callable(getattr(problem, attr)):
+            fail(f"{attr} must be a method ({FAST_PATHS[attr].__name__}), got {getattr(problem, attr)!r}")
+    n = problem.n
+    N = X.shape[0]
+    if callable(getattr(problem, "fused_step", None)):
+        lo, hi = problem.bounds[:, 0], problem.bounds[:, 1]
+        # the states plus copies pushed onto a face of the workspace box, where walls act
+        F = X.copy()
+        j = rng.integers(n, size=N)
+        F[np.arange(N), j] = np.where(rng.random(N) < 0.5, lo[j], hi[j])
+        S = np.vstack([X, problem.constrain(F)])
+        ul, uh = np.asarray(problem.u_low, float), np.asarray(problem.u_high, float)
+        inputs = [ul, uh, 0.5 * (ul + uh), ul + (uh - ul) * rng.random(problem.m)]
+        for dt in (problem.dt, problem.meas_period):
+            for u in inputs:
+                Z = rng.standard_normal((S.shape[0], problem.sigma.shape[1]))
+                ref = generic_step(problem, S, u, dt, Z)
+                fast = problem.fused_step(S.copy(), u.copy(), dt, Z.copy())
+                ok, worst, i = _agree(fast, ref)
+                if not ok:
+                    fail(f"fused_step disagrees with the generic Euler-Maruyama step + constrain "
+                         f"(relative error {worst:.3g} > {FAST_TOL:g} at x = {S[i].tolist()}, "
+                         f"u = {u.tolist()}, dt = {dt:g})")
+    h = problem.barrier(X)
+    dh = problem.barrier_grad(X)
+    needs_hess = any(callable(getattr(problem, a, None)) for a in ("barrier_all", "barrier_with_trace"))
+    d2h = problem.barrier_hess(X) if needs_hess else None
+    if callable(getattr(problem, "barrier_all", None)):
+        out = problem.barrier_all(X)
+        if not isinstance(out, tuple) and not hasattr(out, "__iter__"):
+            fail("barrier_all must return (h, grad, hess)")
+        out = tuple(out)
+        if len(out) != 3:
+            fail(f"barrier_all must return (h, grad, hess), got {len(out)} entries")
+        for what, fast, ref in zip(("h", "grad", "hess"), out, (h, dh, d2h)):
+            ok, worst, i = _agree(fast, ref)
+            if not ok:
+                fail(f"barrier_all's {what} disagrees with barrier / barrier_grad / barrier_hess "
+                     f"(relative error {worst:.3g} > {FAST_TOL:g} at x = {X[i].tolist() if i >= 0 else '?'})")
+    if callable(getattr(problem, "barrier_with_trace", None)):
+        out = tuple(problem.barrier_with_trace(X))
+        if len(out) != 3:
+            fail(f"barrier_with_trace must return (h, grad, trace), got {len(out)} entries")
+        S = problem.sigma @ problem.sigma.T
+        trace = np.einsum("ij,nji->n", S, d2h)
+        for what, fast, ref in zip(("h", "grad", "tr(sigma sigma^T hess)"), out, (h, dh, trace)):
+            ok, worst, i = _agree(fast, ref)
+            if not ok:
+                fail(f"barrier_with_trace's {what} disagrees with the generic path (barrier, "
+                     f"barrier_grad, tr(sigma sigma^T barrier_hess)) (relative error {worst:.3g} "
+                     f"> {FAST_TOL:g} at x = {X[i].tolist() if i >= 0 else '?'})")
+
+
+#: depths (fractions of the workspace's largest side) of the fixed shell ladder just inside
+#: the true avoid set, 1e-1 down to 1e-9
+_SHELL_LADDER = 10.0 ** -np.arange(1, 10)
+
+
+def _check_over_approximation(problem, fail, pool: np.ndarray, rng: np.random.Generator,
+                              n_pairs: int) -> None:
+    """The true avoid set lies in ``{h < 0}``, tested densely next to its boundary.
+
+    ``n_pairs`` segments join a safe and an unsafe state of ``pool`` (chosen at random);
+    bisection (40 halvings) on ``in_unsafe`` finds a crossing of the boundary of the true avoid
+    set on each; then points at depths ``d`` past the crossing, on the unsafe side, are tested:
+    a fixed ladder ``d = scale 10^-k``, k = 1..9 (scale: the workspace's largest side), plus as
+    many depths drawn log-uniformly from the same range.  Every point the problem calls unsafe
+    must have ``h < 0``.  A barrier that misses a shell of width ``w`` next to the boundary
+    (e.g. a disc barrier of radius 0.45 for an avoid disc of 0.5: w = 0.05) fails at every
+    crossing whose segment meets the boundary at an angle theta with a ladder depth below
+    ``w cos(theta)``, i.e. on all but tangential segments, whatever the seed: the check can pass
+    it only if ``pool`` holds no unsafe state (an avoid set far smaller than the workspace)."""
+    uns = problem.in_unsafe(pool)
+    U, S = pool[uns], pool[~uns]
+    if len(U) == 0 or len(S) == 0:
+        return
+    a = S[rng.integers(len(S), size=n_pairs)]
+    b = U[rng.integers(len(U), size=n_pairs)]
+    lo_t, hi_t = np.zeros(n_pairs), np.ones(n_pairs)
+    d = b - a
+    for _ in range(40):
+        mid = 0.5 * (lo_t + hi_t)
+        inside = problem.in_unsafe(a + mid[:, None] * d)
+        hi_t = np.where(inside, mid, hi_t)
+        lo_t = np.where(inside, lo_t, mid)
+    length = np.linalg.norm(d, axis=1)
+    scale = float(np.max(problem.bounds[:, 1] - problem.bounds[:, 0]))
+    depths = np.concatenate([_SHELL_LADDER, 10.0 ** rng.uniform(-9, -1, len(_SHELL_LADDER))]) * scale
+    t = hi_t[:, None] + depths[None, :] / np.maximum(length, 1e-300)[:, None]   # (pairs, depths)
+    keep = t <= 1.0
+    pts = (a[:, None, :] + t[:, :, None] * d[:, None, :])[keep]
+    pts = np.vstack([pts, b])
+    pts = pts[problem.in_unsafe(pts)]
+    if len(pts) == 0:
+        return
+    h = problem.barrier(pts)
+    bad = h >= 0
+    if bad.any():
+        i = int(np.argmax(np.where(bad, h, -np.inf)))
+        fail(f"the barrier under-approximates the avoid set: h = {h[i]:.3g} >= 0 at the unsafe "
+             f"state {pts[i].tolist()} (just inside the boundary of in_unsafe; {int(bad.sum())} "
+             f"of {len(pts)} near-boundary unsafe states have h >= 0)")
+
+
+def _check_overrides_reflected(problem, fail) -> None:
+    """Every overridable numeric field of a dataclass problem holds the value it is built with.
+
+    A field that ``__post_init__`` recomputes while it stays an ``__init__`` argument would
+    silently drop an override (`with_overrides` builds the copy with `dataclasses.replace`);
+    such a field must be declared `derived` (refused, naming its sources) or honoured.  Each
+    field is rebuilt with a small change (+-1e-3 relative, +-1 for integers); a change the
+    problem refuses (`InvalidParameterError`: out of range, cross-field rule) is skipped."""
+    if not is_dataclass(problem) or isinstance(problem, type):
+        return
+    table = parameter_table(problem)
+    for f in fields(problem):
+        spec = table.get(f.name)
+        if not f.init or (spec is not None and spec.kind in ("derived", "identity", "fixed", "text")):
+            continue
+        cur = getattr(problem, f.name)
+        if isinstance(cur, (bool, np.bool_, str)) or cur is None:
+            continue
+        if isinstance(cur, (int, np.integer)):
+            candidates = [int(cur) + 1, int(cur) - 1]
+        elif isinstance(cur, (float, np.floating)):
+            if not math.isfinite(float(cur)):
+                continue
+            step = 1e-3 * max(1.0, abs(float(cur)))
+            candidates = [float(cur) + step, float(cur) - step]
+        elif isinstance(cur, np.ndarray) and cur.dtype.kind == "f" and np.isfinite(cur).all():
+            step = 1e-3 * np.maximum(1.0, np.abs(cur))
+            candidates = [cur + step, cur - step]
+        else:
+            continue
+        for value in candidates:
+            try:
+                new = replace(problem, **{f.name: value})
+            except (InvalidParameterError, ProblemDefinitionError, ValueError, TypeError):
+                continue
+            held = getattr(new, f.name)
+            if not np.allclose(np.asarray(held, dtype=float), np.asarray(value, dtype=float),
+                               rtol=1e-12, atol=0.0):
+                fail(f"an override of {f.name} is ignored: built with {f.name} = {_short(value)}, "
+                     f"the problem holds {_short(held)} (__post_init__ recomputes it); declare it "
+                     f"derived(..., sources) so that overrides are refused, or honour the value")
+            break
+
+
 def check_problem(problem: ReachAvoidProblem, *, n_samples: int = 256, seed: int = 0) -> None:
     """Conformance check every registered problem must pass (raises `ProblemDefinitionError`).
 
-    Checks: the protocol is satisfied; shapes and dtypes of every function; finiteness; the
-    initial sampler stays in the workspace and is reproducible from the seed; the gradient and
-    Hessian of the barrier agree with central finite differences (away from kinks); the true
-    avoid set is inside ``{h < 0}`` (the barrier may over-approximate the avoid set, never
-    under-approximate it); ``goal_margin > 0`` implies ``in_goal``; measurements have finite
-    log-likelihood at the state that produced them; ``constrain`` is idempotent.
+    Checks: the protocol is satisfied (missing members named); the reference law for the
+    problem's structure exists and its gains (``ref_gain``, or ``kp`` and ``kd``) are present,
+    finite and >= 0; the cross-field parameter rules (`validate_parameters`); shapes and dtypes
+    of every function; finiteness; the initial sampler stays in the workspace and is
+    reproducible from the seed; the gradient and Hessian of the barrier agree with central
+    finite differences (away from kinks); the true avoid set is inside ``{h < 0}`` at random
+    states and densely next to its boundary (`_check_over_approximation`: the barrier may
+    over-approximate the avoid set, never under-approximate it); ``goal_margin > 0`` implies
+    ``in_goal``; measurements have finite log-likelihood at the state that produced them;
+    ``constrain`` is idempotent; the optional attributes (`OPTIONAL_ATTRIBUTES`) are valid
+    where present; every optional fast path (`FAST_PATHS`) agrees with the generic path to
+    `FAST_TOL` on random workspace states, the initial samples and states on the workspace's
+    faces; every overridable numeric field of a dataclass problem holds the value it is built
+    with (`_check_overrides_reflected`).  Random states come from ``seed``; ``n_samples``
+    sets their number (and the number of boundary segments).
     """
     def fail(msg: str) -> None:
         raise ProblemDefinitionError(f"{getattr(problem, 'name', problem)}: {msg}")
@@ -536,6 +879,7 @@ def check_problem(problem: ReachAvoidProblem, *, n_samples: int = 256, seed: int
     missing = [a for a in protocol_members() if not hasattr(problem, a)]
     if missing or not isinstance(problem, ReachAvoidProblem):
         fail(f"does not satisfy ReachAvoidProblem (missing: {', '.join(missing) or '(none)'})")
+    _check_reference(problem, fail)
     try:
         validate_parameters(problem)
     except InvalidParameterError as exc:
@@ -596,6 +940,7 @@ def check_problem(problem: ReachAvoidProblem, *, n_samples: int = 256, seed: int
             fail("log_likelihood must return (N,) without NaN")
         if not np.isfinite(ll[i]):
             fail("a measurement has zero likelihood at the state that produced it")
+    _check_optional_attributes(problem, fail, int(z.shape[1]))
 
     h = problem.barrier(Xc)
     dh = problem.barrier_grad(Xc)
@@ -626,9 +971,14 @@ def check_problem(problem: ReachAvoidProblem, *, n_samples: int = 256, seed: int
         fail("in_unsafe must return a (N,) bool array")
     if np.any(uns & (h >= 0)):
         fail("the barrier under-approximates the avoid set (h >= 0 at an unsafe state)")
+    rng_b = np.random.default_rng([seed, 2])
+    pool = np.vstack([Xw, lo + (hi - lo) * rng_b.random((4 * n_samples, n))])
+    _check_over_approximation(problem, fail, pool, rng_b, n_samples)
     gm = problem.goal_margin(Xc)
     ig = problem.in_goal(Xc)
     if gm.shape != (Xc.shape[0],) or ig.dtype != bool:
         fail("goal_margin must be (N,) and in_goal a bool array")
     if np.any((gm > 1e-9) & ~ig):
         fail("goal_margin > 0 outside the goal set")
+    _check_fast_paths(problem, fail, Xc, np.random.default_rng([seed, 3]))
+    _check_overrides_reflected(problem, fail)
