@@ -218,3 +218,12 @@ def test_with_overrides_refuses_an_ignored_override():
         with_overrides(_DropsULow(), u_low=[-0.5, -0.5])
     # an honoured override of the same problem still works
     assert with_overrides(_DropsULow(), speed=0.5).u_low.tolist() == [-0.5, -0.5]
+
+
+def test_missing_members_are_named():
+    class _Partial:
+        name = "partial"
+        n = m = 1
+
+    with pytest.raises(ProblemDefinitionError, match=r"missing: dt, meas_period, .*initial_state\)"):
+        check_problem(_Partial())

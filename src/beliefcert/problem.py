@@ -15,6 +15,46 @@ Conventions
   eps-ball around the mean lies in ``S_g`` (the second half of the belief goal set S_b).
 * Physical constraints (walls that stop the robot) are applied by ``constrain`` after each
   Euler-Maruyama step, to the true state and to every particle alike.
+
+The contract
+------------
+Required (a problem without them fails `check_problem`, naming what is missing):
+
+* the attributes and methods of `ReachAvoidProblem` (listed by `protocol_members`);
+* the reference controller's gains, by structure (`reference_law`; the simulator calls the
+  reference at every IG period for every controller): ``ref_gain`` for a single integrator
+  (n == m, `SingleIntegratorReference`), ``kp`` and ``kd`` for a double integrator (n == 2m,
+  positions then velocities, `DoubleIntegratorReference`); finite numbers >= 0.  Other
+  structures have no reference law and are refused.
+
+Optional tuning attributes (`OPTIONAL_ATTRIBUTES`, read with a default; checked where present):
+``cbf_gamma`` (BCBF alpha_3(h) = gamma h, a number in (0, 1e12] or a callable; default 10),
+``ig_hysteresis`` (BCLF relocalisation margin >= 0 or inf; default 0), ``bclf_model`` (name of
+the shipped BCLF checkpoint; default the problem's name), ``dz`` (measurement width; default
+measured from ``measure``; must agree with it).
+
+Optional fast paths (`FAST_PATHS`; used by the library when present; each is checked by
+`check_problem` against the generic path to `FAST_TOL` = 1e-10, relative to 1 + the row's
+largest magnitude, on the initial samples, random workspace states and, for the step, states
+on the workspace's faces, at four inputs and two step sizes):
+
+* `FusedStep` ``fused_step(X, u, dt, Z)``: against `generic_step` with the same normals Z
+  (Euler-Maruyama step of Eq. SDE, then ``constrain``);
+* `BarrierAll` ``barrier_all(X) -> (h, grad, hess)``: against ``barrier``, ``barrier_grad``,
+  ``barrier_hess``;
+* `BarrierWithTrace` ``barrier_with_trace(X) -> (h, grad, tr(sigma sigma^T hess))``: against
+  ``barrier``, ``barrier_grad`` and the trace of ``barrier_hess``.
+
+Environment-specific fields (`ENVIRONMENT_SPECIFIC`) are read only by tools written for the
+shipped environments (the planners' compiled Lightdark / Antenna models, plot decorations drawn
+where present); they are not part of the contract.
+
+`check_problem` also tests the barrier's over-approximation densely next to the boundary of
+the true avoid set (bisection on ``in_unsafe`` along safe-unsafe segments, then probe points
+1e-1 .. 1e-9 of the workspace inside it; `_check_over_approximation`), and that every
+overridable numeric field of a dataclass problem holds the value it is built with (an
+``__init__`` field that ``__post_init__`` recomputes would silently drop an override; declare
+it `derived`).  `with_overrides` refuses such an ignored override too.
 """
 from __future__ import annotations
 
