@@ -108,8 +108,9 @@ def test_check_rejects_a_barrier_ten_percent_too_small_at_every_seed():
     """The boundary search finds the 0.05-wide shell at every seed (the random-state test alone
     missed it at 8 of 100 seeds): each of the 256 segments crossing the disc's boundary gets
     probe points at depths 0.4, 0.04, ..., inside the true disc, and any probe below 0.05
-    cos(theta) lies in the gap; the pool of 1536 workspace states misses the disc (6.5 % of
-    the room) with probability 0.935^1024 < 1e-29."""
+    cos(theta) lies in the gap; the 1280 uniform workspace states of the pool all miss the disc
+    (6.5 % of the room) with probability 0.935^1280 < 1e-37.  Today's check caught it at 98 of
+    these 100 seeds (random states only)."""
     p = _SmallBarrier()
     for seed in range(100):
         with pytest.raises(ProblemDefinitionError, match="under-approximates the avoid set"):
