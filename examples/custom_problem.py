@@ -1,0 +1,115 @@
+"""Your own problem: a 2-D robot, a beacon it can range to, and a disc it must avoid.
+
+Written only against the documented contract (`beliefcert.problem.ReachAvoidProblem`): a
+frozen dataclass of constants plus vectorised functions of all particles ``X`` (N, n).  The
+script checks it (`check_problem`), registers it, runs one episode of the reference controller
+behind the BCBF safety filter and evaluates it over a few episodes with two workers.
+
+    python examples/custom_problem.py [--episodes K]
+"""
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass, field
+
+import numpy as np
+
+import beliefcert as bc
+from beliefcert import problems
+from beliefcert.problem import check_problem
+
+
+def _a(*v):
+    return np.array(v, dtype=float)
+
+
+@dataclass(frozen=True, eq=False)
+class BeaconWorld:
+    name: str = "beacon-world"
+    n: int = 2                       # state: position (x, y)
+    m: int = 2                       # input: velocity
+    dt: float = 0.05
+    meas_period: float = 0.1
+    ig_period: float = 0.2
+    horizon: float = 8.0
+    n_particles: int = 500
+    eps: float = 0.2                 # localisation ball radius
+    delta_l: float = 0.05
+    delta_a_bar: float = 0.05
+    ref_gain: float = 1.0            # u = ref_gain (goal - mean), what the reference controller needs
+    beacon: np.ndarray = field(default_factory=lambda: _a(0.0, 2.0))
+    obstacle: np.ndarray = field(default_factory=lambda: _a(1.5, 0.0))
+    obstacle_r: float = 0.5
+    u_low: np.ndarray = field(default_factory=lambda: _a(-1.0, -1.0))
+    u_high: np.ndarray = field(default_factory=lambda: _a(1.0, 1.0))
+    sigma: np.ndarray = field(default_factory=lambda: 0.02 * np.eye(2))
+    G: np.ndarray = field(default_factory=lambda: np.eye(2))
+    bounds: np.ndarray = field(default_factory=lambda: np.array([[-1.0, 4.0], [-2.5, 2.5]]))
+    loc_dims: tuple = (0, 1)
+    goal_center: np.ndarray = field(default_factory=lambda: _a(3.0, 0.0))
+    ig_actions: np.ndarray = field(default_factory=lambda: np.array(
+        [[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]], dtype=float))
+
+    def drift(self, X):
+        return np.zeros_like(X)
+
+    def input_matrix(self, X):
+        return np.broadcast_to(self.G, (X.shape[0], 2, 2)).copy()
+
+    def _range(self, X):
+        return np.linalg.norm(X - self.beacon, axis=1)
+
+    def measure(self, X, rng):      # range to the beacon, noise grows with the range
+        r = self._range(X)
+        return (r + (0.05 + 0.2 * r) * rng.standard_normal(X.shape[0]))[:, None]
+
+    def log_likelihood(self, z, X):
+        r = self._range(X)
+        s = 0.05 + 0.2 * r
+        return -0.5 * ((z[0] - r) / s) ** 2 - np.log(s)
+
+    def barrier(self, X):           # h = |x - c|^2 - r^2: h < 0 exactly inside the disc
+        d = X - self.obstacle
+        return np.einsum("ij,ij->i", d, d) - self.obstacle_r ** 2
+
+    def barrier_grad(self, X):
+        return 2.0 * (X - self.obstacle)
+
+    def barrier_hess(self, X):
+        return np.broadcast_to(2.0 * np.eye(2), (X.shape[0], 2, 2)).copy()
+
+    def in_unsafe(self, X):
+        return np.linalg.norm(X - self.obstacle, axis=1) < self.obstacle_r
+
+    def goal_margin(self, X):
+        return 0.4 - np.linalg.norm(X - self.goal_center, axis=1)
+
+    def in_goal(self, X):
+        return self.goal_margin(X) > 0
+
+    def constrain(self, X):
+        return X
+
+    def sample_initial(self, N, rng):
+        return np.column_stack([rng.uniform(-0.5, 0.5, N), rng.uniform(-1.0, 1.0, N)])
+
+    def initial_state(self, rng):
+        return self.sample_initial(1, rng)[0]
+
+
+def main(episodes: int = 10) -> dict:
+    world = BeaconWorld()
+    check_problem(world)                                    # raises naming what is wrong
+    problems.register(world.name, BeaconWorld, "2-D robot, range beacon, disc obstacle")
+    traj = bc.simulate(world, "ref+bcbf", seed=0)
+    print("one episode:", traj.metrics)
+    res = bc.evaluate(world.name, "ref+bcbf", episodes=episodes, seed=0, workers=2)
+    print(f"ref+bcbf over {episodes} episodes: reach {res.reach:.2f} avoid {res.avoid:.2f} "
+          f"success {res.success:.2f}")
+    return {"episode": traj.metrics, "evaluation": res}
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=10)
+    main(ap.parse_args().episodes)

@@ -1,0 +1,40 @@
+"""Every script in examples/ runs at a tiny budget (as a user would run it)."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def test_custom_problem_example_checks_registers_and_evaluates():
+    res = subprocess.run([sys.executable, str(EXAMPLES / "custom_problem.py"), "--episodes", "4"],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    line = next(ln for ln in res.stdout.splitlines() if ln.startswith("ref+bcbf over 4 episodes"))
+    avoid = float(line.split("avoid ")[1].split()[0])
+    assert avoid == 1.0          # the BCBF keeps every episode out of the disc
+
+
+def test_custom_problem_with_a_too_small_barrier_is_refused():
+    sys.path.insert(0, str(EXAMPLES))
+    try:
+        import custom_problem
+    finally:
+        sys.path.remove(str(EXAMPLES))
+    import pytest
+
+    from beliefcert.errors import ProblemDefinitionError
+    from beliefcert.problem import check_problem
+
+    class Shrunk(custom_problem.BeaconWorld):
+        def barrier(self, X):                     # 10 % too small: misses the disc's rim
+            d = X - self.obstacle
+            return (d * d).sum(axis=1) - (0.9 * self.obstacle_r) ** 2
+
+        def barrier_grad(self, X):
+            return 2.0 * (X - self.obstacle)
+
+    with pytest.raises(ProblemDefinitionError, match="under-approximates"):
+        check_problem(Shrunk())
