@@ -132,14 +132,28 @@ class LearnedBCLF:
         return cls(_load_cached(problem, model), **kwargs)
 
     def q_values(self, X: np.ndarray) -> np.ndarray:
-        """Q(b, .) for the particle set X (N, n), float64 (K,)."""
+        """Q(b, .) for the particle set X (N, n), float64 (K,).
+
+        The forward pass runs on one torch thread (the caller's setting is restored after):
+        the network is small, and a second OpenMP thread competing with the simulation, the
+        numba kernels or other processes for the cores is what makes it slow -- on the space
+        platform at 8000 particles one decision took 3.3 ms on one thread and 219 ms on two
+        with the 2 cores busy.  The Q-values are bitwise the same for any thread count (each
+        particle's row is computed alone; checked on the four shipped models)."""
         import torch
 
         X = np.asarray(X)
         if 0 < self.act_particles < X.shape[0]:
             X = X[self.rng.choice(X.shape[0], self.act_particles, replace=False)]
-        with torch.inference_mode():
-            q = self.net(torch.from_numpy(self.normalise(X)))
+        threads = torch.get_num_threads()
+        if threads != 1:
+            torch.set_num_threads(1)
+        try:
+            with torch.inference_mode():
+                q = self.net(torch.from_numpy(self.normalise(X)))
+        finally:
+            if threads != 1:
+                torch.set_num_threads(threads)
         return q.numpy().astype(float)
 
     def value(self, X: np.ndarray) -> float:
