@@ -1,0 +1,191 @@
+"""Mutation-killing tests for problem.py (docs/mutation.md).
+
+`check_problem` is the conformance gate of every environment; each of its checks is reached
+here by a problem that breaks exactly that one rule (a thin wrapper over a real environment
+that overrides one attribute or function), and the error must name the rule.  The override
+conversions, the parameter ranges at their boundaries and the Euler-Maruyama step (against
+the formula, with the same normal draws) are pinned as well.
+"""
+import math
+
+import numpy as np
+import pytest
+
+import beliefcert as bc
+from beliefcert import problems
+from beliefcert.errors import InvalidParameterError, ProblemDefinitionError
+from beliefcert.problem import (check_problem, clip_input, em_step, input_effect, rate_steps,
+                                validate_parameters, with_overrides)
+
+
+class _Over:
+    """A real problem with some attributes replaced (or removed, when the value is _GONE)."""
+
+    def __init__(self, base, **over):
+        self.__dict__["_b"], self.__dict__["_o"] = base, over
+
+    def __getattr__(self, key):
+        o = self.__dict__["_o"]
+        if key in o:
+            if o[key] is _GONE:
+                raise AttributeError(key)
+            return o[key]
+        return getattr(self.__dict__["_b"], key)
+
+
+_GONE = object()
+LD = problems.make("lightdark")
+AN = problems.make("antenna")
+
+
+def _nan_like(X):
+    out = np.zeros(X.shape)
+    out[0] = np.nan
+    return out
+
+
+CASES = [
+    # (Python 3.11 has no Protocol.__protocol_attrs__, so the list of missing names is empty there)
+    (LD, dict(barrier=_GONE), r"^lightdark: does not satisfy ReachAvoidProblem \(missing: "),
+    (LD, dict(dt=-1.0), r"^lightdark: lightdark: dt must be a positive finite number, got -1\.0$"),
+    (LD, dict(u_low=np.array([-1.0, -1.0])), r"u_low has shape \(2,\), expected \(1,\)"),
+    (LD, dict(u_high=np.array([1.0, 1.0])), r"u_high has shape \(2,\), expected \(1,\)"),
+    (LD, dict(bounds=np.array([-15.0, 15.0])), r"bounds has shape \(2,\), expected \(1, 2\)"),
+    (LD, dict(sigma=np.array([0.1])), r"sigma must be \(n, q\), got \(1,\)"),
+    (LD, dict(sigma=np.zeros((2, 1))), r"sigma must be \(n, q\), got \(2, 1\)"),
+    (LD, dict(G=np.eye(2)), r"G must be \(n, m\) = \(1, 1\), got \(2, 2\)"),
+    (LD, dict(ig_actions=np.zeros(3)), r"ig_actions must be \(K, m\), got \(3,\)"),
+    (LD, dict(ig_actions=np.zeros((3, 2))), r"ig_actions must be \(K, m\), got \(3, 2\)"),
+    (LD, dict(ig_actions=np.array([[0.0], [10.5]])), "ig_actions must respect the input bounds"),
+    (LD, dict(ig_actions=np.array([[-10.5], [0.0]])), "ig_actions must respect the input bounds"),
+    (LD, dict(loc_dims=(1,)), r"loc_dims \(1,\) outside range\(1\)"),
+    (LD, dict(goal_center=np.zeros(2)), "goal_center must have one entry per loc_dim"),
+    (LD, dict(sample_initial=lambda N, rng: np.random.default_rng().uniform(-1, 1, (N, 1))),
+     r"sample_initial must return \(N, n\) and be reproducible"),
+    (LD, dict(sample_initial=lambda N, rng: np.zeros((N + 1, 1))), r"sample_initial must return \(N, n\)"),
+    (LD, dict(sample_initial=lambda N, rng: np.full((N, 1), 15.5)), "sample_initial leaves the workspace bounds"),
+    (LD, dict(sample_initial=lambda N, rng: np.full((N, 1), -15.5)), "sample_initial leaves the workspace bounds"),
+    (LD, dict(initial_state=lambda rng: np.zeros(2)), r"initial_state must return a finite \(n,\) state"),
+    (LD, dict(initial_state=lambda rng: np.array([np.nan])), r"initial_state must return a finite \(n,\) state"),
+    (LD, dict(drift=_nan_like), r"drift must return finite \(N, n\)"),
+    (LD, dict(drift=lambda X: np.zeros((X.shape[0], 2))), r"drift must return finite \(N, n\)"),
+    (LD, dict(input_matrix=lambda X: np.ones((X.shape[0], 1))), r"input_matrix must return finite \(N, n, m\)"),
+    (LD, dict(input_matrix=lambda X: np.full((X.shape[0], 1, 1), np.inf)), r"input_matrix must return finite"),
+    (LD, dict(input_matrix=lambda X: np.full((X.shape[0], 1, 1), 2.0)), "input_matrix disagrees with the constant G"),
+    (LD, dict(constrain=lambda X: X + 1.0), r"constrain must return \(N, n\) and be idempotent"),
+    (LD, dict(constrain=lambda X: X[:-1]), r"constrain must return \(N, n\) and be idempotent"),
+    (LD, dict(fused_step=lambda X, u, dt, Z: np.full(X.shape, np.nan)), "an Euler-Maruyama step produced non-finite"),
+    (LD, dict(measure=lambda X, rng: X[:, 0]), r"measure must return finite \(N, dz\)"),
+    (LD, dict(measure=lambda X, rng: X[:-1]), r"measure must return finite \(N, dz\)"),
+    (LD, dict(measure=lambda X, rng: np.full((X.shape[0], 1), np.nan)), r"measure must return finite \(N, dz\)"),
+    (LD, dict(log_likelihood=lambda z, X: np.full(X.shape[0], np.nan)), r"log_likelihood must return \(N,\) without NaN"),
+    (LD, dict(log_likelihood=lambda z, X: np.zeros(X.shape[0] - 1)), r"log_likelihood must return \(N,\) without NaN"),
+    (LD, dict(log_likelihood=lambda z, X: np.full(X.shape[0], -np.inf)),
+     "a measurement has zero likelihood at the state that produced it"),
+    (LD, dict(barrier=lambda X: np.zeros((X.shape[0], 1))), "barrier / barrier_grad / barrier_hess have wrong shapes"),
+    (LD, dict(barrier_grad=lambda X: np.zeros(X.shape[0])), "barrier / barrier_grad / barrier_hess have wrong shapes"),
+    (LD, dict(barrier_hess=lambda X: np.zeros((X.shape[0], 1))), "barrier / barrier_grad / barrier_hess have wrong shapes"),
+    (LD, dict(barrier_grad=lambda X: np.full(X.shape, np.inf)), "barrier functions must be finite on the workspace"),
+    (LD, dict(barrier_hess=lambda X: np.full((X.shape[0], 1, 1), np.nan)), "barrier functions must be finite"),
+    (AN, dict(barrier_hess=lambda X: np.broadcast_to([[0.0, 1.0], [0.0, 0.0]], (X.shape[0], 2, 2)).copy()),
+     "barrier_hess must be symmetric"),
+    (LD, dict(barrier_grad=lambda X: -2.0 * np.ones_like(X)),
+     r"barrier_grad disagrees with finite differences on 100\.0% of states"),
+    (LD, dict(barrier_grad=lambda X: -1.01 * np.ones_like(X)), "barrier_grad disagrees with finite differences"),
+    (LD, dict(barrier_hess=lambda X: np.full((X.shape[0], 1, 1), 0.5)),
+     r"barrier_hess disagrees with finite differences on 100\.0% of states"),
+    (LD, dict(in_unsafe=lambda X: (X[:, 0] >= 10.0).astype(int)), r"in_unsafe must return a \(N,\) bool array"),
+    (LD, dict(in_unsafe=lambda X: np.zeros(X.shape[0] + 1, bool)), r"in_unsafe must return a \(N,\) bool array"),
+    (LD, dict(in_unsafe=lambda X: X[:, 0] >= 9.0), r"under-approximates the avoid set \(h >= 0 at an unsafe state\)"),
+    (LD, dict(goal_margin=lambda X: np.zeros((X.shape[0], 1))), r"goal_margin must be \(N,\) and in_goal a bool array"),
+    (LD, dict(in_goal=lambda X: (np.abs(X[:, 0]) < 1.0).astype(float)), r"goal_margin must be \(N,\) and in_goal"),
+    (LD, dict(goal_margin=lambda X: 2.0 - np.abs(X[:, 0])), "goal_margin > 0 outside the goal set"),
+]
+
+
+@pytest.mark.parametrize("base,over,message", CASES, ids=[f"{i:02d}" for i in range(len(CASES))])
+def test_check_problem_names_the_broken_rule(base, over, message):
+    with pytest.raises(ProblemDefinitionError, match=message):
+        check_problem(_Over(base, **over), n_samples=32)
+
+
+def test_check_problem_accepts_the_unmodified_wrapper_and_a_state_dependent_g():
+    check_problem(_Over(LD), n_samples=32)
+    check_problem(_Over(AN, G=None), n_samples=32)       # g(x) from input_matrix
+
+
+def test_validate_parameters_at_the_boundaries():
+    ok = dict(meas_period=0.02, dt=0.02)                   # meas_period == dt is allowed
+    validate_parameters(_Over(LD, **ok))
+    validate_parameters(_Over(LD, n_particles=1, u_low=np.array([3.0]), u_high=np.array([3.0])))
+    bad = [
+        (dict(meas_period=0.01), r"meas_period \(0\.01\) must be >= dt \(0\.02\)"),
+        (dict(horizon=math.inf), "horizon must be a positive finite number, got inf"),
+        (dict(eps=0.0), "eps must be a positive finite number, got 0.0"),
+        (dict(ig_period=math.nan), "ig_period must be a positive finite number"),
+        (dict(delta_l=1.0), r"delta_l must lie in \(0, 1\), got 1\.0"),
+        (dict(delta_a_bar=0.0), r"delta_a_bar must lie in \(0, 1\), got 0\.0"),
+        (dict(n_particles=0), "n_particles must be >= 1, got 0"),
+        (dict(u_low=np.array([1.0]), u_high=np.array([0.5])), "u_low must be <= u_high"),
+    ]
+    for over, msg in bad:
+        with pytest.raises(InvalidParameterError, match="^lightdark: " + msg):
+            validate_parameters(_Over(LD, **over))
+
+
+def test_rate_steps():
+    assert rate_steps(0.2, 0.02, "p") == 10 and rate_steps(0.02, 0.02, "p") == 1
+    assert rate_steps(1000.0, 0.5, "p") == 2000
+    for period in (0.01, 0.03, 0.0):
+        with pytest.raises(InvalidParameterError, match=r"^ig_period \(.*\) must be a whole multiple of dt \(0\.02\)$"):
+            rate_steps(period, 0.02, "ig_period")
+
+
+def test_with_overrides_converts_to_the_field_type():
+    assert with_overrides(LD) is LD
+    p = with_overrides(LD, n_particles=300.0, horizon=3, goal_center=[[1.5]])
+    assert type(p.n_particles) is int and p.n_particles == 300
+    assert type(p.horizon) is float and p.horizon == 3.0
+    assert p.goal_center.shape == (1,) and p.goal_center[0] == 1.5
+    with pytest.raises(InvalidParameterError, match=r"parameter 'n_particles' needs a value like 1000, got 2\.5"):
+        with_overrides(LD, n_particles=2.5)
+    with pytest.raises(InvalidParameterError, match=r"parameter 'horizon' needs a value like 10\.0, got 'x'"):
+        with_overrides(LD, horizon="x")
+    with pytest.raises(InvalidParameterError, match=r"parameter 'goal_center'"):
+        with_overrides(LD, goal_center=[1.0, 2.0])
+    with pytest.raises(InvalidParameterError, match=r"lightdark: unknown parameter 'zz'; valid: .*delta_l, dt, eps"):
+        with_overrides(LD, zz=1)
+    with pytest.raises(InvalidParameterError, match="overrides need a dataclass problem"):
+        with_overrides(_Over(LD), horizon=1.0)
+    with pytest.raises(InvalidParameterError, match="horizon must be a positive"):
+        with_overrides(LD, horizon=-1.0)                   # the copy is validated
+
+
+def test_with_overrides_of_a_bool_field():
+    from dataclasses import dataclass, replace
+
+    @dataclass(frozen=True)
+    class Flagged(type(LD)):
+        flag: bool = False
+
+    p = with_overrides(Flagged(), flag=1)
+    assert p.flag is True and with_overrides(Flagged(), flag=0).flag is False
+
+
+def test_euler_maruyama_step_follows_the_formula():
+    X = np.array([[0.0, 1.0], [2.0, -1.0], [0.5, 0.5]])
+    u = np.array([0.3, -0.2])
+    dt = 0.04
+    got = em_step(AN, X, u, dt, np.random.default_rng(5))
+    Z = np.random.default_rng(5).standard_normal((3, AN.sigma.shape[1]))
+    want = X + (AN.drift(X) + u @ AN.G.T) * dt + math.sqrt(dt) * Z @ AN.sigma.T
+    assert got == pytest.approx(AN.constrain(want))
+    state_dep = _Over(AN, G=None, input_matrix=lambda Y: np.broadcast_to(2.0 * np.eye(2), (Y.shape[0], 2, 2)))
+    assert input_effect(state_dep, X, u) == pytest.approx(np.tile(2.0 * u, (3, 1)))
+    assert input_effect(AN, X, u) == pytest.approx(np.tile(u, (3, 1)))
+
+
+def test_clip_input():
+    assert clip_input(LD, [25.0]).tolist() == [10.0]
+    assert clip_input(LD, -25.0).tolist() == [-10.0]
+    assert clip_input(LD, [3.0]).tolist() == [3.0]
