@@ -1,0 +1,170 @@
+"""Mutation-killing tests for learning/checkpoint.py (docs/mutation.md).
+
+What a checkpoint stores (every metadata field, in plain types), every refusal of
+`load_checkpoint` / `check_compatible` with the message that names the mismatch, and the
+conversions of `_plain` branch by branch.
+"""
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import beliefcert as bc
+from beliefcert.errors import CheckpointError
+from beliefcert.learning.checkpoint import (FORMAT, FORMAT_VERSION, _plain, check_compatible,
+                                            default_model_dir, default_model_path,
+                                            load_checkpoint, save_checkpoint)
+from beliefcert.learning.network import build_qnet, mlp_arch, set_arch
+
+LD = bc.make("lightdark")
+
+
+def _save(path, arch=None, env="lightdark", problem=LD, **kw):
+    arch = arch or set_arch(1, 7, (8,), enc_hidden=(8,), latent=4)
+    extra = kw.pop("extra", {"eps": problem.eps, "delta_l": problem.delta_l,
+                             "meas_period": problem.meas_period, "ig_period": problem.ig_period})
+    args = dict(env=env, arch=arch, actions=problem.ig_actions, bounds=problem.bounds, gamma=0.9,
+                obs_particles=16, extra=extra)
+    args.update(kw)
+    return save_checkpoint(path, build_qnet(arch), **args)
+
+
+def test_default_model_locations():
+    d = default_model_dir()
+    assert d.name == "models" and (d / "lightdark.pt").is_file()
+    assert default_model_path(LD) == d / "lightdark.pt"
+
+    class Shared:
+        name, bclf_model = "lightdark-second-task", "lightdark"
+
+    class NoneShared:
+        name, bclf_model = "own", None
+
+    assert default_model_path(Shared()) == d / "lightdark.pt"
+    assert default_model_path(NoneShared()) == d / "own.pt"
+
+
+def test_saved_metadata_is_complete_and_plain(tmp_path):
+    path = _save(tmp_path / "sub" / "dir" / "a.pt", train_particles=64,
+                 training={"steps": np.int64(5), "config": {"lr": np.float32(0.5), 3: (1, 2)}})
+    assert path == tmp_path / "sub" / "dir" / "a.pt" and path.is_file()
+    assert not (path.parent / "a.pt.tmp").exists()
+    obj = torch.load(path, weights_only=True)
+    assert obj["format"] == FORMAT == "beliefcert-bclf" and obj["format_version"] == FORMAT_VERSION == 1
+    meta = obj["meta"]
+    assert meta["env"] == "lightdark" and meta["gamma"] == 0.9 and meta["obs_particles"] == 16
+    assert meta["train_particles"] == 64 and meta["actions"] == LD.ig_actions.tolist()
+    assert meta["bounds"] == [[-15.0, 15.0]] and meta["arch"]["kind"] == "set"
+    assert meta["library_version"] == bc.__version__ and meta["torch_version"] == torch.__version__
+    assert meta["training"] == {"steps": 5, "config": {"lr": 0.5, "3": [1, 2]}}
+    assert meta["eps"] == LD.eps and meta["ig_period"] == LD.ig_period
+    assert set(obj["state_dict"]) == set(build_qnet(meta["arch"]).state_dict())
+    assert _save(tmp_path / "b.pt", training=None, extra=None) and \
+        torch.load(tmp_path / "b.pt", weights_only=True)["meta"]["train_particles"] is None
+
+
+def test_loaded_checkpoint_fields(tmp_path):
+    path = _save(tmp_path / "a.pt", training={"steps": 3})
+    ck = load_checkpoint(path, LD)
+    assert ck.env == "lightdark" and ck.gamma == 0.9 and ck.obs_particles == 16
+    assert ck.actions.shape == (7, 1) and ck.bounds.shape == (1, 2) and ck.path == str(path)
+    assert ck.training == {"steps": 3} and ck.arch["n_actions"] == 7
+    assert not ck.net.training                                  # eval mode
+    assert all(not p.requires_grad and p.dtype == torch.float32 for p in ck.net.parameters())
+    mlp = load_checkpoint(_save(tmp_path / "m.pt", arch=mlp_arch(3, 7, (8,))))   # no problem given
+    assert mlp.arch["kind"] == "mlp"
+    check_compatible(mlp, LD)              # an MLP does not normalise particles: no n/bounds check
+
+
+def _edit(path, tmp_path, name, fn):
+    obj = torch.load(path, weights_only=True)
+    fn(obj)
+    out = tmp_path / name
+    torch.save(obj, out)
+    return out
+
+
+def test_every_refusal_names_the_file_and_the_reason(tmp_path):
+    path = _save(tmp_path / "a.pt")
+    q = repr(str(tmp_path))[1:-1]
+    with pytest.raises(CheckpointError, match=r"does not exist \(train one with `beliefcert train --env ENV`\)"):
+        load_checkpoint(tmp_path / "none.pt")
+    with pytest.raises(CheckpointError, match=r"does not exist \(train one with `beliefcert train --env lightdark`\)"):
+        load_checkpoint(tmp_path / "none.pt", LD)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path)                                    # a directory is not a file
+    (tmp_path / "empty.pt").write_bytes(b"")
+    with pytest.raises(CheckpointError, match=r"empty\.pt' is not a readable beliefcert checkpoint \(\w+Error: "):
+        load_checkpoint(tmp_path / "empty.pt")
+    torch.save([1, 2], tmp_path / "list.pt")
+    with pytest.raises(CheckpointError, match=r"is not a beliefcert BCLF checkpoint \(missing format tag 'beliefcert-bclf'\)"):
+        load_checkpoint(tmp_path / "list.pt")
+    fut = _edit(path, tmp_path, "fut.pt", lambda o: o.update(format_version=2))
+    with pytest.raises(CheckpointError, match=r"has checkpoint format version 2; this library reads version 1"):
+        load_checkpoint(fut)
+    nov = _edit(path, tmp_path, "nov.pt", lambda o: o.pop("format_version"))
+    with pytest.raises(CheckpointError, match=r"format version None"):
+        load_checkpoint(nov)
+    for key in ("meta", "state_dict"):
+        bad = _edit(path, tmp_path, f"no_{key}.pt", lambda o: o.update({key: [0]}))
+        with pytest.raises(CheckpointError, match=r"lacks its 'meta' or 'state_dict' entry"):
+            load_checkpoint(bad)
+    for key in ("arch", "actions", "env", "gamma", "obs_particles", "bounds"):
+        bad = _edit(path, tmp_path, f"k_{key}.pt", lambda o: o["meta"].pop(key))
+        with pytest.raises(CheckpointError, match=rf"k_{key}\.pt' is damaged: KeyError"):
+            load_checkpoint(bad)
+    few = _edit(path, tmp_path, "few.pt", lambda o: o["meta"].update(actions=[[0.0]] * 6))
+    with pytest.raises(CheckpointError, match=r"few\.pt': 6 actions but the network has 7 outputs"):
+        load_checkpoint(few)
+    assert q                                                           # paths are quoted in messages
+
+
+def test_compatibility_checks(tmp_path):
+    path = _save(tmp_path / "a.pt")
+    ck = load_checkpoint(path)
+    with pytest.raises(CheckpointError, match=r"^checkpoint '.*a\.pt' was trained on 'lightdark', not 'antenna'$"):
+        check_compatible(ck, bc.make("antenna"))
+    with pytest.raises(CheckpointError, match=r"has the action set .* but lightdark uses .*retrain after changing ig_actions"):
+        check_compatible(ck, bc.make("lightdark", u_max=5.0))
+    for key, value, why in (("eps", 0.7, "targets a different localisation set"),
+                            ("delta_l", 0.02, "targets a different localisation set"),
+                            ("meas_period", 0.4, "values a different belief dynamics"),
+                            ("ig_period", 0.4, "values a different belief dynamics")):
+        trained = getattr(LD, key)
+        with pytest.raises(CheckpointError, match=rf"trained for {key} = {trained:g} but lightdark has "
+                                                  rf"{key} = {value:g}; its BCLF {why} \(retrain, or set the "
+                                                  rf"problem parameter {key}={trained:g}\)"):
+            check_compatible(ck, bc.make("lightdark", **{key: value}))
+    check_compatible(ck, bc.make("lightdark", eps=LD.eps * (1 + 1e-12)))   # within rounding
+    old = load_checkpoint(_save(tmp_path / "old.pt", extra=None))          # no recorded eps etc.
+    check_compatible(old, bc.make("lightdark", eps=0.7))
+    wide = bc.make("lightdark")
+    object.__setattr__(wide, "bounds", np.array([[-20.0, 20.0]]))
+    with pytest.raises(CheckpointError, match=r"normalises by bounds \[\[-15\.0, 15\.0\]\] but lightdark has \[\[-20\.0, 20\.0\]\]"):
+        check_compatible(ck, wide)
+    two_d = load_checkpoint(_save(tmp_path / "2d.pt", arch=set_arch(2, 7, (8,), enc_hidden=(8,), latent=4)))
+    with pytest.raises(CheckpointError, match=r"expects 2-D particles; lightdark has n = 1"):
+        check_compatible(two_d, LD)
+    bad_bounds = load_checkpoint(_edit(path, tmp_path, "bb.pt", lambda o: o["meta"].update(bounds=[[-15.0, 15.0]] * 2)))
+    with pytest.raises(CheckpointError, match="expects 1-D particles"):
+        check_compatible(bad_bounds, LD)
+    ck0 = type(ck)(**{**ck.__dict__, "path": ""})
+    with pytest.raises(CheckpointError, match=r"^checkpoint was trained on 'lightdark'"):
+        check_compatible(ck0, bc.make("antenna"))
+
+
+def test_plain_conversions():
+    assert _plain({1: np.array([1.0, 2.0]), "t": (1, [2])}) == {"1": [1.0, 2.0], "t": [1, [2]]}
+    out = _plain([np.int32(3), np.float32(0.25), np.bool_(True), None, True, 7, "s"])
+    assert out == [3, 0.25, True, None, True, 7, "s"]
+    assert [type(v) for v in out] == [int, float, bool, type(None), bool, int, str]
+    assert _plain(1.5) == 1.5 and _plain(math.inf) == "inf" and _plain(math.nan) == "nan"
+    assert _plain(Path("/x")) == "/x"
+
+    class MyInt(int):
+        pass
+
+    v = _plain(MyInt(4))
+    assert v == 4 and type(v) is int
