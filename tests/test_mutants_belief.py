@@ -114,6 +114,7 @@ def test_summaries():
     b2 = bc.ParticleBelief(p2, Y, np.random.default_rng(0))
     assert b2.cov.shape == (2, 2) and b2.cov[1, 1] > 4 * b2.cov[0, 0]
     assert repr(b) == "ParticleBelief(lightdark, N=4, mean=[2.])"
+    assert repr(_belief([[0.0], [0.0], [1.0]])) == "ParticleBelief(lightdark, N=3, mean=[0.333])"
     assert b.localization_radius() == math.inf           # 4 < 99 particles: no guarantee, no error
 
 

@@ -91,6 +91,33 @@ def test_uncertainty_is_radius_minus_eps_and_rejects_bad_eps():
             uncertainty(X, eps, 0.01)
 
 
+class _Plane:
+    """A 2-D problem stub whose goal and localisation use coordinate 0 only."""
+
+    eps, delta_l, loc_dims = 0.5, 0.01, (0,)
+
+    def goal_margin(self, X):
+        return 1.0 - np.abs(X[:, 0])
+
+
+def test_belief_goal_set_uses_the_localisation_coordinates_only():
+    rng = np.random.default_rng(0)
+    X = np.column_stack([rng.normal(0.0, 0.01, 300), rng.normal(100.0, 20.0, 300)])
+    assert in_belief_goal(X, _Plane())             # tight in x0, the wide x1 is irrelevant
+    assert uncertainty(X, 0.5, 0.01, dims=(0,)) < 0 < uncertainty(X, 0.5, 0.01)
+    assert not in_belief_goal(X[:, ::-1], _Plane())
+
+
+def test_top_p_returns_the_p_smallest_on_many_instances():
+    rng = np.random.default_rng(7)
+    for N in (12, 37, 100, 401):
+        for delta in (0.05, 0.2, 0.5):
+            s = rng.normal(size=N)
+            idx, C, p = top_p(s, delta)
+            if p <= N:
+                assert sorted(idx) == sorted(np.argsort(s)[:p]) and C == np.sort(s)[p - 1]
+
+
 def test_belief_goal_set_boundaries_are_inclusive():
     p = bc.make("lightdark")                    # goal |x| < 1, eps = 0.5, delta_l = 0.01
     # R_eps = 0 exactly (every particle at distance eps from the mean 0) is in S_b

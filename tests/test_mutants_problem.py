@@ -189,3 +189,10 @@ def test_clip_input():
     assert clip_input(LD, [25.0]).tolist() == [10.0]
     assert clip_input(LD, -25.0).tolist() == [-10.0]
     assert clip_input(LD, [3.0]).tolist() == [3.0]
+    out = clip_input(AN, [[0.5, 30.0]])                  # any array of m numbers -> shape (m,)
+    assert out.shape == (2,) and out.tolist() == [0.5, float(AN.u_high[1])]
+
+
+def test_check_problem_names_an_object_without_a_name():
+    with pytest.raises(ProblemDefinitionError, match=r"^<object object at 0x[0-9a-f]+>: does not satisfy"):
+        check_problem(object())
