@@ -48,63 +48,65 @@ CASES = [
     # (Python 3.11 has no Protocol.__protocol_attrs__, so the list of missing names is empty there)
     (LD, dict(barrier=_GONE), r"^lightdark: does not satisfy ReachAvoidProblem \(missing: "),
     (LD, dict(dt=-1.0), r"^lightdark: lightdark: dt must be a positive finite number, got -1\.0$"),
-    (LD, dict(u_low=np.array([-1.0, -1.0])), r"u_low has shape \(2,\), expected \(1,\)"),
-    (LD, dict(u_high=np.array([1.0, 1.0])), r"u_high has shape \(2,\), expected \(1,\)"),
-    (LD, dict(bounds=np.array([-15.0, 15.0])), r"bounds has shape \(2,\), expected \(1, 2\)"),
-    (LD, dict(sigma=np.array([0.1])), r"sigma must be \(n, q\), got \(1,\)"),
-    (LD, dict(sigma=np.zeros((2, 1))), r"sigma must be \(n, q\), got \(2, 1\)"),
-    (LD, dict(G=np.eye(2)), r"G must be \(n, m\) = \(1, 1\), got \(2, 2\)"),
-    (LD, dict(ig_actions=np.zeros(3)), r"ig_actions must be \(K, m\), got \(3,\)"),
-    (LD, dict(ig_actions=np.zeros((3, 2))), r"ig_actions must be \(K, m\), got \(3, 2\)"),
-    (LD, dict(ig_actions=np.array([[0.0], [10.5]])), "ig_actions must respect the input bounds"),
-    (LD, dict(ig_actions=np.array([[-10.5], [0.0]])), "ig_actions must respect the input bounds"),
-    (LD, dict(loc_dims=(1,)), r"loc_dims \(1,\) outside range\(1\)"),
-    (LD, dict(goal_center=np.zeros(2)), "goal_center must have one entry per loc_dim"),
+    (LD, dict(u_low=np.array([-1.0, -1.0])), r"u_low has shape \(2,\), expected \(1,\)$"),
+    (LD, dict(u_high=np.array([1.0, 1.0])), r"u_high has shape \(2,\), expected \(1,\)$"),
+    (LD, dict(bounds=np.array([-15.0, 15.0])), r"bounds has shape \(2,\), expected \(1, 2\)$"),
+    (LD, dict(sigma=np.array([0.1])), r"sigma must be \(n, q\), got \(1,\)$"),
+    (LD, dict(sigma=np.zeros((2, 1))), r"sigma must be \(n, q\), got \(2, 1\)$"),
+    (LD, dict(G=np.eye(2)), r"G must be \(n, m\) = \(1, 1\), got \(2, 2\)$"),
+    (LD, dict(ig_actions=np.zeros(3)), r"ig_actions must be \(K, m\), got \(3,\)$"),
+    (LD, dict(ig_actions=np.zeros((3, 2))), r"ig_actions must be \(K, m\), got \(3, 2\)$"),
+    (LD, dict(ig_actions=np.array([[0.0], [10.5]])), "ig_actions must respect the input bounds$"),
+    (LD, dict(ig_actions=np.array([[-10.5], [0.0]])), "ig_actions must respect the input bounds$"),
+    (LD, dict(loc_dims=(1,)), r"loc_dims \(1,\) outside range\(1\)$"),
+    (LD, dict(goal_center=np.zeros(2)), "goal_center must have one entry per loc_dim$"),
     (LD, dict(sample_initial=lambda N, rng: np.random.default_rng().uniform(-1, 1, (N, 1))),
-     r"sample_initial must return \(N, n\) and be reproducible"),
+     r"sample_initial must return \(N, n\) and be reproducible from the generator$"),
     (LD, dict(sample_initial=lambda N, rng: np.zeros((N + 1, 1))), r"sample_initial must return \(N, n\)"),
-    (LD, dict(sample_initial=lambda N, rng: np.full((N, 1), 15.5)), "sample_initial leaves the workspace bounds"),
-    (LD, dict(sample_initial=lambda N, rng: np.full((N, 1), -15.5)), "sample_initial leaves the workspace bounds"),
-    (LD, dict(initial_state=lambda rng: np.zeros(2)), r"initial_state must return a finite \(n,\) state"),
-    (LD, dict(initial_state=lambda rng: np.array([np.nan])), r"initial_state must return a finite \(n,\) state"),
-    (LD, dict(drift=_nan_like), r"drift must return finite \(N, n\)"),
-    (LD, dict(drift=lambda X: np.zeros((X.shape[0], 2))), r"drift must return finite \(N, n\)"),
-    (LD, dict(input_matrix=lambda X: np.ones((X.shape[0], 1))), r"input_matrix must return finite \(N, n, m\)"),
-    (LD, dict(input_matrix=lambda X: np.full((X.shape[0], 1, 1), np.inf)), r"input_matrix must return finite"),
-    (LD, dict(input_matrix=lambda X: np.full((X.shape[0], 1, 1), 2.0)), "input_matrix disagrees with the constant G"),
-    (LD, dict(constrain=lambda X: X + 1.0), r"constrain must return \(N, n\) and be idempotent"),
-    (LD, dict(constrain=lambda X: X[:-1]), r"constrain must return \(N, n\) and be idempotent"),
-    (LD, dict(fused_step=lambda X, u, dt, Z: np.full(X.shape, np.nan)), "an Euler-Maruyama step produced non-finite"),
-    (LD, dict(measure=lambda X, rng: X[:, 0]), r"measure must return finite \(N, dz\)"),
-    (LD, dict(measure=lambda X, rng: X[:-1]), r"measure must return finite \(N, dz\)"),
-    (LD, dict(measure=lambda X, rng: np.full((X.shape[0], 1), np.nan)), r"measure must return finite \(N, dz\)"),
-    (LD, dict(log_likelihood=lambda z, X: np.full(X.shape[0], np.nan)), r"log_likelihood must return \(N,\) without NaN"),
-    (LD, dict(log_likelihood=lambda z, X: np.zeros(X.shape[0] - 1)), r"log_likelihood must return \(N,\) without NaN"),
+    (LD, dict(sample_initial=lambda N, rng: np.full((N, 1), 15.5)), "sample_initial leaves the workspace bounds$"),
+    (LD, dict(sample_initial=lambda N, rng: np.full((N, 1), -15.5)), "sample_initial leaves the workspace bounds$"),
+    (LD, dict(initial_state=lambda rng: np.zeros(2)), r"initial_state must return a finite \(n,\) state$"),
+    (LD, dict(initial_state=lambda rng: np.array([np.nan])), r"initial_state must return a finite \(n,\) state$"),
+    (LD, dict(drift=_nan_like), r"drift must return finite \(N, n\)$"),
+    (LD, dict(drift=lambda X: np.zeros((X.shape[0], 2))), r"drift must return finite \(N, n\)$"),
+    (LD, dict(input_matrix=lambda X: np.ones((X.shape[0], 1))), r"input_matrix must return finite \(N, n, m\)$"),
+    (LD, dict(input_matrix=lambda X: np.full((X.shape[0], 1, 1), np.inf)), r"input_matrix must return finite \(N, n, m\)$"),
+    (LD, dict(input_matrix=lambda X: np.full((X.shape[0], 1, 1), 2.0)), "input_matrix disagrees with the constant G$"),
+    (LD, dict(constrain=lambda X: X + 1.0), r"constrain must return \(N, n\) and be idempotent$"),
+    (LD, dict(constrain=lambda X: X[:-1]), r"constrain must return \(N, n\) and be idempotent$"),
+    (LD, dict(fused_step=lambda X, u, dt, Z: np.full(X.shape, np.nan)), "an Euler-Maruyama step produced non-finite states$"),
+    (LD, dict(measure=lambda X, rng: X[:, 0]), r"measure must return finite \(N, dz\)$"),
+    (LD, dict(measure=lambda X, rng: X[:-1]), r"measure must return finite \(N, dz\)$"),
+    (LD, dict(measure=lambda X, rng: np.full((X.shape[0], 1), np.nan)), r"measure must return finite \(N, dz\)$"),
+    (LD, dict(log_likelihood=lambda z, X: np.full(X.shape[0], np.nan)), r"log_likelihood must return \(N,\) without NaN$"),
+    (LD, dict(log_likelihood=lambda z, X: np.zeros(X.shape[0] - 1)), r"log_likelihood must return \(N,\) without NaN$"),
     (LD, dict(log_likelihood=lambda z, X: np.full(X.shape[0], -np.inf)),
-     "a measurement has zero likelihood at the state that produced it"),
-    (LD, dict(barrier=lambda X: np.zeros((X.shape[0], 1))), "barrier / barrier_grad / barrier_hess have wrong shapes"),
-    (LD, dict(barrier_grad=lambda X: np.zeros(X.shape[0])), "barrier / barrier_grad / barrier_hess have wrong shapes"),
-    (LD, dict(barrier_hess=lambda X: np.zeros((X.shape[0], 1))), "barrier / barrier_grad / barrier_hess have wrong shapes"),
-    (LD, dict(barrier_grad=lambda X: np.full(X.shape, np.inf)), "barrier functions must be finite on the workspace"),
-    (LD, dict(barrier_hess=lambda X: np.full((X.shape[0], 1, 1), np.nan)), "barrier functions must be finite"),
+     "a measurement has zero likelihood at the state that produced it$"),
+    (LD, dict(barrier=lambda X: np.zeros((X.shape[0], 1))), "barrier / barrier_grad / barrier_hess have wrong shapes$"),
+    (LD, dict(barrier_grad=lambda X: np.zeros(X.shape[0])), "barrier / barrier_grad / barrier_hess have wrong shapes$"),
+    (LD, dict(barrier_hess=lambda X: np.zeros((X.shape[0], 1))), "barrier / barrier_grad / barrier_hess have wrong shapes$"),
+    (LD, dict(barrier_grad=lambda X: np.full(X.shape, np.inf)), "barrier functions must be finite on the workspace$"),
+    (LD, dict(barrier_hess=lambda X: np.full((X.shape[0], 1, 1), np.nan)), "barrier functions must be finite on the workspace$"),
     (AN, dict(barrier_hess=lambda X: np.broadcast_to([[0.0, 1.0], [0.0, 0.0]], (X.shape[0], 2, 2)).copy()),
-     "barrier_hess must be symmetric"),
+     "barrier_hess must be symmetric$"),
     (LD, dict(barrier_grad=lambda X: -2.0 * np.ones_like(X)),
-     r"barrier_grad disagrees with finite differences on 100\.0% of states"),
-    (LD, dict(barrier_grad=lambda X: -1.01 * np.ones_like(X)), "barrier_grad disagrees with finite differences"),
+     r"barrier_grad disagrees with finite differences on 100\.0% of states$"),
+    (LD, dict(barrier_grad=lambda X: -1.01 * np.ones_like(X)), r"barrier_grad disagrees with finite differences on 100\.0% of states$"),
     (LD, dict(barrier_hess=lambda X: np.full((X.shape[0], 1, 1), 0.5)),
-     r"barrier_hess disagrees with finite differences on 100\.0% of states"),
-    (LD, dict(in_unsafe=lambda X: (X[:, 0] >= 10.0).astype(int)), r"in_unsafe must return a \(N,\) bool array"),
-    (LD, dict(in_unsafe=lambda X: np.zeros(X.shape[0] + 1, bool)), r"in_unsafe must return a \(N,\) bool array"),
-    (LD, dict(in_unsafe=lambda X: X[:, 0] >= 9.0), r"under-approximates the avoid set \(h >= 0 at an unsafe state\)"),
-    (LD, dict(goal_margin=lambda X: np.zeros((X.shape[0], 1))), r"goal_margin must be \(N,\) and in_goal a bool array"),
-    (LD, dict(in_goal=lambda X: (np.abs(X[:, 0]) < 1.0).astype(float)), r"goal_margin must be \(N,\) and in_goal"),
-    (LD, dict(goal_margin=lambda X: 2.0 - np.abs(X[:, 0])), "goal_margin > 0 outside the goal set"),
+     r"barrier_hess disagrees with finite differences on 100\.0% of states$"),
+    (LD, dict(in_unsafe=lambda X: (X[:, 0] >= 10.0).astype(int)), r"in_unsafe must return a \(N,\) bool array$"),
+    (LD, dict(in_unsafe=lambda X: np.zeros(X.shape[0] + 1, bool)), r"in_unsafe must return a \(N,\) bool array$"),
+    (LD, dict(in_unsafe=lambda X: X[:, 0] >= 9.0), r"the barrier under-approximates the avoid set \(h >= 0 at an unsafe state\)$"),
+    (LD, dict(goal_margin=lambda X: np.zeros((X.shape[0], 1))), r"goal_margin must be \(N,\) and in_goal a bool array$"),
+    (LD, dict(in_goal=lambda X: (np.abs(X[:, 0]) < 1.0).astype(float)), r"goal_margin must be \(N,\) and in_goal a bool array$"),
+    (LD, dict(goal_margin=lambda X: 2.0 - np.abs(X[:, 0])), "goal_margin > 0 outside the goal set$"),
 ]
 
 
 @pytest.mark.parametrize("base,over,message", CASES, ids=[f"{i:02d}" for i in range(len(CASES))])
 def test_check_problem_names_the_broken_rule(base, over, message):
+    if not message.startswith("^"):
+        message = f"^{base.name}: " + message         # the whole message, from its start
     with pytest.raises(ProblemDefinitionError, match=message):
         check_problem(_Over(base, **over), n_samples=32)
 
@@ -117,16 +119,18 @@ def test_check_problem_accepts_the_unmodified_wrapper_and_a_state_dependent_g():
 def test_validate_parameters_at_the_boundaries():
     ok = dict(meas_period=0.02, dt=0.02)                   # meas_period == dt is allowed
     validate_parameters(_Over(LD, **ok))
+    validate_parameters(_Over(LD, meas_period=0.02 - 1e-12))   # ... within the 1e-12 tolerance
     validate_parameters(_Over(LD, n_particles=1, u_low=np.array([3.0]), u_high=np.array([3.0])))
     bad = [
-        (dict(meas_period=0.01), r"meas_period \(0\.01\) must be >= dt \(0\.02\)"),
-        (dict(horizon=math.inf), "horizon must be a positive finite number, got inf"),
-        (dict(eps=0.0), "eps must be a positive finite number, got 0.0"),
-        (dict(ig_period=math.nan), "ig_period must be a positive finite number"),
-        (dict(delta_l=1.0), r"delta_l must lie in \(0, 1\), got 1\.0"),
-        (dict(delta_a_bar=0.0), r"delta_a_bar must lie in \(0, 1\), got 0\.0"),
-        (dict(n_particles=0), "n_particles must be >= 1, got 0"),
-        (dict(u_low=np.array([1.0]), u_high=np.array([0.5])), "u_low must be <= u_high"),
+        (dict(meas_period=0.02 - 2e-12), r"meas_period \(0\.01999999999\d*\) must be >= dt \(0\.02\)$"),
+        (dict(meas_period=0.01), r"meas_period \(0\.01\) must be >= dt \(0\.02\)$"),
+        (dict(horizon=math.inf), "horizon must be a positive finite number, got inf$"),
+        (dict(eps=0.0), "eps must be a positive finite number, got 0.0$"),
+        (dict(ig_period=math.nan), "ig_period must be a positive finite number, got nan$"),
+        (dict(delta_l=1.0), r"delta_l must lie in \(0, 1\), got 1\.0$"),
+        (dict(delta_a_bar=0.0), r"delta_a_bar must lie in \(0, 1\), got 0\.0$"),
+        (dict(n_particles=0), "n_particles must be >= 1, got 0$"),
+        (dict(u_low=np.array([1.0]), u_high=np.array([0.5])), "u_low must be <= u_high$"),
     ]
     for over, msg in bad:
         with pytest.raises(InvalidParameterError, match="^lightdark: " + msg):
@@ -196,3 +200,100 @@ def test_clip_input():
 def test_check_problem_names_an_object_without_a_name():
     with pytest.raises(ProblemDefinitionError, match=r"^<object object at 0x[0-9a-f]+>: does not satisfy"):
         check_problem(object())
+
+
+def _grad_wrong_where(mask_fn, factor=2.0, record=None):
+    def grad(X):
+        if record is not None and not record:
+            record.append(X.copy())
+        g = -np.ones_like(X)
+        g[mask_fn(X)] *= factor
+        return g
+    return grad
+
+
+def test_check_problem_samples_the_whole_workspace():
+    # a gradient wrong only on 12 < x < 15: inside the workspace, outside the initial sampler
+    with pytest.raises(ProblemDefinitionError, match="barrier_grad disagrees"):
+        check_problem(_Over(LD, barrier_grad=_grad_wrong_where(lambda X: X[:, 0] > 12.0)))
+    # drift that is undefined outside the workspace is never evaluated there
+    check_problem(_Over(LD, drift=lambda X: np.where(np.abs(X) <= 15.0, 0.0, np.nan)))
+
+
+def test_gradient_error_percentage_is_reported():
+    seen = []
+    with pytest.raises(ProblemDefinitionError) as err:
+        check_problem(_Over(LD, barrier_grad=_grad_wrong_where(lambda X: X[:, 0] > 0.3, record=seen)))
+    frac = float(np.mean(seen[0][:, 0] > 0.3))
+    assert 0.2 < frac < 0.8
+    assert str(err.value) == f"lightdark: barrier_grad disagrees with finite differences on {100 * frac:.1f}% of states"
+
+
+def test_hessian_error_percentage_is_reported():
+    seen = []
+
+    def hess(X):
+        if not seen:
+            seen.append(X.copy())
+        return np.where(X[:, 0] > -2.0, 0.5, 0.0)[:, None, None]
+
+    with pytest.raises(ProblemDefinitionError) as err:
+        check_problem(_Over(LD, barrier_hess=hess))
+    frac = float(np.mean(seen[0][:, 0] > -2.0))
+    assert str(err.value) == f"lightdark: barrier_hess disagrees with finite differences on {100 * frac:.1f}% of states"
+
+
+def test_gradient_and_hessian_tolerances():
+    # |error| 1.5e-4 < 1e-4 (1 + |grad|) = 2e-4 passes, 2.5e-4 does not
+    check_problem(_Over(LD, barrier_grad=lambda X: -(1 + 1.5e-4) * np.ones_like(X)))
+    with pytest.raises(ProblemDefinitionError, match="barrier_grad disagrees"):
+        check_problem(_Over(LD, barrier_grad=lambda X: -(1 + 2.5e-4) * np.ones_like(X)))
+    # Hessian: |error| 1e-3 <= 1e-3 (1 + 1e-3) passes, 1.5e-3 > 1e-3 (1 + 1.5e-3) does not
+    check_problem(_Over(LD, barrier_hess=lambda X: np.full((X.shape[0], 1, 1), 1e-3)))
+    with pytest.raises(ProblemDefinitionError, match="barrier_hess disagrees"):
+        check_problem(_Over(LD, barrier_hess=lambda X: np.full((X.shape[0], 1, 1), 1.5e-3)))
+    # a few wrong states (well under 2 %) are tolerated as kinks
+    check_problem(_Over(LD, barrier_grad=_grad_wrong_where(lambda X: X[:, 0] > 14.5)))
+
+
+def _zero_likelihood_at_row(target):
+    def ll(z, X):
+        out = np.zeros(X.shape[0])
+        out[target] = -np.inf
+        return out
+    return ll
+
+
+def test_measurements_are_checked_at_every_sixteenth_state():
+    # N = 512 states, every 32nd is checked: row 32 is one of them
+    with pytest.raises(ProblemDefinitionError, match="zero likelihood"):
+        check_problem(_Over(LD, log_likelihood=_zero_likelihood_at_row(32)))
+    check_problem(_Over(LD, log_likelihood=_zero_likelihood_at_row(33)))     # not checked
+    # N = 16 states: all of them are checked, including row 1
+    with pytest.raises(ProblemDefinitionError, match="zero likelihood"):
+        check_problem(_Over(LD, log_likelihood=_zero_likelihood_at_row(1)), n_samples=8)
+
+
+def test_bounds_checks_are_inclusive_at_the_tolerance():
+    lo, hi = np.array([-15.0]) - 1e-9, np.array([15.0]) + 1e-9
+    edge = lambda N, rng: np.where(np.arange(N)[:, None] % 2 == 0, lo, hi)
+    check_problem(_Over(LD, sample_initial=edge, ig_actions=np.array([[-10.0 - 1e-9], [10.0 + 1e-9]])))
+    with pytest.raises(ProblemDefinitionError, match="leaves the workspace"):
+        check_problem(_Over(LD, sample_initial=lambda N, rng: np.where(np.arange(N)[:, None] % 2 == 0, lo - 1e-9, 0.0)))
+
+
+def test_unsafe_states_need_a_negative_barrier():
+    # h = 0 (not < 0) on the avoid set x >= 9 is an under-approximation
+    over = dict(in_unsafe=lambda X: X[:, 0] >= 9.0,
+                barrier=lambda X: np.maximum(9.0 - X[:, 0], 0.0),
+                barrier_grad=lambda X: np.where(X < 9.0, -1.0, 0.0))
+    with pytest.raises(ProblemDefinitionError, match="under-approximates"):
+        check_problem(_Over(LD, **over))
+
+
+def test_the_test_input_is_the_middle_of_the_box():
+    def fused(X, u, dt, Z):
+        assert float(u[0]) == 2.0                         # (0 + 4) / 2
+        return X + 0.0 * Z
+    check_problem(_Over(LD, u_low=np.array([0.0]), u_high=np.array([4.0]),
+                        ig_actions=np.array([[0.0], [4.0]]), fused_step=fused))
