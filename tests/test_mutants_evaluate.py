@@ -46,7 +46,10 @@ def test_rates_read_their_own_fields():
     assert (r2.reach, r2.avoid, r2.success, r2.reach_first) == pytest.approx((0.5, 0.5, 0.25, 0.5))
     r3 = _result(EPS[2:4])             # reach 1/2, avoid 1, success 1/2, reach-first 1/2
     assert (r3.reach, r3.avoid, r3.success) == pytest.approx((0.5, 1.0, 0.5))
-    assert math.isnan(_result([]).reach) and math.isnan(_result([]).success)
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                 # no "mean of empty slice" warning
+        assert math.isnan(_result([]).reach) and math.isnan(_result([]).success)
 
 
 def test_path_lengths_of_successful_or_all_episodes():
@@ -63,6 +66,7 @@ def test_json_summary_of_hand_made_episodes():
     assert [e["seed"] for e in js["per_episode"]] == [1, 2, 3, 4, 5]
     assert all("wall_time" not in e and "path_length" in e for e in js["per_episode"])
     assert js["env"] == "lightdark" and js["controller"] == "ref" and js["episodes"] == 5
+    assert js["env_overrides"] == {} and js["options"] == {} and js["seed"] == 0
     none = _result([EPS[1], EPS[2]]).to_json()     # no successful episode
     assert none["path_length_mean"] is None and none["path_length_std"] is None
 
@@ -91,8 +95,11 @@ def test_overrides_options_and_progress_bar(capsys):
     r = bc.evaluate("lightdark", "ref+bcbf", episodes=2, seed=1, options={"gamma": 0.5},
                     env_overrides={"horizon": 0.4}, progress=True)
     assert r.options["gamma"] == 0.5 and r.env_overrides == {"horizon": 0.4}
+    assert ev._WORKER["stack"].options["gamma"] == 0.5          # the episodes' controller has it
+    assert ev._WORKER["problem"].horizon == 0.4
     assert all(e.duration <= 0.4 + 1e-9 for e in r.per_episode)
-    assert "lightdark/ref+bcbf" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "lightdark/ref+bcbf" in err and "2/2" in err
     assert r.to_json()["options"]["gamma"] == 0.5
 
 
@@ -109,3 +116,19 @@ def test_two_workers_give_the_one_worker_episodes(monkeypatch):
     one = bc.evaluate("toy1d", "ref", **kw).to_json()["per_episode"]
     two = bc.evaluate("toy1d", "ref", workers=2, **kw).to_json()["per_episode"]
     assert two == one and len(two) == 3
+
+
+def test_defaults():
+    r = bc.evaluate("toy1d", env_overrides={"horizon": 0.02})
+    assert r.controller == "ref" and r.episodes == 100 and r.seed == 0
+    assert [e.seed for e in r.per_episode[:3]] == [3757552657, 673228719, 3241444873]
+
+
+def test_defaults_print_no_progress(capsys):
+    bc.evaluate("toy1d", episodes=2, env_overrides={"horizon": 0.02})
+    assert capsys.readouterr().err == ""
+
+
+def test_problem_overrides_are_checked_before_the_options():
+    with pytest.raises(InvalidParameterError, match="unknown parameter 'nope'"):
+        bc.evaluate("lightdark", "ref", episodes=1, options={"zz": 1}, env_overrides={"nope": 1.0})
