@@ -40,8 +40,37 @@ $(VENV)/.mutate: $(STAMP)
 mutate: $(VENV)/.mutate
 	mkdir -p mutants/src
 	$(MUTATE_ENV) $(BIN)/mutmut run --max-children $(MUTATE_JOBS) $(MUTANTS)
-	$(BIN)/mutmut export-cicd-stats
-	$(BIN)/mutmut results
+	$(MAKE) --no-print-directory mutate-results
+
+# Per-module table from mutants/**/*.meta; survivors listed in docs/mutation.md as
+# "- `<mutant name>`: reason" are counted as equivalent, not as survived.
+mutate-results:
+	@$(BIN)/python -c "$$MUTATE_TABLE"
+
+define MUTATE_TABLE
+import json, pathlib, re, collections
+from mutmut.stats import status_by_exit_code as S
+eq = set(re.findall(r"^- \x60([^\x60]+)\x60:", pathlib.Path("docs/mutation.md").read_text(), re.M))
+rows, tot = {}, collections.Counter()
+for meta in sorted(pathlib.Path("mutants/src").rglob("*.py.meta")):
+    mod = str(meta.relative_to("mutants/src"))[:-8].replace("/", ".")
+    c = collections.Counter()
+    for name, code in json.loads(meta.read_text())["exit_code_by_key"].items():
+        st = S[code]
+        c["equivalent" if st == "survived" and name in eq else st] += 1
+        c["mutants"] += 1
+    if c["mutants"]:
+        rows[mod] = c
+        tot.update(c)
+cols = ["mutants", "killed", "survived", "equivalent", "timeout", "no tests", "not checked"]
+print("| module | " + " | ".join(cols) + " | score |")
+print("|---" * (len(cols) + 2) + "|")
+for mod, c in list(rows.items()) + [("**total**", tot)]:
+    done = c["killed"] + c["timeout"] + c["survived"] + c["no tests"]
+    score = f"{100 * (c['killed'] + c['timeout']) / done:.1f} %" if done else "-"
+    print(f"| {mod} | " + " | ".join(str(c[k]) for k in cols) + f" | {score} |")
+endef
+export MUTATE_TABLE
 
 clean:
 	rm -rf $(VENV) build *.egg-info src/*.egg-info

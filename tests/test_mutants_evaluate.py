@@ -132,3 +132,13 @@ def test_defaults_print_no_progress(capsys):
 def test_problem_overrides_are_checked_before_the_options():
     with pytest.raises(InvalidParameterError, match="unknown parameter 'nope'"):
         bc.evaluate("lightdark", "ref", episodes=1, options={"zz": 1}, env_overrides={"nope": 1.0})
+
+
+def test_worker_initialiser_limits_openmp_threads(monkeypatch):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    ev._init_worker("toy1d", {"horizon": 0.1}, "ref", {}, 321)
+    assert ev.os.environ["OMP_NUM_THREADS"] == "1"
+    assert ev._WORKER["n_particles"] == 321 and ev._WORKER["problem"].horizon == 0.1
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")           # a user's setting is kept
+    ev._init_worker("toy1d", {}, "ref", {}, None)
+    assert ev.os.environ["OMP_NUM_THREADS"] == "3"

@@ -297,3 +297,39 @@ def test_the_test_input_is_the_middle_of_the_box():
         return X + 0.0 * Z
     check_problem(_Over(LD, u_low=np.array([0.0]), u_high=np.array([4.0]),
                         ig_actions=np.array([[0.0], [4.0]]), fused_step=fused))
+
+
+def test_gradient_tolerance_is_relative_to_each_state():
+    # h = -x^2/2: |grad| = |x| varies; a constant error 1.5e-4 exceeds 1e-4 (1 + |x|) for |x| < 0.5
+    quad = dict(barrier=lambda X: -0.5 * X[:, 0] ** 2, barrier_hess=lambda X: -np.ones((X.shape[0], 1, 1)))
+    check_problem(_Over(LD, barrier_grad=lambda X: -X, **quad))
+    with pytest.raises(ProblemDefinitionError, match="barrier_grad disagrees"):
+        check_problem(_Over(LD, barrier_grad=lambda X: -X + 1.5e-4, **quad))
+
+
+def test_goal_margin_tolerance_outside_the_goal():
+    # a margin of exactly 1e-9 outside the goal is rounding, not a wrong goal set
+    check_problem(_Over(LD, goal_margin=lambda X: np.where(np.abs(X[:, 0]) < 1.0, 1.0 - np.abs(X[:, 0]), 1e-9)))
+    with pytest.raises(ProblemDefinitionError, match="goal_margin > 0 outside"):
+        check_problem(_Over(LD, goal_margin=lambda X: np.where(np.abs(X[:, 0]) < 1.0, 1.0 - np.abs(X[:, 0]), 2e-9)))
+
+
+def _wrong_at_first_max(value_fn):
+    """A function wrong only at the largest state of the first array it is called with."""
+    first = []
+
+    def fn(X):
+        if not first:
+            first.append(X[:, 0].max())
+        out = value_fn(X)
+        out[X[:, 0] == first[0]] += 1.0
+        return out
+    return fn
+
+
+def test_kink_allowances_are_98_and_95_percent():
+    # 2 * 25 = 50 states: one wrong gradient is exactly 98 % agreement, still accepted
+    check_problem(_Over(LD, barrier_grad=_wrong_at_first_max(lambda X: -np.ones_like(X))), n_samples=25)
+    # 2 * 10 = 20 states: one wrong Hessian is exactly 95 %, still accepted
+    check_problem(_Over(LD, barrier_hess=_wrong_at_first_max(lambda X: np.zeros((X.shape[0], 1, 1)))),
+                  n_samples=10)
