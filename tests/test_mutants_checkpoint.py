@@ -168,3 +168,35 @@ def test_plain_conversions():
 
     v = _plain(MyInt(4))
     assert v == 4 and type(v) is int
+
+
+class _Like:
+    """The lightdark problem with another action set (check_compatible reads only attributes)."""
+
+    def __init__(self, actions):
+        self.ig_actions = np.asarray(actions, float)
+
+    def __getattr__(self, key):
+        return getattr(LD, key)
+
+
+def test_action_sets_must_agree_to_1e_9(tmp_path):
+    ck = load_checkpoint(_save(tmp_path / "a.pt"))
+    acts = LD.ig_actions.copy()
+    assert acts[3, 0] == 0.0
+    check_compatible(ck, _Like(acts + 5e-10 * (acts == 0)))          # rounding: accepted
+    for shift in (5e-9, 0.5):                                          # a zero action moved
+        moved = acts.copy()
+        moved[3, 0] += shift
+        with pytest.raises(CheckpointError, match="action set"):
+            check_compatible(ck, _Like(moved))
+
+
+def test_action_set_message_rounds_to_4_digits(tmp_path):
+    third = np.array([[-1 / 3], [0.0], [1 / 3]])
+    ck = load_checkpoint(_save(tmp_path / "t.pt", arch=set_arch(1, 3, (8,), enc_hidden=(8,), latent=4),
+                               actions=third))
+    with pytest.raises(CheckpointError) as err:
+        check_compatible(ck, _Like(2 * third))
+    msg = str(err.value)
+    assert "has the action set [[-0.3333], [0.0], [0.3333]] but lightdark uses [[-0.6667], [0.0], [0.6667]]" in msg
