@@ -333,3 +333,11 @@ def test_kink_allowances_are_98_and_95_percent():
     # 2 * 10 = 20 states: one wrong Hessian is exactly 95 %, still accepted
     check_problem(_Over(LD, barrier_hess=_wrong_at_first_max(lambda X: np.zeros((X.shape[0], 1, 1)))),
                   n_samples=10)
+
+
+def test_hessian_tolerance_is_relative_to_each_state():
+    # h = -x^3/6: |hess| = |x| varies; a constant error 3e-3 exceeds 1e-3 (1 + |x|) for |x| < 2
+    cubic = dict(barrier=lambda X: -X[:, 0] ** 3 / 6.0, barrier_grad=lambda X: -0.5 * X ** 2)
+    check_problem(_Over(LD, barrier_hess=lambda X: -X[:, :, None], **cubic))
+    with pytest.raises(ProblemDefinitionError, match="barrier_hess disagrees"):
+        check_problem(_Over(LD, barrier_hess=lambda X: -X[:, :, None] + 3e-3, **cubic))
