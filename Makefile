@@ -42,27 +42,29 @@ mutate: $(VENV)/.mutate
 	$(MUTATE_ENV) $(BIN)/mutmut run --max-children $(MUTATE_JOBS) $(MUTANTS)
 	$(MAKE) --no-print-directory mutate-results
 
-# Per-module table from mutants/**/*.meta; survivors listed in docs/mutation.md as
-# "- `<mutant name>`: reason" are counted as equivalent, not as survived.
+# Per-module table from mutants/**/*.meta.  Survivors listed in docs/mutation.md as
+# "- `<mutant name>` (equivalent): reason" or "(import-time)" are counted in those columns;
+# the score is (killed + timeout) / (all tested mutants minus equivalent and import-time).
 mutate-results:
 	@$(BIN)/python -c "$$MUTATE_TABLE"
 
 define MUTATE_TABLE
 import json, pathlib, re, collections
 from mutmut.stats import status_by_exit_code as S
-eq = set(re.findall(r"^- \x60([^\x60]+)\x60:", pathlib.Path("docs/mutation.md").read_text(), re.M))
+doc = pathlib.Path("docs/mutation.md")
+judged = dict((n, k) for n, k in re.findall(r"^- \x60([^\x60]+)\x60 \((equivalent|import-time)\):", doc.read_text() if doc.exists() else "", re.M))
 rows, tot = {}, collections.Counter()
 for meta in sorted(pathlib.Path("mutants/src").rglob("*.py.meta")):
     mod = str(meta.relative_to("mutants/src"))[:-8].replace("/", ".")
     c = collections.Counter()
     for name, code in json.loads(meta.read_text())["exit_code_by_key"].items():
         st = S[code]
-        c["equivalent" if st == "survived" and name in eq else st] += 1
+        c[judged.get(name, st) if st == "survived" else st] += 1
         c["mutants"] += 1
     if c["mutants"]:
         rows[mod] = c
         tot.update(c)
-cols = ["mutants", "killed", "survived", "equivalent", "timeout", "no tests", "not checked"]
+cols = ["mutants", "killed", "survived", "equivalent", "import-time", "timeout", "no tests", "not checked"]
 print("| module | " + " | ".join(cols) + " | score |")
 print("|---" * (len(cols) + 2) + "|")
 for mod, c in list(rows.items()) + [("**total**", tot)]:

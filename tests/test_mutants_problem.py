@@ -46,7 +46,7 @@ def _nan_like(X):
 
 CASES = [
     # (Python 3.11 has no Protocol.__protocol_attrs__, so the list of missing names is empty there)
-    (LD, dict(barrier=_GONE), r"^lightdark: does not satisfy ReachAvoidProblem \(missing: "),
+    (LD, dict(barrier=_GONE), r"^lightdark: does not satisfy ReachAvoidProblem \(missing: \[.*\]\)$"),
     (LD, dict(dt=-1.0), r"^lightdark: lightdark: dt must be a positive finite number, got -1\.0$"),
     (LD, dict(u_low=np.array([-1.0, -1.0])), r"u_low has shape \(2,\), expected \(1,\)$"),
     (LD, dict(u_high=np.array([1.0, 1.0])), r"u_high has shape \(2,\), expected \(1,\)$"),
