@@ -200,3 +200,53 @@ def test_action_set_message_rounds_to_4_digits(tmp_path):
         check_compatible(ck, _Like(2 * third))
     msg = str(err.value)
     assert "has the action set [[-0.3333], [0.0], [0.3333]] but lightdark uses [[-0.6667], [0.0], [0.6667]]" in msg
+
+
+class _Payload:
+    """Unpickling this runs os.mkdir(path): the side effect shows whether a pickle was executed."""
+
+    def __init__(self, path):
+        self.path = path
+
+    def __reduce__(self):
+        import os
+        return (os.mkdir, (self.path,))
+
+
+def test_a_planted_pickle_payload_never_runs(tmp_path):
+    flag = tmp_path / "payload_ran"
+    torch.save({"format": FORMAT, "format_version": 1, "meta": _Payload(str(flag)), "state_dict": {}},
+               tmp_path / "evil.pt")
+    with pytest.raises(CheckpointError, match="not a readable beliefcert checkpoint"):
+        load_checkpoint(tmp_path / "evil.pt")
+    assert not flag.exists()
+
+
+def test_messages_carry_the_path_and_the_loader_error(tmp_path):
+    import re
+    missing = tmp_path / "none.pt"
+    with pytest.raises(CheckpointError, match=rf"^BCLF checkpoint '{re.escape(str(missing))}' does not exist"):
+        load_checkpoint(missing)
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(np.random.default_rng(0).bytes(2048))
+    try:
+        torch.load(junk, weights_only=True)
+    except Exception as exc:                                   # what torch itself says
+        first, kind = str(exc).splitlines()[0], type(exc).__name__
+    assert first
+    with pytest.raises(CheckpointError) as err:
+        load_checkpoint(junk)
+    assert str(err.value) == f"{str(junk)!r} is not a readable beliefcert checkpoint ({kind}: {first})"
+    # an error without a message (an empty file: a bare EOFError) still says something
+    (tmp_path / "empty.pt").write_bytes(b"")
+    with pytest.raises(CheckpointError, match=r"empty\.pt' is not a readable beliefcert checkpoint \(EOFError: no details\)$"):
+        load_checkpoint(tmp_path / "empty.pt")
+
+
+def test_saved_actions_and_bounds_are_floats(tmp_path):
+    arch = set_arch(1, 2, (8,), enc_hidden=(8,), latent=4)
+    path = save_checkpoint(tmp_path / "i.pt", build_qnet(arch), env="lightdark", arch=arch,
+                           actions=[[-1], [1]], bounds=[[-15, 15]], gamma=0.9, obs_particles=4)
+    meta = torch.load(path, weights_only=True)["meta"]
+    assert meta["actions"] == [[-1.0], [1.0]] and type(meta["actions"][0][0]) is float
+    assert type(meta["bounds"][0][0]) is float and type(meta["gamma"]) is float
