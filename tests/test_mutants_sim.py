@@ -168,6 +168,10 @@ def test_json_has_the_documented_keys_and_maps_non_finite_values_to_null():
     clock = _Clock(((math.inf, 1.0),), value=2.5)
     tr = bc.simulate(p, ControlStack("named", ig=clock), seed=4, initial_particles=X0)
     js = json.loads(json.dumps(tr.to_json()))
+    # the first record is the initial belief, before any input
+    assert tr.u[0] == pytest.approx([0.0]) and tr.u[1] == pytest.approx([1.0])
+    assert tr.mean[0] == pytest.approx(X0.mean(axis=0)) and tr.std[0] == pytest.approx(X0.std(axis=0))
+    assert 0.0 <= tr.metrics.wall_time < 60.0
     assert js["env"] == "lightdark" and js["controller"] == "named"
     assert js["R_eps"] == [None] * len(tr.t)
     assert js["W"][0] is None and js["W"][1:] == [2.5] * (len(tr.t) - 1)   # NaN before the first IG call
