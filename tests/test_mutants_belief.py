@@ -51,7 +51,8 @@ def test_history_state_with_and_without_tracking():
 def test_particle_count_rule_uses_the_larger_of_the_two_risks():
     p = bc.make("lightdark", delta_a_bar=0.001)               # needs 999 > 99 for delta_l
     rng = np.random.default_rng(0)
-    with pytest.raises(InvalidParameterError, match=r"998 particles are too few for lightdark.*need N >= 999"):
+    with pytest.raises(InvalidParameterError, match=r"^998 particles are too few for lightdark: delta_l=0\.01 and "
+                                                    r"delta_a_bar=0\.001 need N >= 999 \(Lemma 1\)$"):
         bc.ParticleBelief.initial(p, rng, 998)
     assert bc.ParticleBelief.initial(p, rng, 999).N == 999
     q = bc.make("lightdark", delta_l=0.002)                   # now delta_l binds: 499
@@ -67,6 +68,8 @@ def test_copy_is_independent_and_keeps_counters():
     b.update(np.array([0.0]))
     c = b.copy()
     assert c.n_updates == 1 and c.track_history and c.rng is b.rng and c.N == b.N
+    b.n_recoveries = 2
+    assert b.copy().n_recoveries == 2
     c.X += 1.0
     c.xi += 1.0
     c._h += 1.0
@@ -125,3 +128,38 @@ def test_goal_set_boundaries_are_inclusive():
     assert _belief(np.full((200, 1), 0.5)).in_goal_set()  # goal margin = eps exactly
     assert not _belief(np.full((200, 1), 0.5 + 1e-6)).in_goal_set()
     assert _belief(np.full((200, 1), 0.2)).localization_radius() == 0.0
+
+
+def test_input_of_any_shape_with_m_entries_and_nan_likelihoods():
+    p = bc.make("antenna")
+    X = np.zeros((50, 2))
+    a = bc.ParticleBelief(p, X, np.random.default_rng(3))
+    b = bc.ParticleBelief(p, X, np.random.default_rng(3))
+    a.propagate(np.array([[0.5, -0.25]]))
+    b.propagate([0.5, -0.25])
+    assert np.array_equal(a.X, b.X) and a.X.mean(axis=0) == pytest.approx([0.5 * p.dt, -0.25 * p.dt], abs=0.01)
+
+    class NanSensor:
+        def __init__(self, base):
+            self._b = base
+
+        def __getattr__(self, k):
+            return getattr(self._b, k)
+
+        def log_likelihood(self, z, X):
+            return np.full(X.shape[0], np.nan)
+
+    from beliefcert.errors import NonFiniteError
+    nb = bc.ParticleBelief(NanSensor(bc.make("lightdark")), np.zeros((20, 1)), np.random.default_rng(0))
+    with pytest.raises(NonFiniteError, match=r"^lightdark\.log_likelihood returned NaN$"):
+        nb.update(np.array([0.0]))
+    assert nb.n_updates == 0
+
+
+def test_localisation_radius_uses_the_position_coordinates_only():
+    p = bc.make("space")                                   # n = 4, loc_dims = (0, 1)
+    rng = np.random.default_rng(0)
+    X = np.column_stack([rng.normal(1.0, 0.01, 400), rng.normal(1.0, 0.01, 400),
+                         rng.normal(0.0, 1.0, 400), rng.normal(0.0, 1.0, 400)])
+    b = bc.ParticleBelief(p, X, np.random.default_rng(0), track_history=False)
+    assert b.localization_radius() < 0.1 < bc.localization_radius(X, p.delta_l)
