@@ -250,3 +250,30 @@ def test_saved_actions_and_bounds_are_floats(tmp_path):
     meta = torch.load(path, weights_only=True)["meta"]
     assert meta["actions"] == [[-1.0], [1.0]] and type(meta["actions"][0][0]) is float
     assert type(meta["bounds"][0][0]) is float and type(meta["gamma"]) is float
+
+
+def test_refusals_start_with_the_quoted_path(tmp_path):
+    import re
+    path = _save(tmp_path / "a.pt")
+    torch.save([1, 2], tmp_path / "list.pt")
+    cases = {
+        "list.pt": None,
+        "fut.pt": lambda o: o.update(format_version=2),
+        "nometa.pt": lambda o: o.update(meta=[0]),
+        "extra.pt": lambda o: o["state_dict"].update(extra=torch.zeros(1)),     # strict loading
+        "short.pt": lambda o: o["state_dict"].pop(sorted(o["state_dict"])[0]),
+    }
+    for name, fn in cases.items():
+        target = tmp_path / name if fn is None else _edit(path, tmp_path, name, fn)
+        with pytest.raises(CheckpointError, match="^" + re.escape(repr(str(target)))):
+            load_checkpoint(target)
+    with pytest.raises(CheckpointError, match=r"extra\.pt' is damaged: RuntimeError: .*Unexpected key"):
+        load_checkpoint(tmp_path / "extra.pt")
+
+
+def test_loaded_actions_and_bounds_are_float_arrays(tmp_path):
+    path = _save(tmp_path / "a.pt")
+    ints = _edit(path, tmp_path, "ints.pt", lambda o: o["meta"].update(
+        actions=[[int(a)] for a in range(-3, 4)], bounds=[[-15, 15]]))
+    ck = load_checkpoint(ints)
+    assert ck.actions.dtype == np.float64 and ck.bounds.dtype == np.float64
