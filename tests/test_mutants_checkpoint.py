@@ -267,7 +267,7 @@ def test_refusals_start_with_the_quoted_path(tmp_path):
         target = tmp_path / name if fn is None else _edit(path, tmp_path, name, fn)
         with pytest.raises(CheckpointError, match="^" + re.escape(repr(str(target)))):
             load_checkpoint(target)
-    with pytest.raises(CheckpointError, match=r"extra\.pt' is damaged: RuntimeError: .*Unexpected key"):
+    with pytest.raises(CheckpointError, match=r"(?s)extra\.pt' is damaged: RuntimeError: .*Unexpected key"):
         load_checkpoint(tmp_path / "extra.pt")
 
 
