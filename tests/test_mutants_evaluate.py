@@ -113,9 +113,62 @@ def test_start_method_avoids_fork_once_torch_is_loaded(monkeypatch):
 def test_two_workers_give_the_one_worker_episodes(monkeypatch):
     monkeypatch.setattr(ev, "_start_method", lambda: "fork")
     kw = dict(episodes=3, seed=2, env_overrides={"horizon": 0.3})
-    one = bc.evaluate("toy1d", "ref", **kw).to_json()["per_episode"]
+    ev._WORKER.clear()                  # forked workers must build their own (initializer)
     two = bc.evaluate("toy1d", "ref", workers=2, **kw).to_json()["per_episode"]
+    one = bc.evaluate("toy1d", "ref", **kw).to_json()["per_episode"]
     assert two == one and len(two) == 3
+
+
+class _SerialPool:
+    """Stands in for ProcessPoolExecutor: records how the pool is built and mapped, runs serially."""
+
+    made = []
+
+    def __init__(self, **kw):
+        self.kw = kw
+        _SerialPool.made.append(self)
+        ev._WORKER.clear()
+        kw["initializer"](*kw["initargs"])
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def map(self, fn, items, chunksize=1):
+        self.chunksize = chunksize
+        return map(fn, list(items))
+
+
+def test_pool_wiring_start_method_and_chunks(monkeypatch, capsys):
+    methods = []
+    real = ev.mp.get_context
+    monkeypatch.setattr(ev.mp, "get_context", lambda m=None: methods.append(m) or real(m))
+    monkeypatch.setattr(ev, "ProcessPoolExecutor", lambda **kw: _SerialPool(**kw))
+    monkeypatch.setattr(ev, "_start_method", lambda: "spawn")
+    _SerialPool.made.clear()
+    for episodes, workers, chunk in ((3, 2, 1), (48, 2, 3), (48, 3, 2)):
+        r = bc.evaluate("toy1d", "ref", episodes=episodes, workers=workers, progress=True,
+                        env_overrides={"horizon": 0.02})
+        pool = _SerialPool.made[-1]
+        assert pool.kw["max_workers"] == workers and pool.kw["initializer"] is ev._init_worker
+        assert pool.kw["mp_context"].get_start_method() == "spawn" and pool.chunksize == chunk
+        assert pool.kw["initargs"] == ("toy1d", {"horizon": 0.02}, "ref", {}, None)
+        assert r.episodes == episodes == len(r.per_episode) and r.env == "toy1d"
+    assert methods == ["spawn"] * 3
+    import re
+    err = capsys.readouterr().err
+    assert [c for c in re.findall(r"(\d+)/48", err)][-1] == "48" and "49/48" not in err
+    assert re.search(r"ep/s|s/ep", err)
+
+
+def test_progress_counts_each_episode_once(capsys):
+    import re
+    bc.evaluate("toy1d", "ref", episodes=3, progress=True, env_overrides={"horizon": 0.02})
+    err = capsys.readouterr().err
+    assert re.findall(r"(\d+)/3", err)[-1] == "3" and "4/3" not in err and "6/3" not in err
+    assert re.search(r"ep/s|s/ep", err)
 
 
 def test_defaults():
