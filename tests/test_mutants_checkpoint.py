@@ -34,6 +34,8 @@ def _save(path, arch=None, env="lightdark", problem=LD, **kw):
 def test_default_model_locations():
     d = default_model_dir()
     assert d.name == "models" and (d / "lightdark.pt").is_file()
+    # next to the src/ folder of the package actually imported (not of some other checkout)
+    assert (d.parent / "src" / "beliefcert" / "__init__.py").resolve() == Path(bc.__file__).resolve()
     assert default_model_path(LD) == d / "lightdark.pt"
 
     class Shared:

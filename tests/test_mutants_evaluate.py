@@ -153,7 +153,7 @@ def test_pool_wiring_start_method_and_chunks(monkeypatch, capsys):
                         env_overrides={"horizon": 0.02})
         pool = _SerialPool.made[-1]
         assert pool.kw["max_workers"] == workers and pool.kw["initializer"] is ev._init_worker
-        assert pool.kw["mp_context"].get_start_method() == "spawn" and pool.chunksize == chunk
+        assert pool.kw["mp_context"].get_start_method() == "spawn" and pool.chunksize == chunk and type(pool.chunksize) is int
         assert pool.kw["initargs"] == ("toy1d", {"horizon": 0.02}, "ref", {}, None)
         assert r.episodes == episodes == len(r.per_episode) and r.env == "toy1d"
     assert methods == ["spawn"] * 3

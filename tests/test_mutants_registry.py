@@ -28,6 +28,6 @@ def test_defaults_merge_and_none_means_default():
     assert opts["eta"] == 2.5 and type(opts["eta"]) is float
     assert opts["c"] == 0.95 and opts["bclf"] == "asymptotic" and opts["act_particles"] == 0
     assert registry.resolve_options("ref") == {}
-    with pytest.raises(UnknownNameError):
+    with pytest.raises(UnknownNameError, match=r"^unknown controller 'nope'; valid: cpft-dpw, cpomcpow, ours"):
         registry.spec("nope")
     assert {"ref", "ref+bcbf", "ours", "sc", "cpomcpow", "cpft-dpw"} <= set(registry.names())

@@ -26,6 +26,7 @@ class _Clock:
         self.resets = 0
 
     def reset(self, problem, rng):
+        assert problem is not None and isinstance(rng, np.random.Generator)
         self.resets += 1
         self.calls.clear()
 
@@ -47,6 +48,7 @@ class _Filter:
         self.reset_seen = False
 
     def reset(self, problem, rng):
+        assert problem is not None and isinstance(rng, np.random.Generator)
         self.reset_seen = True
 
     def certify(self, belief, u_nominal):
@@ -222,3 +224,12 @@ def test_defaults_and_errors_that_name_the_period():
     # a state given as text (as a command line hands it over) is converted to numbers
     tr = bc.simulate(p, "ref", initial_state=["-0.5"])
     assert tr.x_fine[0, 0] == -0.5
+
+
+def test_filter_gets_a_tracked_belief_from_given_particles_too():
+    p = bc.make("lightdark", horizon=0.1)
+    flt = _Filter()
+    X0 = np.linspace(-6.0, -4.0, 200)[:, None]
+    bc.simulate(p, ControlStack("c", ig=_Clock(((math.inf, 1.0),)), filter=flt), seed=0,
+                initial_state=np.array([-5.0]), initial_particles=X0)
+    assert flt.calls == 5 and flt.reset_seen
