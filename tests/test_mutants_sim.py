@@ -150,7 +150,17 @@ def test_path_length_is_the_euclidean_polyline_in_the_localisation_coordinates()
     assert tr.metrics.path_length == pytest.approx(np.linalg.norm(d, axis=1).sum())
     assert tr.metrics.path_length < np.abs(d).sum()        # not the L1 length
     assert tr.std == pytest.approx(np.array([s for s in tr.std]))
-    assert tr.true_state.shape == tr.mean.shape == (len(tr.t), p.n)
+    assert tr.true_state.shape == tr.mean.shape == tr.std.shape == (len(tr.t), p.n)
+    assert tr.std[0] == pytest.approx(np.std(p.sample_initial(p.n_particles, episode_streams(2)[2]), axis=0), rel=0.05)
+
+
+def test_path_length_ignores_the_velocity_coordinates():
+    p = bc.make("space", horizon=1.0)                      # n = 4, loc_dims = (0, 1)
+    x0 = np.array([1.0, 1.0, 0.05, 0.02])
+    tr = bc.simulate(p, "ref", seed=0, n_particles=200, initial_state=x0)
+    pos = np.diff(tr.true_state[:, :2], axis=0)
+    assert tr.metrics.path_length == pytest.approx(np.linalg.norm(pos, axis=1).sum())
+    assert tr.metrics.path_length < np.linalg.norm(np.diff(tr.true_state, axis=0), axis=1).sum()
 
 
 def test_particle_snapshots_are_subsampled_to_the_requested_count():
