@@ -59,6 +59,7 @@ def test_particle_count_rule_uses_the_larger_of_the_two_risks():
     with pytest.raises(InvalidParameterError, match="need N >= 499"):
         bc.ParticleBelief.initial(q, rng, 498)
     assert bc.ParticleBelief.initial(bc.make("lightdark", n_particles=321), rng).N == 321
+    assert bc.ParticleBelief.initial(p, rng, 999).track_history          # tracked by default
     tb = bc.ParticleBelief.initial(p, rng, 999, track_history=False)
     assert not tb.track_history and np.all(tb.xi == np.inf)
 
