@@ -164,3 +164,14 @@ def test_localisation_radius_uses_the_position_coordinates_only():
                          rng.normal(0.0, 1.0, 400), rng.normal(0.0, 1.0, 400)])
     b = bc.ParticleBelief(p, X, np.random.default_rng(0), track_history=False)
     assert b.localization_radius() < 0.1 < bc.localization_radius(X, p.delta_l)
+
+
+def test_measurement_errors_and_repeated_recoveries():
+    from beliefcert.errors import NonFiniteError
+    b = _belief(np.zeros((20, 1)))
+    with pytest.raises(NonFiniteError, match=r"^measurement z holds 1 non-finite value\(s\) \(NaN or inf\)$"):
+        b.update(np.array([np.inf]))
+    t = bc.ParticleBelief(bc.make("toy1d"), np.full((50, 1), -0.8), np.random.default_rng(0))
+    t.update(np.array([1.0]))
+    t.update(np.array([1.0]))
+    assert t.n_recoveries == 2 and t.n_updates == 2

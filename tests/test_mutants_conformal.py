@@ -140,3 +140,9 @@ def test_top_p_at_and_above_the_finite_boundary():
     assert p == 9 and C == math.inf and sorted(idx) == list(range(8))
     idx, C, p = top_p(s, 0.5)                   # p = 5: the five smallest, C = the 5th
     assert p == 5 and C == 5.0 and sorted(s[idx]) == [1.0, 2.0, 3.0, 4.0, 5.0]
+
+
+def test_non_finite_particles_are_named():
+    from beliefcert.errors import NonFiniteError
+    with pytest.raises(NonFiniteError, match=r"^particles holds 80 non-finite value\(s\) \(NaN or inf\)$"):
+        localization_radius(np.array([[0.0], [np.nan], [np.inf]] * 40), 0.1)

@@ -140,6 +140,9 @@ def test_validate_parameters_at_the_boundaries():
 def test_rate_steps():
     assert rate_steps(0.2, 0.02, "p") == 10 and rate_steps(0.02, 0.02, "p") == 1
     assert rate_steps(1000.0, 0.5, "p") == 2000
+    assert rate_steps(1000.0 + 5e-7, 0.1, "p") == 10000       # relative tolerance 1e-9 * period
+    with pytest.raises(InvalidParameterError):
+        rate_steps(1.0 + 1.5e-9, 0.5, "p")                     # ... but at least 1e-9 absolute
     for period in (0.01, 0.03, 0.0):
         with pytest.raises(InvalidParameterError, match=r"^ig_period \(.*\) must be a whole multiple of dt \(0\.02\)$"):
             rate_steps(period, 0.02, "ig_period")
