@@ -136,7 +136,11 @@ def test_input_of_any_shape_with_m_entries_and_nan_likelihoods():
     X = np.zeros((50, 2))
     a = bc.ParticleBelief(p, X, np.random.default_rng(3))
     b = bc.ParticleBelief(p, X, np.random.default_rng(3))
-    a.propagate(np.array([[0.5, -0.25]]))
+    from beliefcert.errors import InvalidParameterError
+
+    with pytest.raises(InvalidParameterError, match=r"^input u must have shape \(2,\), got shape \(1, 2\)$"):
+        a.propagate(np.array([[0.5, -0.25]]))              # the wrong shape is refused, not reshaped
+    a.propagate(np.array([0.5, -0.25]))
     b.propagate([0.5, -0.25])
     assert np.array_equal(a.X, b.X) and a.X.mean(axis=0) == pytest.approx([0.5 * p.dt, -0.25 * p.dt], abs=0.01)
 

@@ -75,7 +75,8 @@ def test_loaded_checkpoint_fields(tmp_path):
     assert ck.training == {"steps": 3} and ck.arch["n_actions"] == 7
     assert not ck.net.training                                  # eval mode
     assert all(not p.requires_grad and p.dtype == torch.float32 for p in ck.net.parameters())
-    mlp = load_checkpoint(_save(tmp_path / "m.pt", arch=mlp_arch(3, 7, (8,))))   # no problem given
+    mlp = load_checkpoint(_save(tmp_path / "m.pt", arch=mlp_arch(3, 7, (8,)),      # no problem given
+                                bounds=[[-1.0, 1.0]] * 3))
     assert mlp.arch["kind"] == "mlp"
     check_compatible(mlp, LD)              # an MLP does not normalise particles: no n/bounds check
 
@@ -95,7 +96,7 @@ def test_every_refusal_names_the_file_and_the_reason(tmp_path):
         load_checkpoint(tmp_path / "none.pt")
     with pytest.raises(CheckpointError, match=r"does not exist \(train one with `beliefcert train --env lightdark`\)"):
         load_checkpoint(tmp_path / "none.pt", LD)
-    with pytest.raises(CheckpointError, match="does not exist"):
+    with pytest.raises(CheckpointError, match=r"is a folder, not a checkpoint file \(give the \.pt file itself; it holds a\.pt\)$"):
         load_checkpoint(tmp_path)                                    # a directory is not a file
     (tmp_path / "empty.pt").write_bytes(b"")
     with pytest.raises(CheckpointError, match=r"empty\.pt' is not a readable beliefcert checkpoint \(\w+Error: "):
@@ -113,12 +114,18 @@ def test_every_refusal_names_the_file_and_the_reason(tmp_path):
         bad = _edit(path, tmp_path, f"no_{key}.pt", lambda o: o.update({key: [0]}))
         with pytest.raises(CheckpointError, match=r"lacks its 'meta' or 'state_dict' entry"):
             load_checkpoint(bad)
-    for key in ("arch", "actions", "env", "gamma", "obs_particles", "bounds"):
+    missing = {"arch": r"'arch' must be a record, got None",
+               "actions": r"'actions' is missing or not an array of numbers \(KeyError\)",
+               "env": r"'env' must be an environment name, got None",
+               "gamma": r"'gamma' must be a finite number in \(0, 1\), got None",
+               "obs_particles": r"'obs_particles' must be an integer >= 1, got None",
+               "bounds": r"'bounds' is missing or not an array of numbers \(KeyError\)"}
+    for key, why in missing.items():
         bad = _edit(path, tmp_path, f"k_{key}.pt", lambda o: o["meta"].pop(key))
-        with pytest.raises(CheckpointError, match=rf"k_{key}\.pt' is damaged: KeyError"):
+        with pytest.raises(CheckpointError, match=rf"k_{key}\.pt' is damaged: {why}$"):
             load_checkpoint(bad)
     few = _edit(path, tmp_path, "few.pt", lambda o: o["meta"].update(actions=[[0.0]] * 6))
-    with pytest.raises(CheckpointError, match=r"few\.pt': 6 actions but the network has 7 outputs"):
+    with pytest.raises(CheckpointError, match=r"few\.pt': 6 actions of shape \(6, 1\) but the network has 7 outputs \(expected \(7, m\)\)$"):
         load_checkpoint(few)
     assert q                                                           # paths are quoted in messages
 
@@ -146,12 +153,13 @@ def test_compatibility_checks(tmp_path):
     object.__setattr__(wide, "bounds", np.array([[-20.0, 20.0]]))
     with pytest.raises(CheckpointError, match=r"normalises by bounds \[\[-15\.0, 15\.0\]\] but lightdark has \[\[-20\.0, 20\.0\]\]"):
         check_compatible(ck, wide)
-    two_d = load_checkpoint(_save(tmp_path / "2d.pt", arch=set_arch(2, 7, (8,), enc_hidden=(8,), latent=4)))
+    two_d = load_checkpoint(_save(tmp_path / "2d.pt", arch=set_arch(2, 7, (8,), enc_hidden=(8,), latent=4),
+                                  bounds=[[-15.0, 15.0]] * 2))
     with pytest.raises(CheckpointError, match=r"expects 2-D particles; lightdark has n = 1"):
         check_compatible(two_d, LD)
-    bad_bounds = load_checkpoint(_edit(path, tmp_path, "bb.pt", lambda o: o["meta"].update(bounds=[[-15.0, 15.0]] * 2)))
-    with pytest.raises(CheckpointError, match="expects 1-D particles"):
-        check_compatible(bad_bounds, LD)
+    bad_bounds = _edit(path, tmp_path, "bb.pt", lambda o: o["meta"].update(bounds=[[-15.0, 15.0]] * 2))
+    with pytest.raises(CheckpointError, match=r"'bounds' has shape \(2, 2\), the network takes 1-D inputs"):
+        load_checkpoint(bad_bounds)                # refused on load now, before any compatibility check
     ck0 = type(ck)(**{**ck.__dict__, "path": ""})
     with pytest.raises(CheckpointError, match=r"^checkpoint was trained on 'lightdark'"):
         check_compatible(ck0, bc.make("antenna"))
@@ -269,7 +277,7 @@ def test_refusals_start_with_the_quoted_path(tmp_path):
         target = tmp_path / name if fn is None else _edit(path, tmp_path, name, fn)
         with pytest.raises(CheckpointError, match="^" + re.escape(repr(str(target)))):
             load_checkpoint(target)
-    with pytest.raises(CheckpointError, match=r"(?s)extra\.pt' is damaged: RuntimeError: .*Unexpected key"):
+    with pytest.raises(CheckpointError, match=r"(?s)extra\.pt' is damaged: its weights do not fit the recorded architecture .*unexpected \['extra'\]"):
         load_checkpoint(tmp_path / "extra.pt")
 
 

@@ -79,9 +79,9 @@ def test_episode_seeds_are_the_published_ones():
 
 
 def test_argument_checks_at_their_boundaries():
-    with pytest.raises(InvalidParameterError, match=r"episodes must be >= 1, got 0"):
+    with pytest.raises(InvalidParameterError, match=r"^episodes must be an integer >= 1, got 0$"):
         bc.evaluate("lightdark", "ref", episodes=0)
-    with pytest.raises(InvalidParameterError, match=r"workers must be >= 1, got 0"):
+    with pytest.raises(InvalidParameterError, match=r"^workers must be an integer >= 1, got 0$"):
         bc.evaluate("lightdark", "ref", episodes=1, workers=0)
     with pytest.raises(InvalidParameterError, match="unknown parameter 'nope'"):
         bc.evaluate("lightdark", "ref", episodes=1, env_overrides={"nope": 1.0})

@@ -46,20 +46,20 @@ def _nan_like(X):
 
 CASES = [
     # (Python 3.11 has no Protocol.__protocol_attrs__, so the list of missing names is empty there)
-    (LD, dict(barrier=_GONE), r"^lightdark: does not satisfy ReachAvoidProblem \(missing: \[.*\]\)$"),
-    (LD, dict(dt=-1.0), r"^lightdark: lightdark: dt must be a positive finite number, got -1\.0$"),
-    (LD, dict(u_low=np.array([-1.0, -1.0])), r"u_low has shape \(2,\), expected \(1,\)$"),
-    (LD, dict(u_high=np.array([1.0, 1.0])), r"u_high has shape \(2,\), expected \(1,\)$"),
-    (LD, dict(bounds=np.array([-15.0, 15.0])), r"bounds has shape \(2,\), expected \(1, 2\)$"),
+    (LD, dict(barrier=_GONE), r"^lightdark: does not satisfy ReachAvoidProblem \(missing: barrier\)$"),
+    (LD, dict(dt=-1.0), r"^lightdark: lightdark: dt must be a finite number > 0, got -1\.0$"),
+    (LD, dict(u_low=np.array([-1.0, -1.0])), r"lightdark: u_low and u_high must have shape \(1,\), got \(2,\) and \(1,\)$"),
+    (LD, dict(u_high=np.array([1.0, 1.0])), r"lightdark: u_low and u_high must have shape \(1,\), got \(1,\) and \(2,\)$"),
+    (LD, dict(bounds=np.array([-15.0, 15.0])), r"lightdark: bounds must be \(n, 2\) = \(1, 2\) with lower < upper, got \[-15\.0, 15\.0\]$"),
     (LD, dict(sigma=np.array([0.1])), r"sigma must be \(n, q\), got \(1,\)$"),
     (LD, dict(sigma=np.zeros((2, 1))), r"sigma must be \(n, q\), got \(2, 1\)$"),
     (LD, dict(G=np.eye(2)), r"G must be \(n, m\) = \(1, 1\), got \(2, 2\)$"),
-    (LD, dict(ig_actions=np.zeros(3)), r"ig_actions must be \(K, m\), got \(3,\)$"),
-    (LD, dict(ig_actions=np.zeros((3, 2))), r"ig_actions must be \(K, m\), got \(3, 2\)$"),
-    (LD, dict(ig_actions=np.array([[0.0], [10.5]])), "ig_actions must respect the input bounds$"),
-    (LD, dict(ig_actions=np.array([[-10.5], [0.0]])), "ig_actions must respect the input bounds$"),
-    (LD, dict(loc_dims=(1,)), r"loc_dims \(1,\) outside range\(1\)$"),
-    (LD, dict(goal_center=np.zeros(2)), "goal_center must have one entry per loc_dim$"),
+    (LD, dict(ig_actions=np.zeros(3)), r"lightdark: ig_actions must have shape \(K, 1\) with K >= 1, got \(3,\)$"),
+    (LD, dict(ig_actions=np.zeros((3, 2))), r"lightdark: ig_actions must have shape \(K, 1\) with K >= 1, got \(3, 2\)$"),
+    (LD, dict(ig_actions=np.array([[0.0], [10.5]])), r"lightdark: ig_actions must lie inside the input box \[u_low, u_high\]$"),
+    (LD, dict(ig_actions=np.array([[-10.5], [0.0]])), r"lightdark: ig_actions must lie inside the input box \[u_low, u_high\]$"),
+    (LD, dict(loc_dims=(1,)), r"lightdark: loc_dims must be distinct coordinates in range\(1\), got \(1,\)$"),
+    (LD, dict(goal_center=np.zeros(2)), r"lightdark: goal_center must have shape \(1,\) \(one entry per loc_dim\), got \(2,\)$"),
     (LD, dict(sample_initial=lambda N, rng: np.random.default_rng().uniform(-1, 1, (N, 1))),
      r"sample_initial must return \(N, n\) and be reproducible from the generator$"),
     (LD, dict(sample_initial=lambda N, rng: np.zeros((N + 1, 1))), r"sample_initial must return \(N, n\)"),
@@ -120,17 +120,21 @@ def test_validate_parameters_at_the_boundaries():
     ok = dict(meas_period=0.02, dt=0.02)                   # meas_period == dt is allowed
     validate_parameters(_Over(LD, **ok))
     validate_parameters(_Over(LD, meas_period=0.02 - 1e-12))   # ... within the 1e-12 tolerance
-    validate_parameters(_Over(LD, n_particles=1, u_low=np.array([3.0]), u_high=np.array([3.0])))
+    validate_parameters(_Over(LD, n_particles=99, u_low=np.array([3.0]), u_high=np.array([3.0]),
+                              ig_actions=np.array([[3.0]])))        # u_low == u_high is allowed
+    with pytest.raises(InvalidParameterError, match=r"n_particles \(Lemma 1 with delta_l=0\.01, "
+                       r"delta_a_bar=0\.01\) must be an integer in \[99, 100000000\], got 98$"):
+        validate_parameters(_Over(LD, n_particles=98))     # Lemma 1: N >= (1 - d) / d = 99
     bad = [
         (dict(meas_period=0.02 - 2e-12), r"meas_period \(0\.01999999999\d*\) must be >= dt \(0\.02\)$"),
         (dict(meas_period=0.01), r"meas_period \(0\.01\) must be >= dt \(0\.02\)$"),
-        (dict(horizon=math.inf), "horizon must be a positive finite number, got inf$"),
-        (dict(eps=0.0), "eps must be a positive finite number, got 0.0$"),
-        (dict(ig_period=math.nan), "ig_period must be a positive finite number, got nan$"),
-        (dict(delta_l=1.0), r"delta_l must lie in \(0, 1\), got 1\.0$"),
-        (dict(delta_a_bar=0.0), r"delta_a_bar must lie in \(0, 1\), got 0\.0$"),
-        (dict(n_particles=0), "n_particles must be >= 1, got 0$"),
-        (dict(u_low=np.array([1.0]), u_high=np.array([0.5])), "u_low must be <= u_high$"),
+        (dict(horizon=math.inf), "horizon must be a finite number > 0, got inf$"),
+        (dict(eps=0.0), "eps must be a finite number > 0, got 0.0$"),
+        (dict(ig_period=math.nan), "ig_period must be a finite number > 0, got nan$"),
+        (dict(delta_l=1.0), r"delta_l must be a finite number in \(0, 1\), got 1\.0$"),
+        (dict(delta_a_bar=0.0), r"delta_a_bar must be a finite number in \(0, 1\), got 0\.0$"),
+        (dict(n_particles=0), r"n_particles \(Lemma 1 .*\) must be an integer in \[99, 100000000\], got 0$"),
+        (dict(u_low=np.array([1.0]), u_high=np.array([0.5])), r"u_low must be <= u_high, got \[1\.0\] and \[0\.5\]$"),
     ]
     for over, msg in bad:
         with pytest.raises(InvalidParameterError, match="^lightdark: " + msg):
@@ -143,9 +147,11 @@ def test_rate_steps():
     assert rate_steps(1000.0 + 5e-7, 0.1, "p") == 10000       # relative tolerance 1e-9 * period
     with pytest.raises(InvalidParameterError):
         rate_steps(1.0 + 1.5e-9, 0.5, "p")                     # ... but at least 1e-9 absolute
-    for period in (0.01, 0.03, 0.0):
+    for period in (0.01, 0.03):
         with pytest.raises(InvalidParameterError, match=r"^ig_period \(.*\) must be a whole multiple of dt \(0\.02\)$"):
             rate_steps(period, 0.02, "ig_period")
+    with pytest.raises(InvalidParameterError, match=r"^ig_period \(0\.0\) and dt \(0\.02\) must be finite and > 0$"):
+        rate_steps(0.0, 0.02, "ig_period")
 
 
 def test_with_overrides_converts_to_the_field_type():
@@ -154,17 +160,17 @@ def test_with_overrides_converts_to_the_field_type():
     assert type(p.n_particles) is int and p.n_particles == 300
     assert type(p.horizon) is float and p.horizon == 3.0
     assert p.goal_center.shape == (1,) and p.goal_center[0] == 1.5
-    with pytest.raises(InvalidParameterError, match=r"parameter 'n_particles' needs a value like 1000, got 2\.5"):
+    with pytest.raises(InvalidParameterError, match=r"^lightdark: n_particles must be an integer >= 1, got 2\.5$"):
         with_overrides(LD, n_particles=2.5)
-    with pytest.raises(InvalidParameterError, match=r"parameter 'horizon' needs a value like 10\.0, got 'x'"):
+    with pytest.raises(InvalidParameterError, match=r"^lightdark: horizon must be a finite number > 0, got 'x'$"):
         with_overrides(LD, horizon="x")
-    with pytest.raises(InvalidParameterError, match=r"parameter 'goal_center'"):
+    with pytest.raises(InvalidParameterError, match=r"^lightdark: goal_center must have shape \(1,\), got \(2,\)$"):
         with_overrides(LD, goal_center=[1.0, 2.0])
     with pytest.raises(InvalidParameterError, match=r"lightdark: unknown parameter 'zz'; valid: .*delta_l, dt, eps"):
         with_overrides(LD, zz=1)
     with pytest.raises(InvalidParameterError, match="overrides need a dataclass problem"):
         with_overrides(_Over(LD), horizon=1.0)
-    with pytest.raises(InvalidParameterError, match="horizon must be a positive"):
+    with pytest.raises(InvalidParameterError, match="horizon must be a finite number > 0"):
         with_overrides(LD, horizon=-1.0)                   # the copy is validated
 
 
@@ -295,11 +301,17 @@ def test_unsafe_states_need_a_negative_barrier():
 
 
 def test_the_test_input_is_the_middle_of_the_box():
-    def fused(X, u, dt, Z):
-        assert float(u[0]) == 2.0                         # (0 + 4) / 2
-        return X + 0.0 * Z
-    check_problem(_Over(LD, u_low=np.array([0.0]), u_high=np.array([4.0]),
-                        ig_actions=np.array([[0.0], [4.0]]), fused_step=fused))
+    from beliefcert.problem import generic_step
+
+    seen = []
+    base = _Over(LD, u_low=np.array([0.0]), u_high=np.array([4.0]), ig_actions=np.array([[0.0], [4.0]]))
+
+    def fused(X, u, dt, Z):                 # a faithful fast path that records its inputs
+        seen.append(float(u[0]))
+        return LD.constrain(generic_step(base, X, u, dt, Z))
+
+    check_problem(_Over(base, fused_step=fused))
+    assert seen[0] == 2.0                  # the Euler-Maruyama check steps at (0 + 4) / 2
 
 
 def test_gradient_tolerance_is_relative_to_each_state():

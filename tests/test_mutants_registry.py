@@ -16,7 +16,7 @@ def test_unknown_option_lists_the_valid_ones_or_none():
 
 
 def test_ill_typed_and_out_of_choice_values():
-    with pytest.raises(InvalidParameterError, match=r"^option 'eta' of 'ref\+bclf': invalid value 'abc'$"):
+    with pytest.raises(InvalidParameterError, match=r"^option 'eta' of 'ref\+bclf' must be a finite number > 0, got 'abc'$"):
         registry.resolve_options("ref+bclf", eta="abc")
     with pytest.raises(InvalidParameterError,
                        match=r"^option 'bclf' of 'ref\+bclf' must be one of finite, asymptotic, got 'fast'$"):

@@ -227,8 +227,8 @@ def test_defaults_and_errors_that_name_the_period():
     p = bc.make("lightdark", horizon=0.2)
     tr = bc.simulate(p)                                   # default controller "ref", seed 0
     assert tr.controller == "ref" and tr.metrics.seed == 0
-    with pytest.raises(InvalidParameterError, match=r"^meas_period \(0\.03\) must be a whole multiple of dt \(0\.02\)$"):
-        bc.simulate(bc.make("lightdark", meas_period=0.03, horizon=0.2))
+    with pytest.raises(InvalidParameterError, match=r"^lightdark: meas_period \(0\.03\) must be a whole multiple of dt \(0\.02\)$"):
+        bc.simulate(bc.make("lightdark", meas_period=0.03, horizon=0.2))    # refused by make now
     with pytest.raises(InvalidParameterError, match=r"^ig_period \(0\.05\) must be a whole multiple of dt \(0\.02\)$"):
         bc.simulate(p, ControlStack("c", ig=_Clock(), ig_period=0.05))
     # a state given as text (as a command line hands it over) is converted to numbers
