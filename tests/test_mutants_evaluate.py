@@ -120,25 +120,29 @@ def test_two_workers_give_the_one_worker_episodes(monkeypatch):
 
 
 class _SerialPool:
-    """Stands in for ProcessPoolExecutor: records how the pool is built and mapped, runs serially."""
+    """Stands in for ProcessPoolExecutor: records how the pool is built and what each
+    submitted chunk holds, and runs the chunks serially in this process."""
 
     made = []
 
     def __init__(self, **kw):
-        self.kw = kw
+        self.kw, self.chunks = kw, []
         _SerialPool.made.append(self)
         ev._WORKER.clear()
-        kw["initializer"](*kw["initargs"])
+        *args, in_worker = kw["initargs"]
+        assert in_worker is True                     # real workers ignore SIGINT ...
+        kw["initializer"](*args)                     # ... this process must not
 
-    def __enter__(self):
-        return self
+    def submit(self, fn, indices):
+        from concurrent.futures import Future
 
-    def __exit__(self, *exc):
-        return False
+        self.chunks.append(list(indices))
+        fut = Future()
+        fut.set_result(fn(indices))
+        return fut
 
-    def map(self, fn, items, chunksize=1):
-        self.chunksize = chunksize
-        return map(fn, list(items))
+    def shutdown(self, wait=True, cancel_futures=False):
+        self.closed = True
 
 
 def test_pool_wiring_start_method_and_chunks(monkeypatch, capsys):
@@ -153,8 +157,10 @@ def test_pool_wiring_start_method_and_chunks(monkeypatch, capsys):
                         env_overrides={"horizon": 0.02})
         pool = _SerialPool.made[-1]
         assert pool.kw["max_workers"] == workers and pool.kw["initializer"] is ev._init_worker
-        assert pool.kw["mp_context"].get_start_method() == "spawn" and pool.chunksize == chunk and type(pool.chunksize) is int
-        assert pool.kw["initargs"] == ("toy1d", {"horizon": 0.02}, "ref", {}, None)
+        assert pool.kw["mp_context"].get_start_method() == "spawn" and pool.closed
+        assert {len(c) for c in pool.chunks} == {chunk}                 # even chunks ...
+        assert [i for c in pool.chunks for i in c] == list(range(episodes))   # ... in order, once
+        assert pool.kw["initargs"][:5] == ("toy1d", {"horizon": 0.02}, "ref", {}, None)
         assert r.episodes == episodes == len(r.per_episode) and r.env == "toy1d"
     assert methods == ["spawn"] * 3
     import re
