@@ -86,17 +86,20 @@ def reference(tmp_path_factory):
 
 
 def _start(tmp_path, work, out, resume):
-    """BASE in a subprocess (exit 130 on KeyboardInterrupt)."""
-    spec = dict(BASE, work_dir=str(work), out=str(out), resume=resume, progress=False)
+    """BASE in a subprocess (exit 130 on KeyboardInterrupt), paced at >= 10 ms per step by its
+    log function (logging settings do not change what is trained), so that the 30 steps
+    between two saves take >= 0.3 s and a kill up to 0.4 s after a save always lands before
+    the run could finish, however fast or idle the machine is."""
+    spec = dict(BASE, work_dir=str(work), out=str(out), resume=resume, progress=True, log_every=1)
     script = tmp_path / "run_train.py"
     script.write_text(
-        "import json, sys\n"
+        "import json, sys, time\n"
         "from beliefcert.learning.train import train\n"
         "kw = json.loads(sys.argv[1]); env = kw.pop('env')\n"
         "for k in ('head_hidden', 'enc_hidden'):\n"
         "    kw[k] = tuple(kw[k])\n"
         "try:\n"
-        "    train(env, **kw)\n"
+        "    train(env, log=lambda line: time.sleep(0.01), **kw)\n"
         "except KeyboardInterrupt:\n"
         "    sys.exit(130)\n")
     env = dict(os.environ, PYTHONPATH=SRC + os.pathsep + os.environ.get("PYTHONPATH", ""))
