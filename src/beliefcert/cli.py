@@ -41,6 +41,7 @@ EPILOG = """examples:
   beliefcert reproduce table-comparison --executor ray --address HEAD:6379
   beliefcert train --env lightdark --steps 120000
   beliefcert train --env antenna --seeds 0-3 --select-seeds 1000,2000 --select-episodes 20
+  beliefcert simulate --env mypkg.world:make_world --controller ref+bcbf   (your own problem)
   beliefcert analyze two-particle --plot bclf.png
   beliefcert bench --only pf_step
 """
@@ -95,7 +96,7 @@ def _controller_options(args) -> dict:
 
 
 def _add_env_ctrl(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--env", required=True, help="environment name (see `beliefcert list`)")
+    p.add_argument("--env", required=True, metavar="NAME|MODULE:FACTORY", help=ENV_HELP)
     p.add_argument("--controller", default="ref", help="controller name (default: ref; see `beliefcert list`)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--particles", type=int, default=None, metavar="N",
@@ -133,10 +134,91 @@ def _executor_args(args) -> dict:
     return {"executor": name, "address": address}
 
 
+ENV_HELP = ("environment: a registered name (see `beliefcert list`) or MODULE:FACTORY, a "
+            "function or class of your own module called with no arguments that returns a "
+            "problem (e.g. mypkg.world:make_world; a module path importable from the current "
+            "directory or PYTHONPATH, not a file path). Importing MODULE runs its code: only "
+            "name modules you trust. --set overrides apply to dataclass problems")
+
+
+def load_factory(text: str):
+    """The problem of ``--env MODULE:FACTORY``: import MODULE (`importlib`; the current
+    directory is put on `sys.path` as ``python -m`` does, also for the console script), call
+    FACTORY with no arguments and check the result (`check_problem`: the contract, the
+    avoid-set over-approximation, the declared fast paths).  Every failure is an
+    `InvalidParameterError` naming the module or attribute (the CLI exits 2).  Importing the
+    module runs its code: that is what ``--env MODULE:FACTORY`` asks for."""
+    import importlib
+
+    from .errors import ProblemDefinitionError
+    from .problem import ReachAvoidProblem, check_problem
+
+    module, _, attr = text.partition(":")
+    module, attr = module.strip(), attr.strip()
+    if not module or not attr or ":" in attr or "/" in module or "\\" in module \
+            or module.endswith(".py") or not all(p.isidentifier() for p in module.split(".")) \
+            or not all(p.isidentifier() for p in attr.split(".")):
+        raise InvalidParameterError(
+            f"--env {text!r}: expected a registered name or MODULE:FACTORY with a dotted module "
+            f"path (e.g. mypkg.world:make_world), not a file path")
+    cwd = os.getcwd()
+    if cwd not in sys.path and "" not in sys.path:
+        sys.path.insert(0, cwd)
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        raise InvalidParameterError(
+            f"--env {text!r}: cannot import module {module!r} ({exc}); it must be importable "
+            f"from the current directory or PYTHONPATH") from None
+    except Exception as exc:
+        raise InvalidParameterError(
+            f"--env {text!r}: importing module {module!r} failed: {type(exc).__name__}: {exc}"
+        ) from None
+    obj = mod
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            raise InvalidParameterError(
+                f"--env {text!r}: module {module!r} has no attribute {attr!r}")
+        obj = getattr(obj, part)
+    if not callable(obj):
+        raise InvalidParameterError(f"--env {text!r}: {module}:{attr} is not callable (a "
+                                    f"factory or class returning a problem)")
+    try:
+        problem = obj()
+    except BeliefCertError:
+        raise
+    except Exception as exc:
+        raise InvalidParameterError(
+            f"--env {text!r}: calling {module}:{attr}() failed: {type(exc).__name__}: {exc}"
+        ) from None
+    if not isinstance(problem, ReachAvoidProblem):
+        raise InvalidParameterError(
+            f"--env {text!r}: {module}:{attr}() returned {type(problem).__name__}, not a "
+            f"problem (beliefcert.problem.ReachAvoidProblem)")
+    try:
+        check_problem(problem)
+    except ProblemDefinitionError as exc:
+        raise InvalidParameterError(f"--env {text!r}: {module}:{attr}() is not a valid "
+                                    f"problem: {exc}") from None
+    return problem
+
+
+def _env(args):
+    """``--env``: a registered name, or (when it contains ':') a user's ``MODULE:FACTORY``
+    problem (`load_factory`), loaded once per command."""
+    if not isinstance(args.env, str) or ":" not in args.env:
+        return args.env
+    cached = getattr(args, "_env_object", None)
+    if cached is None:
+        cached = load_factory(args.env)
+        args._env_object = cached
+    return cached
+
+
 def _problem(args):
     from .evaluate import make_problem
 
-    return make_problem(args.env, _kv(args.set, "--set"))
+    return make_problem(_env(args), _kv(args.set, "--set"))
 
 
 # ------------------------------------------------------------------------ commands
@@ -228,7 +310,7 @@ def cmd_evaluate(args) -> int:
         check_output_path(args.json, what="--json")
     if args.restart_stream and args.stream is None:
         raise InvalidParameterError("--restart-stream needs --stream FILE")
-    res = evaluate(args.env, args.controller, episodes=args.episodes, seed=args.seed,
+    res = evaluate(_env(args), args.controller, episodes=args.episodes, seed=args.seed,
                    workers=args.workers, n_particles=args.particles,
                    options=_controller_options(args), env_overrides=_kv(args.set, "--set"),
                    progress=not args.quiet, stream=args.stream,
@@ -236,7 +318,7 @@ def cmd_evaluate(args) -> int:
     out = res.to_json()
     pl, sd = out["path_length_mean"], out["path_length_std"]
     pl_text = "n/a" if pl is None else f"{pl:.2f} +- {sd:.2f}"
-    print(f"{args.env} / {args.controller}: episodes={res.episodes} reach={res.reach:.3f} "
+    print(f"{res.env} / {args.controller}: episodes={res.episodes} reach={res.reach:.3f} "
           f"avoid={res.avoid:.3f} success={res.success:.3f} path_length(successful)={pl_text} "
           f"[reach_first={res.reach_first:.3f}: entered the goal before any unsafe state, at any time]")
     if args.json:
@@ -302,7 +384,7 @@ def cmd_train(args) -> int:
         extra["guide"] = None if args.guide.lower() == "none" else args.guide
     if args.guide_prob is not None:
         extra["guide_prob"] = args.guide_prob
-    r = train(args.env, steps=args.steps, seed=args.seed, out=args.out, resume=args.resume,
+    r = train(_env(args), steps=args.steps, seed=args.seed, out=args.out, resume=args.resume,
               work_dir=args.work_dir, progress=not args.quiet, **extra)
     print(f"wrote {r.path}: {r.env}, {r.steps} steps, seed {r.seed}, {r.wall_time_s:.0f} s")
     return 0
@@ -311,6 +393,10 @@ def cmd_train(args) -> int:
 def _cmd_train_sweep(args, ex: dict) -> int:
     from .learning.sweep import parse_seeds, train_sweep
 
+    if ":" in args.env:
+        raise InvalidParameterError(f"--seeds sweeps a registered environment (a name); --env "
+                                    f"{args.env!r} is a MODULE:FACTORY problem: train it without "
+                                    f"--seeds, or register it (beliefcert.problems.register)")
     seeds = parse_seeds(args.seeds, "--seeds")
     select = parse_seeds(args.select_seeds if args.select_seeds is not None else "1000",
                          "--select-seeds")
@@ -451,7 +537,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="learn a BCLF by DQN (resumable, periodic evaluation)",
                        description="Train the belief CLF of an environment (Section 'Learning a "
                                    "Belief CLF'); ENV is an environment name or 'two-particle'.")
-    p.add_argument("--env", required=True, help="environment name, or two-particle")
+    p.add_argument("--env", required=True, metavar="NAME|MODULE:FACTORY",
+                   help="environment name, two-particle, or MODULE:FACTORY (a problem of your "
+                        "own, as for simulate: importing MODULE runs its code; trains with the "
+                        "default TrainConfig unless its name has a config); not with --seeds")
     p.add_argument("--steps", type=int, default=None, help="environment steps (default: the shipped model's)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--out", default=None, help="checkpoint path (default models/<env>.pt)")

@@ -122,19 +122,19 @@ class EvaluationResult:
 _WORKER: dict = {}
 
 
-def _init_worker(env: str, env_overrides: dict, controller: str, options: dict,
+def _init_worker(env, env_overrides: dict, controller: str, options: dict,
                  n_particles: int | None, seed: int = 0, in_worker: bool = False) -> None:
     """Build the problem and controller once per process (``seed``: the evaluation's base
-    seed).  In a worker process SIGINT is ignored: an interrupt is the parent's to handle."""
+    seed; ``env``: a name or a problem object, which reaches a pool's workers once, pickled
+    in the initializer's arguments).  In a worker process SIGINT is ignored: an interrupt is the parent's to handle."""
     if in_worker:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         if hasattr(signal, "pthread_sigmask"):   # started with SIGINT blocked: see _sigint_deferred
             signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from . import problems
     from .control import registry
 
-    problem = problems.make(env, **env_overrides)
+    problem = make_problem(env, env_overrides)
     _WORKER.update(problem=problem, controller=controller, options=options,
                    n_particles=n_particles, seed=seed,
                    stack=registry.make(controller, problem, **options))
@@ -246,28 +246,98 @@ def _as_dict(name: str, value) -> dict:
     return dict(value)
 
 
-def make_problem(env: str, overrides: dict | None = None):
-    """``problems.make(env, **overrides)`` for the entry points, with every failure an
-    `InvalidParameterError` (``name`` itself is refused by `problems.make`: the environment is
-    chosen by ``env``)."""
-    from . import problems
+def is_problem_name(env) -> bool:
+    """True for a registered-name reference (a string), False for a problem object."""
+    return isinstance(env, str)
 
-    if not isinstance(env, str):
-        raise InvalidParameterError(f"env must be an environment name (a string), got {env!r}")
+
+def problem_name(env) -> str:
+    """The name an entry point reports for ``env`` (a name, or a problem object's ``name``)."""
+    if isinstance(env, str):
+        return env
+    return str(getattr(env, "name", type(env).__name__))
+
+
+def problem_class(problem) -> str:
+    """``module:qualname`` of a problem object's class (recorded for objects, not names)."""
+    cls = type(problem)
+    return f"{cls.__module__}:{cls.__qualname__}"
+
+
+def check_problem_object(env) -> None:
+    """Refuse what is neither a name nor an object of the `ReachAvoidProblem` protocol."""
+    from .problem import ReachAvoidProblem, protocol_members
+
+    if isinstance(env, str):
+        return
+    if env is None or isinstance(env, (bytes, int, float, dict, list, tuple)) \
+            or not isinstance(env, ReachAvoidProblem):
+        missing = [m for m in protocol_members() if not hasattr(env, m)]
+        raise InvalidParameterError(
+            f"env must be an environment name (a string; see `beliefcert list`) or a problem "
+            f"object (beliefcert.problem.ReachAvoidProblem), got {env!r}"
+            + (f" (missing: {', '.join(missing)})" if missing else ""))
+
+
+def make_problem(env, overrides: dict | None = None):
+    """The problem of an entry point, from a registered name or a problem object.
+
+    A name: ``problems.make(env, **overrides)``.  A problem object (any `ReachAvoidProblem`,
+    e.g. ``bc.make("antenna", horizon=5)`` or a user's own dataclass): used as is, or, with
+    overrides, ``with_overrides(env, **overrides)`` (a dataclass problem only; anything else is
+    refused).  Every failure is an `InvalidParameterError` (``name`` itself is refused by
+    `problems.make`: the environment is chosen by ``env``)."""
+    from dataclasses import is_dataclass
+
+    from . import problems
+    from .problem import with_overrides
+
+    check_problem_object(env)
     overrides = _as_dict("env_overrides", overrides)
     try:
-        return problems.make(env, **overrides)
+        if isinstance(env, str):
+            return problems.make(env, **overrides)
+        if not overrides:
+            return env
+        if not is_dataclass(env):
+            raise InvalidParameterError(
+                f"env_overrides {sorted(overrides)} need a dataclass problem; "
+                f"{problem_name(env)!r} ({problem_class(env)}) is not one: build the problem "
+                f"with the parameters you want instead")
+        return with_overrides(env, **overrides)
     except BeliefCertError:
         raise
     except (ValueError, OverflowError) as exc:    # a value no field conversion accepts
-        raise InvalidParameterError(f"{env}: invalid parameter value in {overrides}: {exc}") from None
+        raise InvalidParameterError(
+            f"{problem_name(env)}: invalid parameter value in {overrides}: {exc}") from None
 
 
-def stream_config(env: str, controller: str, opts: dict, env_overrides: dict, seed: int,
+def check_picklable(problem, where: str, dumps=None) -> None:
+    """A problem object shipped to worker processes must pickle (``dumps``: `pickle.dumps`
+    unless given, e.g. Ray's cloudpickle); else `InvalidParameterError` naming it and the fix
+    (a class defined at module level, not inside a function)."""
+    import pickle
+
+    try:
+        (dumps or pickle.dumps)(problem)
+    except Exception as exc:
+        raise InvalidParameterError(
+            f"{problem_name(problem)!r} ({problem_class(problem)}) cannot be sent to {where}: "
+            f"it does not pickle ({type(exc).__name__}: {exc}); define its class at module "
+            f"level (not inside a function) with picklable fields, or run with workers=1"
+        ) from None
+
+
+def stream_config(env, controller: str, opts: dict, env_overrides: dict, seed: int,
                   episodes: int, n_particles: int | None) -> dict:
     """What a stream header records and a resumed stream must match: the names, the resolved
     options, the overrides, seed, episodes, particles and the `fingerprint` (problem
-    parameters, checkpoint sha256 for BCLF controllers, package version)."""
+    parameters, checkpoint sha256 for BCLF controllers, package version).
+
+    ``env`` is a name or a problem object; for an object the header's ``env`` is its name and
+    the fingerprint also records its class (``module:qualname``), so a stream written for
+    another problem class or other parameters is refused.  For a name nothing else is added
+    (headers of name-based streams are unchanged)."""
     import json
     from types import SimpleNamespace
 
@@ -276,18 +346,26 @@ def stream_config(env: str, controller: str, opts: dict, env_overrides: dict, se
     fp = fingerprint(SimpleNamespace(env=env, env_overrides=env_overrides, controller=controller,
                                      options=opts))
     return json.loads(json.dumps(
-        {"env": env, "controller": controller, "options": opts, "env_overrides": env_overrides,
+        {"env": problem_name(env), "controller": controller, "options": opts, "env_overrides": env_overrides,
          "seed": seed, "episodes": episodes, "n_particles": n_particles, "fingerprint": fp},
         default=str))
 
 
-def evaluate(env: str, controller: str = "ref", *, episodes: int = 100, seed: int = 0,
+def evaluate(env, controller: str = "ref", *, episodes: int = 100, seed: int = 0,
              workers: int = 1, n_particles: int | None = None, options: dict | None = None,
              env_overrides: dict | None = None, progress: bool = False,
              executor="local", address: str | None = None, stream=None,
              restart_stream: bool = False) -> EvaluationResult:
     """Run ``episodes`` episodes; returns an `EvaluationResult` (same for any ``workers`` and
     any ``executor``).
+
+    ``env``: a registered name (``"antenna"``) or a problem object (any `ReachAvoidProblem`:
+    ``bc.make("antenna", horizon=5)``, a user's own dataclass).  An object runs as is on every
+    executor; a process pool receives it once per worker (pickled in the initializer's
+    arguments, for fork and spawn alike), so with ``workers > 1`` it must pickle: a class
+    defined at module level (with spawn, importable by the workers; a script's ``__main__``
+    is).  ``env_overrides`` with an object apply `with_overrides` (dataclass problems only).
+    ``EvaluationResult.env`` is the problem's name.
 
     ``executor``: ``"local"`` (this process when ``workers == 1``, else a process pool),
     ``"ray"`` (episodes as Ray tasks; ``address`` joins a running cluster, else a local Ray
@@ -309,8 +387,7 @@ def evaluate(env: str, controller: str = "ref", *, episodes: int = 100, seed: in
     """
     from . import executors as X
 
-    if not isinstance(env, str):
-        raise InvalidParameterError(f"env must be an environment name (a string), got {env!r}")
+    check_problem_object(env)
     if not isinstance(controller, str):
         raise InvalidParameterError(
             f"controller must be a controller name (a string; see `beliefcert list`), got {controller!r}")
@@ -336,6 +413,11 @@ def evaluate(env: str, controller: str = "ref", *, episodes: int = 100, seed: in
     in_process = workers == 1 and is_local  # as asked: a pool even when capped to one worker,
     if is_local:                            # so torch never loads in the caller
         workers = resources.worker_count(workers, episodes)
+    if not isinstance(env, str) and is_local and not in_process:
+        check_picklable(problem, "worker processes")
+    elif not isinstance(env, str) and not is_local:
+        check_picklable(problem, "Ray workers", X.ray_dumps())
+    name = problem_name(env)
     resources.check_evaluation(problem, episodes, workers if is_local else 1, n_particles,
                                in_process=in_process)
     spec = X.EvalSpec(env=env, env_overrides=env_overrides, controller=controller, options=opts,
@@ -359,7 +441,7 @@ def evaluate(env: str, controller: str = "ref", *, episodes: int = 100, seed: in
         todo = [i for i in range(episodes) if i not in results]
         if progress:
             from tqdm.auto import tqdm
-            bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"{env}/{controller}",
+            bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"{name}/{controller}",
                        unit="ep")
 
         def collect(chunk: list) -> None:
@@ -384,6 +466,6 @@ def evaluate(env: str, controller: str = "ref", *, episodes: int = 100, seed: in
             st.close()
         if owned:
             ex.close()
-    return EvaluationResult(env=env, controller=controller, episodes=episodes, seed=seed,
+    return EvaluationResult(env=name, controller=controller, episodes=episodes, seed=seed,
                             options=opts, env_overrides=env_overrides,
                             per_episode=[results[i] for i in range(episodes)])

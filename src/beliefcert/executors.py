@@ -4,7 +4,8 @@ An executor runs a set of episode *indices* of one evaluation (`EvalSpec`) and h
 finished episode to a callback as ``(index, EpisodeMetrics)``.  Episode ``i`` is always
 simulated with seed ``episode_seed(spec.seed, i)`` on a problem and controller stack built
 from the same names and resolved options, so the per-episode results do not depend on the
-executor, the number of workers or the order in which episodes finish.
+executor, the number of workers or the order in which episodes finish.  The problem is a
+registered name or a problem object (`beliefcert.evaluate.make_problem`).
 
 * ``local`` (`LocalExecutor`): ``workers == 1`` runs in this process; otherwise a process
   pool (`beliefcert.evaluate._run_pool`, unchanged from before: lazily computed seeds,
@@ -46,9 +47,10 @@ SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_N
 
 @dataclass(frozen=True)
 class EvalSpec:
-    """What every episode of one evaluation shares (all plain, picklable data)."""
+    """What every episode of one evaluation shares (plain, picklable data; ``env`` is a name
+    or a picklable problem object, built in each worker by `beliefcert.evaluate.make_problem`)."""
 
-    env: str
+    env: object                   #: a registered name or a problem object (pickled to workers)
     env_overrides: dict
     controller: str
     options: dict                 #: resolved controller options
@@ -115,6 +117,16 @@ def import_ray():
     return ray
 
 
+def ray_dumps():
+    """Ray's serializer for the objects it ships (cloudpickle), or `pickle.dumps` without Ray."""
+    try:
+        from ray import cloudpickle
+        return cloudpickle.dumps
+    except ImportError:
+        import pickle
+        return pickle.dumps
+
+
 _RAY_CACHE: "collections.OrderedDict[str, tuple]" = collections.OrderedDict()
 
 
@@ -127,10 +139,10 @@ def _ray_worker_state(spec: EvalSpec):
         import sys
         if "torch" in sys.modules:
             sys.modules["torch"].set_num_threads(1)
-        from . import problems
         from .control import registry
+        from .evaluate import make_problem
 
-        problem = problems.make(spec.env, **spec.env_overrides)
+        problem = make_problem(spec.env, spec.env_overrides)
         state = (problem, registry.make(spec.controller, problem, **spec.options))
         _RAY_CACHE[spec.token] = state
         while len(_RAY_CACHE) > 2:               # a worker serves one evaluation at a time

@@ -53,8 +53,15 @@ def _fmt(x) -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.2f}"
 
 
+def _name(cell) -> str:
+    """The environment name of a cell or figure (``env``: a registered name or a problem
+    object, whose ``name`` is used)."""
+    from ..evaluate import problem_name
+    return problem_name(cell.env)
+
+
 def _slug(cell) -> str:
-    raw = f"{cell.env}_{cell.label}"
+    raw = f"{_name(cell)}_{cell.label}"
     return "".join(ch if ch.isalnum() or ch in "._-" else "_" for ch in raw)
 
 
@@ -101,24 +108,37 @@ def legacy_cell_path(cell_dir: Path, cell) -> Path:
     return Path(cell_dir) / f"{_slug(cell)}.json"
 
 
-def fingerprint(cell) -> dict:
-    """What a cached cell's numbers depend on besides its options: the problem's parameters
-    (after ``env_overrides``) and, for BCLF controllers, the checkpoint file (sha256 prefixes),
-    plus the package version.  A cell whose fingerprint changed is recomputed."""
+def parameter_hash(prob) -> str:
+    """sha256 prefix of a problem's parameters (its dataclass fields, as sorted JSON; arrays
+    as lists; a non-dataclass problem by its ``repr``)."""
     import dataclasses
     import hashlib
 
-    from .. import __version__, problems
-    from ..control import registry
-
-    prob = problems.make(cell.env, **cell.env_overrides)
     if dataclasses.is_dataclass(prob):
         params = {f.name: getattr(prob, f.name) for f in dataclasses.fields(prob)}
-    else:                                                        # pragma: no cover
+    else:
         params = repr(prob)
     text = json.dumps(params, sort_keys=True,
                       default=lambda v: v.tolist() if isinstance(v, np.ndarray) else repr(v)).encode()
-    fp = {"version": __version__, "problem": hashlib.sha256(text).hexdigest()[:16]}
+    return hashlib.sha256(text).hexdigest()[:16]
+
+
+def fingerprint(cell) -> dict:
+    """What a cached cell's numbers depend on besides its options: the problem's parameters
+    (after ``env_overrides``) and, for BCLF controllers, the checkpoint file (sha256 prefixes),
+    plus the package version.  A cell whose fingerprint changed is recomputed.  ``cell.env``
+    is a registered name or a problem object; for an object the fingerprint also records its
+    class (``module:qualname``); for a name it is exactly as before."""
+    import hashlib
+
+    from .. import __version__
+    from ..control import registry
+    from ..evaluate import make_problem, problem_class
+
+    prob = make_problem(cell.env, cell.env_overrides)
+    fp = {"version": __version__, "problem": parameter_hash(prob)}
+    if not isinstance(cell.env, str):      # a problem object: its class too (names: unchanged)
+        fp["class"] = problem_class(prob)
     if "model" in registry.spec(cell.controller).options:
         from ..learning.checkpoint import default_model_path
         model = Path(cell.options.get("model") or default_model_path(prob))
@@ -161,9 +181,9 @@ def check_cell_result(result, cell, key: dict) -> None:
 
     if not isinstance(result, dict):
         raise ValueError(f"result is a {type(result).__name__}, not an object")
-    if result.get("env") != cell.env or result.get("controller") != cell.controller:
+    if result.get("env") != _name(cell) or result.get("controller") != cell.controller:
         raise ValueError(f"result is for {result.get('env')!r}/{result.get('controller')!r}, "
-                         f"not {cell.env!r}/{cell.controller!r}")
+                         f"not {_name(cell)!r}/{cell.controller!r}")
     if not isinstance(result.get("options"), dict):
         raise ValueError("result.options is not an object")
     for name in ("episodes", "seed"):
@@ -301,9 +321,9 @@ def _select(table: Table, only) -> list[int]:
     if not only or any(not isinstance(o, str) or not o.strip() for o in only):
         raise InvalidParameterError(f"only must be a non-empty list of non-empty strings, got {only!r}")
     chosen = [i for i, c in enumerate(table.cells)
-              if any(o in f"{c.env} {c.controller} {c.label}" for o in only)]
+              if any(o in f"{_name(c)} {c.controller} {c.label}" for o in only)]
     if not chosen:
-        envs = sorted({c.env for c in table.cells})
+        envs = sorted({_name(c) for c in table.cells})
         ctrls = sorted({c.controller for c in table.cells})
         labels = list(dict.fromkeys(c.label for c in table.cells))
         raise InvalidParameterError(
@@ -386,7 +406,7 @@ def run_table(table: Table, out: Path, *, episodes: int | None = None, workers: 
             cell, key = table.cells[i], keys[i]
             js = _cached(cell_dir, cell, key, echo)
             if js is not None:
-                echo(f"  {cell.env:<10} {cell.label:<20} (cached) reach={js['reach']:.2f} "
+                echo(f"  {_name(cell):<10} {cell.label:<20} (cached) reach={js['reach']:.2f} "
                      f"avoid={js['avoid']:.2f} success={js['success']:.2f}")
             else:
                 live = stream_path(cell_dir, cell, episodes, seed)
@@ -397,11 +417,11 @@ def run_table(table: Table, out: Path, *, episodes: int | None = None, workers: 
                 try:
                     check_cell_result(js, cell, key)
                 except ValueError as exc:               # pragma: no cover - a bug, not an input
-                    raise BeliefCertError(f"cell {cell.env}/{cell.label}: the evaluation gave an "
+                    raise BeliefCertError(f"cell {_name(cell)}/{cell.label}: the evaluation gave an "
                                           f"invalid result ({exc}); not cached") from None
                 atomic_write_json(cell_path(cell_dir, cell, episodes, seed), {"key": key, "result": js})
                 live.unlink(missing_ok=True)         # the cell file now holds every episode
-                echo(f"  {cell.env:<10} {cell.label:<20} reach={res.reach:.2f} avoid={res.avoid:.2f} "
+                echo(f"  {_name(cell):<10} {cell.label:<20} reach={res.reach:.2f} avoid={res.avoid:.2f} "
                      f"success={res.success:.2f}")
             results[i] = js
         for i, cell in enumerate(table.cells):        # the cells this run did not touch
@@ -414,13 +434,13 @@ def run_table(table: Table, out: Path, *, episodes: int | None = None, workers: 
         for i, cell in enumerate(table.cells):
             js = results.get(i)
             if js is None:
-                missing.append({"env": cell.env, "label": cell.label, "controller": cell.controller})
+                missing.append({"env": _name(cell), "label": cell.label, "controller": cell.controller})
                 continue
-            rows.append({"env": cell.env, "label": cell.label, "controller": cell.controller,
+            rows.append({"env": _name(cell), "label": cell.label, "controller": cell.controller,
                          "options": js["options"], "reach": js["reach"], "avoid": js["avoid"],
                          "success": js["success"], "path_length_mean": js["path_length_mean"],
                          "path_length_std": js["path_length_std"], "n_infeasible": js["n_infeasible"],
-                         "paper": table.paper.get((cell.env, cell.label))})
+                         "paper": table.paper.get((_name(cell), cell.label))})
         result = {"name": table.name, "title": table.title, "episodes": episodes, "seed": seed,
                   "rows": rows}
         if missing:
@@ -455,7 +475,7 @@ def markdown(result: dict, table: Table | None = None) -> str:
     entries = [(r["env"], r["label"], r) for r in result["rows"]] + \
               [(m["env"], m["label"], None) for m in missing]
     if table is not None:
-        order = {(c.env, c.label): i for i, c in enumerate(table.cells)}
+        order = {(_name(c), c.label): i for i, c in enumerate(table.cells)}
         entries.sort(key=lambda e: order.get((e[0], e[1]), len(order)))
     for env, label, r in entries:
         if r is None:
@@ -485,7 +505,7 @@ def _json_safe(obj):
 def run_figure(fig: Figure, out: Path, echo=print) -> dict:
     """Simulate the figure's episode and write ``<out>/<name>.png``, ``.gif`` and ``.json``
     (paths checked before the simulation; the folder locked while it runs)."""
-    from .. import problems
+    from ..evaluate import make_problem
     from ..plots import animate_episode, plot_episode
     from ..sim import simulate
 
@@ -495,7 +515,7 @@ def run_figure(fig: Figure, out: Path, echo=print) -> dict:
         check_output_path(p, what="figure file")
     with FolderLock(out):
         _remove_temps(out)
-        problem = problems.make(fig.env, **fig.env_overrides)
+        problem = make_problem(fig.env, fig.env_overrides)
         traj = simulate(problem, fig.controller, seed=fig.seed, controller_options=fig.options,
                         record_particles=300)
         plot_episode(traj, str(targets[0]))

@@ -106,14 +106,16 @@ class TrainResult:
     evaluations: list         #: [{"step", "return", "length", "localized"}, ...]
 
 
-def belief_task(env: str, cfg: TrainConfig, env_overrides: dict | None = None) -> TrainingTask:
-    """The BCLF task of a registered environment (`BeliefEnv` + `SetQNet`)."""
-    from .. import problems
+def belief_task(env, cfg: TrainConfig, env_overrides: dict | None = None) -> TrainingTask:
+    """The BCLF task of a registered environment or a problem object (`BeliefEnv` +
+    `SetQNet`); the task (and so the checkpoint) records the problem's name."""
+    from ..evaluate import make_problem, problem_name
     from .belief_env import BeliefEnv
     from .network import set_arch
     from .sb3 import SetFeaturesExtractor
 
-    problem = problems.make(env, **(env_overrides or {}))
+    problem = make_problem(env, env_overrides)
+    env = problem_name(env)
     probe = BeliefEnv(problem, n_particles=cfg.train_particles, obs_particles=cfg.obs_particles,
                       max_steps=cfg.max_episode_steps)
     arch = set_arch(problem.n, len(problem.ig_actions), cfg.head_hidden, cfg.enc_hidden, cfg.latent)
@@ -133,8 +135,8 @@ def belief_task(env: str, cfg: TrainConfig, env_overrides: dict | None = None) -
                "ig_period": float(problem.ig_period), "env_overrides": dict(env_overrides or {})})
 
 
-def _task(env: str, cfg: TrainConfig, env_overrides: dict | None) -> TrainingTask:
-    if env == "two-particle":
+def _task(env, cfg: TrainConfig, env_overrides: dict | None) -> TrainingTask:
+    if isinstance(env, str) and env == "two-particle":
         from .two_particle import training_task
         return training_task(cfg)
     return belief_task(env, cfg, env_overrides)
@@ -210,14 +212,17 @@ def config_from_json(d, where: str) -> TrainConfig:
         raise CheckpointError(f"{where!r}: run.config: {exc}") from None
 
 
-def train(env: str, steps: int | None = None, seed: int = 0, out: str | os.PathLike | None = None,
+def train(env, steps: int | None = None, seed: int = 0, out: str | os.PathLike | None = None,
           *, config: TrainConfig | None = None, resume: bool = False,
           work_dir: str | os.PathLike | None = None, progress: bool = True,
           log: Callable[[str], None] | None = None, env_overrides: dict | None = None,
           **overrides) -> TrainResult:
     """Train the BCLF of ``env`` by DQN and export it to ``out`` (default models/<env>.pt).
 
-    ``config`` defaults to ``CONFIGS[env]`` (or `TrainConfig()`); keyword ``overrides`` replace
+    ``env``: a registered name, ``"two-particle"``, or a problem object (any
+    `ReachAvoidProblem`, e.g. a user's own dataclass; the checkpoint and the default paths use
+    its ``name``).  ``config`` defaults to ``CONFIGS[name]`` where the problem's name has one
+    (so ``bc.make("antenna")`` trains with the antenna config), else `TrainConfig()`; keyword ``overrides`` replace
     its fields (e.g. ``eval_every=0``); ``env_overrides`` are problem parameters (as
     ``beliefcert.make(env, **env_overrides)``; eps and delta_l are recorded in the checkpoint
     and checked when it is loaded).  Progress lines go to ``log`` (default print) when
@@ -240,8 +245,14 @@ def train(env: str, steps: int | None = None, seed: int = 0, out: str | os.PathL
 
     from .. import validate as V
 
+    from ..evaluate import check_problem_object, make_problem, problem_name
+
     seed = V.seed(seed)
-    base = config or CONFIGS.get(env, TrainConfig())
+    check_problem_object(env)
+    if not isinstance(env, str):
+        make_problem(env, env_overrides)           # a bad override fails here, before the work
+    name = problem_name(env)
+    base = config or CONFIGS.get(name, TrainConfig())
     if steps is not None:
         overrides["steps"] = V.count("steps", steps)
     bad = set(overrides) - set(TrainConfig.__dataclass_fields__)
@@ -250,28 +261,49 @@ def train(env: str, steps: int | None = None, seed: int = 0, out: str | os.PathL
                                     f"{', '.join(TrainConfig.__dataclass_fields__)}")
     cfg = check_config(replace(base, **overrides))
     say = (log or (lambda s: print(s, flush=True))) if progress else (lambda s: None)
-    out = Path(out) if out is not None else default_model_dir() / f"{env}.pt"
+    out = Path(out) if out is not None else default_model_dir() / f"{name}.pt"
     check_output_path(out, what="checkpoint", suffixes=(".pt", ".pth"))
-    work = Path(work_dir) if work_dir is not None else default_work_dir(env, seed)
+    work = Path(work_dir) if work_dir is not None else default_work_dir(name, seed)
     if work.exists() and not work.is_dir():
         raise InvalidParameterError(f"work folder {str(work)!r} exists and is not a folder")
     with FolderLock(work):
         state = resume_state.read(work) if resume else None
         if resume and state is None:
-            say(f"[train {env}] nothing to resume in {work}: starting a fresh run")
+            say(f"[train {name}] nothing to resume in {work}: starting a fresh run")
         if state is not None:
             cfg = _resumed_config(state, env, seed, env_overrides, config, overrides)
         return _train(env, seed, out, work, cfg, state, say, env_overrides)
 
 
+def problem_identity(env, env_overrides=None) -> dict | None:
+    """How a resume state records a problem object besides its name: its class
+    (``module:qualname``) and the hash of its parameters after the overrides
+    (`beliefcert.experiments.runner.parameter_hash`).  None for a registered name (recorded by
+    name and overrides, as before), so a name's resume state is unchanged."""
+    if isinstance(env, str):
+        return None
+    from ..evaluate import make_problem, problem_class
+    from ..experiments.runner import parameter_hash
+
+    prob = make_problem(env, env_overrides)
+    return {"class": problem_class(prob), "parameters": parameter_hash(prob)}
+
+
 def _resumed_config(state, env, seed, env_overrides, config, overrides) -> TrainConfig:
     """The config of a resumed run: the recorded one, with the allowed changes asked for."""
     from ..errors import CheckpointError
+    from ..evaluate import problem_name
 
     where = str(state.path)
     run = state.run
-    if run.get("env") != env:
-        raise CheckpointError(f"{where!r} holds a run of {run.get('env')!r}, not {env!r}")
+    name = problem_name(env)
+    if run.get("env") != name:
+        raise CheckpointError(f"{where!r} holds a run of {run.get('env')!r}, not {name!r}")
+    if run.get("problem") != problem_identity(env, env_overrides):
+        raise CheckpointError(
+            f"{where!r} holds a run of another problem named {name!r} (recorded "
+            f"{run.get('problem') or 'the registered environment'}, asked "
+            f"{problem_identity(env, env_overrides) or 'the registered environment'})")
     if run.get("seed") != seed:
         raise InvalidParameterError(f"{where!r} holds a run with seed {run.get('seed')!r}, not "
                                     f"{seed} (resume with --seed {run.get('seed')})")
@@ -290,19 +322,22 @@ def _resumed_config(state, env, seed, env_overrides, config, overrides) -> Train
     return asked
 
 
-def _train(env, seed, out, work, cfg, state, say, env_overrides) -> TrainResult:
+def _train(problem, seed, out, work, cfg, state, say, env_overrides) -> TrainResult:
     import torch
     from stable_baselines3 import DQN
 
     from .checkpoint import save_checkpoint
     from . import resume_state
     from ..io import atomic_write_json
+    from ..evaluate import problem_name
 
+    env = problem_name(problem)       # the name in messages, the run record and the checkpoint
+    identity = problem_identity(problem, env_overrides)
     if cfg.guide is not None:
         from .guides import get_guide
         guide = get_guide(cfg.guide)
     torch.set_num_threads(max(1, int(cfg.threads)))
-    task = _task(env, cfg, env_overrides)
+    task = _task(problem, cfg, env_overrides)
     record_path = work / resume_state.RECORD_FILE
 
     train_env = task.make_env()
@@ -360,6 +395,8 @@ def _train(env, seed, out, work, cfg, state, say, env_overrides) -> TrainResult:
         run = {"env": env, "seed": int(seed), "env_overrides": _plain(env_overrides or {}),
                "config": _plain(asdict(cfg)), "record": _plain(record),
                "progress": callback.state_dict()}
+        if identity is not None:                    # a problem object (names: unchanged)
+            run["problem"] = identity
         resume_state.save(work, model, run, replay=cfg.save_replay)
         atomic_write_json(record_path, _plain(record), indent=1)
 

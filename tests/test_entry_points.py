@@ -1,0 +1,316 @@
+"""Every entry point takes a problem object or a name (issue 9, item 3).
+
+`Rail` below is defined only here (a module-level dataclass, never registered): it goes
+through `simulate`, `evaluate` (in this process and in a 2-worker pool), a stream resume,
+`train` and the CLI's ``--env MODULE:FACTORY``; a registered name keeps main's results.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import beliefcert as bc
+from beliefcert.errors import CheckpointError, InvalidParameterError
+
+SRC = str(Path(__file__).resolve().parents[1] / "src")
+
+
+@dataclass(frozen=True, eq=False)
+class Rail:
+    """1-D robot on a rail: position sensor with noise, goal at x = 1, wall at x = -1."""
+
+    name: str = "rail"
+    n: int = 1
+    m: int = 1
+    dt: float = 0.05
+    meas_period: float = 0.1
+    ig_period: float = 0.2
+    horizon: float = 1.5
+    n_particles: int = 100
+    eps: float = 0.3
+    delta_l: float = 0.1
+    delta_a_bar: float = 0.05
+    ref_gain: float = 1.0
+    noise: float = 0.2
+    u_low: np.ndarray = field(default_factory=lambda: np.array([-1.0]))
+    u_high: np.ndarray = field(default_factory=lambda: np.array([1.0]))
+    sigma: np.ndarray = field(default_factory=lambda: np.array([[0.02]]))
+    G: np.ndarray = field(default_factory=lambda: np.eye(1))
+    bounds: np.ndarray = field(default_factory=lambda: np.array([[-2.0, 2.0]]))
+    loc_dims: tuple = (0,)
+    goal_center: np.ndarray = field(default_factory=lambda: np.array([1.0]))
+    ig_actions: np.ndarray = field(default_factory=lambda: np.array([[0.0], [1.0], [-1.0]]))
+
+    def drift(self, X):
+        return np.zeros_like(X)
+
+    def input_matrix(self, X):
+        return np.ones((X.shape[0], 1, 1))
+
+    def measure(self, X, rng):
+        return X + self.noise * rng.standard_normal(X.shape)
+
+    def log_likelihood(self, z, X):
+        return -0.5 * ((z[0] - X[:, 0]) / self.noise) ** 2
+
+    def barrier(self, X):               # h = x + 1 >= 0 outside the wall
+        return X[:, 0] + 1.0
+
+    def barrier_grad(self, X):
+        return np.ones_like(X)
+
+    def barrier_hess(self, X):
+        return np.zeros((X.shape[0], 1, 1))
+
+    def in_unsafe(self, X):
+        return X[:, 0] < -1.0
+
+    def goal_margin(self, X):
+        return 0.2 - np.abs(X[:, 0] - 1.0)
+
+    def in_goal(self, X):
+        return self.goal_margin(X) > 0
+
+    def constrain(self, X):
+        return X
+
+    def sample_initial(self, N, rng):
+        return rng.uniform(-0.3, 0.3, (N, 1))
+
+    def initial_state(self, rng):
+        return self.sample_initial(1, rng)[0]
+
+
+@dataclass(frozen=True, eq=False)
+class Rail2(Rail):
+    """Same parameters, another class: a stream of Rail must not resume as Rail2."""
+
+
+def _eps(res):
+    return [{k: v for k, v in e.to_dict().items() if k != "wall_time"} for e in res.per_episode]
+
+
+def test_check_and_simulate_an_unregistered_problem():
+    from beliefcert import problems
+    from beliefcert.problem import check_problem
+
+    assert "rail" not in problems.names()
+    check_problem(Rail())
+    traj = bc.simulate(Rail(), "ref+bcbf", seed=3)
+    assert traj.metrics.avoided and traj.metrics.duration > 0
+
+
+def test_evaluate_an_object_with_one_and_two_workers_gives_identical_episodes():
+    one = bc.evaluate(Rail(), "ref+bcbf", episodes=4, seed=11, workers=1)
+    two = bc.evaluate(Rail(), "ref+bcbf", episodes=4, seed=11, workers=2)
+    assert one.env == two.env == "rail"
+    assert _eps(one) == _eps(two)
+    from beliefcert.evaluate import episode_seed
+    assert [e.seed for e in one.per_episode] == [episode_seed(11, i) for i in range(4)]
+    assert len({e["path_length"] for e in _eps(one)}) > 1    # episodes differ (seeds used)
+
+
+def test_env_overrides_on_an_object_apply_with_overrides():
+    res = bc.evaluate(Rail(), "ref", episodes=2, seed=0, env_overrides={"horizon": 0.4})
+    assert all(e.duration <= 0.4 + 1e-9 for e in res.per_episode)
+    assert res.env_overrides == {"horizon": 0.4}
+    with pytest.raises(InvalidParameterError, match="nonexistent"):
+        bc.evaluate(Rail(), "ref", episodes=1, env_overrides={"nonexistent": 1})
+
+
+def test_evaluate_a_shipped_problem_object_equals_its_name():
+    by_name = bc.evaluate("toy1d", "ref", episodes=2, seed=4, env_overrides={"horizon": 2.0})
+    by_obj = bc.evaluate(bc.make("toy1d", horizon=2.0), "ref", episodes=2, seed=4)
+    assert by_obj.env == "toy1d"
+    assert _eps(by_name) == _eps(by_obj)
+
+
+def test_a_registered_name_keeps_mains_per_episode_results():
+    """Pinned from main (before this change): antenna, ref+bcbf, seed 7, horizon 5."""
+    res = bc.evaluate("antenna", "ref+bcbf", episodes=3, seed=7, env_overrides={"horizon": 5.0})
+    got = [(e.seed, e.reached, e.avoided, round(e.path_length, 9)) for e in res.per_episode]
+    assert got == [(1201125462, False, True, 2.495523242), (3618983171, False, True, 1.903572695),
+                   (3831650445, True, True, 3.721000405)]
+    assert res.per_episode[0].n_infeasible == 17 and res.per_episode[0].n_filter_modified == 241
+
+
+def test_stream_headers_for_names_are_unchanged_and_objects_record_their_class():
+    from beliefcert.control import registry
+    from beliefcert.evaluate import stream_config
+
+    opts = registry.resolve_options("ref+bcbf")
+    named = stream_config("antenna", "ref+bcbf", opts, {"horizon": 5.0}, 7, 3, None)
+    assert named["fingerprint"] == {"version": bc.__version__, "problem": "ade9f384183d89ea"}
+    assert named["env"] == "antenna"            # main's header, bit for bit (pinned hash)
+    obj = stream_config(bc.make("antenna", horizon=5.0), "ref+bcbf", opts, {}, 7, 3, None)
+    assert obj["fingerprint"]["problem"] == "ade9f384183d89ea"
+    assert obj["fingerprint"]["class"] == "beliefcert.problems.antenna:Antenna"
+    rail = stream_config(Rail(), "ref", {}, {}, 0, 3, None)
+    assert rail["env"] == "rail" and rail["fingerprint"]["class"].endswith(":Rail")
+    assert stream_config(Rail(noise=0.3), "ref", {}, {}, 0, 3, None) != rail
+
+
+def test_stream_of_an_object_resumes_and_refuses_another_problem(tmp_path):
+    path = tmp_path / "rail.jsonl"
+    full = bc.evaluate(Rail(), "ref", episodes=3, seed=2)
+    first = bc.evaluate(Rail(), "ref", episodes=3, seed=2, stream=path)
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines[:2]) + "\n")          # header + one episode kept
+    resumed = bc.evaluate(Rail(), "ref", episodes=3, seed=2, stream=path)
+    assert _eps(resumed) == _eps(first) == _eps(full)
+    with pytest.raises(InvalidParameterError, match="another configuration"):
+        bc.evaluate(Rail2(), "ref", episodes=3, seed=2, stream=path)        # other class
+    with pytest.raises(InvalidParameterError, match="another configuration"):
+        bc.evaluate(Rail(noise=0.25), "ref", episodes=3, seed=2, stream=path)   # other params
+
+
+def test_unpicklable_problem_is_refused_for_workers_with_a_clear_message():
+    @dataclass(frozen=True, eq=False)
+    class Local(Rail):
+        pass
+
+    bc.evaluate(Local(), "ref", episodes=1, workers=1)         # in process: fine
+    with pytest.raises(InvalidParameterError, match="module level") as exc:
+        bc.evaluate(Local(), "ref", episodes=2, workers=2)
+    assert "'rail'" in str(exc.value) and "Local" in str(exc.value)
+
+
+def test_not_a_problem_and_overrides_on_a_non_dataclass_are_refused():
+    with pytest.raises(InvalidParameterError, match="problem object"):
+        bc.evaluate(object(), "ref", episodes=1)
+    with pytest.raises(InvalidParameterError, match="problem object"):
+        bc.evaluate(3, "ref", episodes=1)
+
+    class Plain:                                  # a problem, but not a dataclass
+        def __init__(self):
+            self.__dict__.update({f: getattr(Rail(), f) for f in Rail.__dataclass_fields__})
+
+        def __getattr__(self, item):
+            return getattr(Rail(), item)
+
+    bc.evaluate(Plain(), "ref", episodes=1)
+    with pytest.raises(InvalidParameterError, match="dataclass"):
+        bc.evaluate(Plain(), "ref", episodes=1, env_overrides={"horizon": 1.0})
+
+
+def test_experiment_cells_accept_a_problem_object(tmp_path):
+    from beliefcert.experiments import Cell
+    from beliefcert.experiments.runner import cell_key, fingerprint
+
+    named = Cell("antenna", "ref+bcbf", "R", env_overrides={"horizon": 5.0})
+    assert fingerprint(named) == {"version": bc.__version__, "problem": "ade9f384183d89ea"}
+    cell = Cell(Rail(), "ref", "R")
+    key = cell_key(cell, 3, 0)
+    assert key["fingerprint"]["class"].endswith(":Rail")
+    assert cell_key(Cell(Rail(noise=0.3), "ref", "R"), 3, 0) != key
+
+
+def test_train_an_object_gives_a_loadable_checkpoint_whose_ours_stack_runs(tmp_path):
+    from beliefcert.learning.checkpoint import load_checkpoint
+    from beliefcert.learning.train import TrainConfig, train
+
+    cfg = TrainConfig(steps=200, learning_starts=50, eval_every=0, head_hidden=(16,),
+                      enc_hidden=(8,), latent=4, obs_particles=16, train_particles=50,
+                      buffer_size=1000, checkpoint_every=0, log_every=10_000)
+    out, work = tmp_path / "rail.pt", tmp_path / "run"
+    r = train(Rail(), config=cfg, out=out, work_dir=work, progress=False)
+    assert r.env == "rail" and r.steps == 200 and out.is_file()
+    ck = load_checkpoint(out)
+    assert ck.env == "rail"
+    traj = bc.simulate(Rail(), "ours", seed=0, controller_options={"model": str(out)})
+    assert traj.metrics.duration > 0
+    run = json.loads((work / "state.json").read_text())["run"]
+    assert run["env"] == "rail" and run["problem"]["class"].endswith(":Rail")
+    # the resume state refuses another problem with the same name
+    with pytest.raises(CheckpointError, match="another problem"):
+        train(Rail2(), config=cfg, out=out, work_dir=work, progress=False, resume=True, steps=250)
+    with pytest.raises(CheckpointError, match="another problem"):
+        train(Rail(noise=0.3), config=cfg, out=out, work_dir=work, progress=False, resume=True,
+              steps=250)
+
+
+def test_train_config_for_an_object_defaults_and_named_configs():
+    from beliefcert.learning import train as T
+
+    # an object whose name has a config uses it; another uses TrainConfig()
+    assert T.CONFIGS.get(bc.make("lightdark").name) is T.CONFIGS["lightdark"]
+    assert "rail" not in T.CONFIGS
+
+
+# ------------------------------------------------------------------ CLI: --env MODULE:FACTORY
+FACTORY = '''
+from dataclasses import dataclass
+from test_entry_points import Rail
+
+def make_rail():
+    return Rail(horizon=0.6)
+
+def broken():
+    raise RuntimeError("no beacon today")
+
+def not_a_problem():
+    return 42
+
+VALUE = 3
+'''
+
+
+def _cli(args, tmp_path, cwd=None):
+    env = dict(os.environ, MPLBACKEND="Agg",
+               PYTHONPATH=os.pathsep.join([SRC, str(tmp_path), str(Path(__file__).parent)]))
+    return subprocess.run([sys.executable, "-m", "beliefcert", *args], capture_output=True,
+                          text=True, timeout=240, env=env, cwd=cwd or tmp_path)
+
+
+@pytest.fixture
+def factory_dir(tmp_path):
+    (tmp_path / "railfactory.py").write_text(textwrap.dedent(FACTORY))
+    return tmp_path
+
+
+def test_cli_simulate_and_evaluate_a_module_factory(factory_dir):
+    js = factory_dir / "ev.json"
+    r = _cli(["simulate", "--env", "railfactory:make_rail", "--controller", "ref+bcbf"],
+             factory_dir)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("rail / ")
+    r = _cli(["evaluate", "--env", "railfactory:make_rail", "--controller", "ref", "--episodes",
+              "2", "--workers", "2", "--quiet", "--set", "horizon=0.4", "--json", str(js)],
+             factory_dir)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(js.read_text())
+    assert out["env"] == "rail" and out["env_overrides"] == {"horizon": "0.4"}   # as typed
+    assert all(e["duration"] <= 0.4 + 1e-9 for e in out["per_episode"])
+    lib = bc.evaluate(Rail(horizon=0.6), "ref", episodes=2, seed=0,
+                      env_overrides={"horizon": 0.4})
+    assert out["per_episode"] == json.loads(json.dumps(lib.to_json()))["per_episode"]
+
+
+@pytest.mark.parametrize("value, needle", [
+    ("nosuchmodule_xyz:make", "cannot import module 'nosuchmodule_xyz'"),
+    ("railfactory:missing", "has no attribute 'missing'"),
+    ("railfactory:broken", "no beacon today"),
+    ("railfactory:not_a_problem", "not a problem"),
+    ("railfactory:VALUE", "not callable"),
+    ("./railfactory.py:make_rail", "not a file path"),
+])
+def test_cli_module_factory_errors_exit_2_naming_what(factory_dir, value, needle):
+    r = _cli(["simulate", "--env", value], factory_dir)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert needle in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_cli_help_documents_module_factory():
+    from beliefcert.cli import build_parser
+
+    text = build_parser()._subparsers._group_actions[0].choices["simulate"].format_help()
+    assert "MODULE:FACTORY" in text and "runs its code" in " ".join(text.split())
