@@ -2,8 +2,10 @@
 
 Written only against the documented contract (`beliefcert.problem.ReachAvoidProblem`): a
 frozen dataclass of constants plus vectorised functions of all particles ``X`` (N, n).  The
-script checks it (`check_problem`), registers it, runs one episode of the reference controller
-behind the BCBF safety filter and evaluates it over a few episodes with two workers.
+script checks it (`check_problem`), runs one episode of the reference controller behind the
+BCBF safety filter and evaluates it over a few episodes with two workers, passing the problem
+object itself to every entry point (no registration needed; the same works on the command line
+as ``beliefcert evaluate --env custom_problem:BeaconWorld`` from this folder).
 
     python examples/custom_problem.py [--episodes K]
 """
@@ -15,7 +17,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 import beliefcert as bc
-from beliefcert import problems
 from beliefcert.problem import check_problem
 
 
@@ -100,12 +101,15 @@ class BeaconWorld:
 def main(episodes: int = 10) -> dict:
     world = BeaconWorld()
     check_problem(world)                                    # raises naming what is wrong
-    problems.register(world.name, BeaconWorld, "2-D robot, range beacon, disc obstacle")
     traj = bc.simulate(world, "ref+bcbf", seed=0)
     print("one episode:", traj.metrics)
-    res = bc.evaluate(world.name, "ref+bcbf", episodes=episodes, seed=0, workers=2)
-    print(f"ref+bcbf over {episodes} episodes: reach {res.reach:.2f} avoid {res.avoid:.2f} "
-          f"success {res.success:.2f}")
+    # the object goes to the workers once each (pickled: a module-level class, as here)
+    res = bc.evaluate(world, "ref+bcbf", episodes=episodes, seed=0, workers=2)
+    print(f"ref+bcbf over {episodes} episodes on {res.env}: reach {res.reach:.2f} "
+          f"avoid {res.avoid:.2f} success {res.success:.2f}")
+    # the name-based alternative (for `beliefcert reproduce`-style configs that name problems):
+    # beliefcert.problems.register(world.name, BeaconWorld, "2-D robot, range beacon, disc obstacle")
+    # bc.evaluate(world.name, "ref+bcbf", ...)
     return {"episode": traj.metrics, "evaluation": res}
 
 

@@ -314,3 +314,47 @@ def test_cli_help_documents_module_factory():
 
     text = build_parser()._subparsers._group_actions[0].choices["simulate"].format_help()
     assert "MODULE:FACTORY" in text and "runs its code" in " ".join(text.split())
+
+
+def test_pool_with_the_spawn_start_method_ships_the_object(monkeypatch):
+    """Spawned workers receive the problem in the initializer's arguments (pickled once per
+    worker) and import its class; the episodes equal the in-process ones."""
+    import importlib
+    E = importlib.import_module("beliefcert.evaluate")   # (bc.evaluate is the function)
+
+    monkeypatch.setattr(E, "_start_method", lambda: "spawn")
+    spawned = bc.evaluate(Rail(noise=0.15), "ref", episodes=3, seed=5, workers=2)
+    here = bc.evaluate(Rail(noise=0.15), "ref", episodes=3, seed=5, workers=1)
+    assert _eps(spawned) == _eps(here)
+
+
+def test_ray_task_runs_a_problem_object_shipped_by_cloudpickle():
+    """What a Ray task does with the spec (without starting Ray: ~10 s): the spec holding the
+    object goes through Ray's serializer, the task body builds the stack once per process and
+    runs episode i with the evaluation's seed i; results equal the in-process evaluation."""
+    pytest.importorskip("ray")
+    from ray import cloudpickle
+
+    from beliefcert import executors as X
+    from beliefcert.control import registry
+
+    spec = X.EvalSpec(env=Rail(), env_overrides={"horizon": 1.0}, controller="ref+bcbf",
+                      options=registry.resolve_options("ref+bcbf"), n_particles=None, seed=11)
+    shipped = cloudpickle.loads(cloudpickle.dumps(spec))
+    got = [X._ray_episode(shipped, i) for i in range(2)]
+    ref = bc.evaluate(Rail(), "ref+bcbf", episodes=2, seed=11, env_overrides={"horizon": 1.0})
+    assert [i for i, _ in got] == [0, 1]
+    assert [{k: v for k, v in m.to_dict().items() if k != "wall_time"} for _, m in got] == _eps(ref)
+
+
+def test_load_factory_finds_modules_in_the_current_directory(factory_dir, monkeypatch):
+    """The console script has no cwd on sys.path (unlike python -m): load_factory adds it."""
+    from beliefcert.cli import load_factory
+
+    monkeypatch.chdir(factory_dir)
+    monkeypatch.setattr(sys, "path", [p for p in sys.path
+                                      if p not in ("", str(factory_dir), os.getcwd())])
+    monkeypatch.delitem(sys.modules, "railfactory", raising=False)
+    problem = load_factory("railfactory:make_rail")
+    assert problem.name == "rail" and problem.horizon == 0.6
+    assert str(factory_dir) in sys.path

@@ -8,11 +8,13 @@ from pathlib import Path
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
-def test_custom_problem_example_checks_registers_and_evaluates():
+def test_custom_problem_example_checks_and_evaluates_the_object_itself():
+    """The script passes its (unregistered) problem object to `evaluate` with two workers."""
     res = subprocess.run([sys.executable, str(EXAMPLES / "custom_problem.py"), "--episodes", "4"],
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
-    line = next(ln for ln in res.stdout.splitlines() if ln.startswith("ref+bcbf over 4 episodes"))
+    line = next(ln for ln in res.stdout.splitlines()
+                if ln.startswith("ref+bcbf over 4 episodes on beacon-world:"))
     avoid = float(line.split("avoid ")[1].split()[0])
     assert avoid == 1.0          # the BCBF keeps every episode out of the disc
 
@@ -38,3 +40,19 @@ def test_custom_problem_with_a_too_small_barrier_is_refused():
 
     with pytest.raises(ProblemDefinitionError, match="under-approximates"):
         check_problem(Shrunk())
+
+
+def test_custom_problem_example_runs_from_the_cli_as_module_factory():
+    """The docstring's claim: ``beliefcert simulate --env custom_problem:BeaconWorld`` from
+    the examples folder (the class is the factory; its module is found from the cwd)."""
+    import os
+
+    src = str(EXAMPLES.parent / "src")
+    env = dict(os.environ, PYTHONPATH=src, MPLBACKEND="Agg")
+    res = subprocess.run([sys.executable, "-m", "beliefcert", "simulate", "--env",
+                          "custom_problem:BeaconWorld", "--controller", "ref+bcbf",
+                          "--set", "horizon=2"],
+                         capture_output=True, text=True, timeout=300, cwd=EXAMPLES, env=env)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.startswith("beacon-world / ref+bcbf seed=0:")
+    assert "duration=2.00s (timeout)" in res.stdout      # --set horizon=2 applied to the object
