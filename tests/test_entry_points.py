@@ -237,21 +237,40 @@ def test_train_an_object_gives_a_loadable_checkpoint_whose_ours_stack_runs(tmp_p
               steps=250)
 
 
-def test_train_config_for_an_object_defaults_and_named_configs():
-    from beliefcert.learning import train as T
+def test_train_config_for_an_object_default_or_its_names_config(monkeypatch, tmp_path):
+    """An object trains with TrainConfig() unless its name has a config in CONFIGS (or
+    config= is given); default paths use its name."""
+    import importlib
 
-    # an object whose name has a config uses it; another uses TrainConfig()
-    assert T.CONFIGS.get(bc.make("lightdark").name) is T.CONFIGS["lightdark"]
-    assert "rail" not in T.CONFIGS
+    T = importlib.import_module("beliefcert.learning.train")
+    seen = {}
+
+    def fake_train(env, seed, out, work, cfg, state, say, env_overrides):
+        seen.update(cfg=cfg, out=out, work=work)
+        return None
+
+    monkeypatch.setattr(T, "_train", fake_train)
+    monkeypatch.chdir(tmp_path)
+    T.train(Rail(), progress=False, out=tmp_path / "r.pt")
+    assert seen["cfg"] == T.TrainConfig() and seen["work"].name == "train-rail-s0"
+    T.train(bc.make("lightdark"), progress=False, out=tmp_path / "l.pt")
+    assert seen["cfg"] == T.CONFIGS["lightdark"]
+    T.train(Rail(), progress=False, out=tmp_path / "r.pt", config=T.TrainConfig(steps=7))
+    assert seen["cfg"].steps == 7
+    T.train(Rail(), progress=False, work_dir=tmp_path / "w")
+    assert seen["out"].name == "rail.pt"
 
 
 # ------------------------------------------------------------------ CLI: --env MODULE:FACTORY
 FACTORY = '''
 from dataclasses import dataclass
-from test_entry_points import Rail
+from test_entry_points import Rail, Rail2
 
 def make_rail():
-    return Rail(horizon=0.6)
+    return Rail(horizon=0.6, n_particles=200)   # >= the default obs_particles (128)
+
+def make_rail2():
+    return Rail2(horizon=0.6, n_particles=200)
 
 def broken():
     raise RuntimeError("no beacon today")
@@ -289,9 +308,22 @@ def test_cli_simulate_and_evaluate_a_module_factory(factory_dir):
     out = json.loads(js.read_text())
     assert out["env"] == "rail" and out["env_overrides"] == {"horizon": "0.4"}   # as typed
     assert all(e["duration"] <= 0.4 + 1e-9 for e in out["per_episode"])
-    lib = bc.evaluate(Rail(horizon=0.6), "ref", episodes=2, seed=0,
+    lib = bc.evaluate(Rail(horizon=0.6, n_particles=200), "ref", episodes=2, seed=0,
                       env_overrides={"horizon": 0.4})
     assert out["per_episode"] == json.loads(json.dumps(lib.to_json()))["per_episode"]
+
+
+def test_cli_train_a_module_factory_and_refuse_resuming_another_problem(factory_dir):
+    out, work = factory_dir / "rail.pt", factory_dir / "run"
+    r = _cli(["train", "--env", "railfactory:make_rail", "--steps", "60", "--out", str(out),
+              "--work-dir", str(work), "--quiet"], factory_dir)
+    assert r.returncode == 0, r.stderr
+    assert "rail, 60 steps" in r.stdout and out.is_file()
+    r = _cli(["train", "--env", "railfactory:make_rail2", "--steps", "80", "--out", str(out),
+              "--work-dir", str(work), "--resume", "--quiet"], factory_dir)
+    assert r.returncode == 2 and "another problem named 'rail'" in r.stderr, r.stderr
+    r = _cli(["train", "--env", "railfactory:make_rail", "--seeds", "0-1"], factory_dir)
+    assert r.returncode == 2 and "--seeds sweeps a registered environment" in r.stderr
 
 
 @pytest.mark.parametrize("value, needle", [
@@ -356,5 +388,5 @@ def test_load_factory_finds_modules_in_the_current_directory(factory_dir, monkey
                                       if p not in ("", str(factory_dir), os.getcwd())])
     monkeypatch.delitem(sys.modules, "railfactory", raising=False)
     problem = load_factory("railfactory:make_rail")
-    assert problem.name == "rail" and problem.horizon == 0.6
+    assert problem.name == "rail" and problem.horizon == 0.6 and problem.n_particles == 200
     assert str(factory_dir) in sys.path
