@@ -77,9 +77,10 @@ def test_evaluate_refuses_bad_arguments(kw, field):
         bc.evaluate("lightdark", "ref", **{"episodes": 2, **kw})
 
 
-def test_evaluate_refuses_non_string_names():
+def test_evaluate_refuses_what_is_neither_a_name_nor_a_problem():
+    # a problem object is accepted since issue 9 (tests/test_entry_points.py)
     with pytest.raises(bc.InvalidParameterError, match="env must be"):
-        bc.evaluate(bc.make("lightdark"), "ref", episodes=1)
+        bc.evaluate(object(), "ref", episodes=1)
     with pytest.raises(bc.InvalidParameterError, match="controller must be"):
         bc.evaluate("lightdark", None, episodes=1)
 
