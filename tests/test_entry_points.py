@@ -390,3 +390,13 @@ def test_load_factory_finds_modules_in_the_current_directory(factory_dir, monkey
     problem = load_factory("railfactory:make_rail")
     assert problem.name == "rail" and problem.horizon == 0.6 and problem.n_particles == 200
     assert str(factory_dir) in sys.path
+
+
+def test_experiment_figure_accepts_a_problem_object(tmp_path):
+    from beliefcert.experiments import Figure
+    from beliefcert.experiments.runner import run_figure
+
+    fig = Figure("rail-fig", "Rail", Rail(), "ref+bcbf", seed=3, env_overrides={"horizon": 0.6})
+    js = run_figure(fig, tmp_path, echo=lambda s: None)
+    assert (tmp_path / "rail-fig.png").is_file() and (tmp_path / "rail-fig.json").is_file()
+    assert js["env"] == "rail" and js["metrics"]["duration"] <= 0.6 + 1e-9   # overrides applied
