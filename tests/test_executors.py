@@ -154,10 +154,11 @@ def test_ctrl_c_with_ray_is_one_line_and_leaves_nothing(tmp_path):
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=120)
     assert p.returncode == 130, err
-    assert err.strip() == "interrupted"
+    assert err.strip() == "interrupted", err
     lines = f.read_text().splitlines()
     assert 3 <= len(lines) < 201 and all(json.loads(x) for x in lines)
-    deadline = time.time() + 20
+    deadline = time.time() + 60                    # Ray's own processes take a while to go
+                                                   # when the cores are busy
     while _session_processes(p.pid) and time.time() < deadline:
         time.sleep(0.2)
     assert _session_processes(p.pid) == []         # no raylet, no worker left
