@@ -231,11 +231,17 @@ class RayExecutor(Executor):
                     submit_next()
                 collect(list(batch))
         except BaseException:
-            for ref in pending:
-                try:
-                    ray.cancel(ref, force=True)
-                except Exception:
-                    pass
+            # A Ray this run started is shut down by close(), which ends its workers; cancelling
+            # there as well raced with tasks completing and crashed the driver inside Ray
+            # ("Tried to complete task that was not pending", seen with force=True under
+            # load).  On a cluster we joined, queued tasks are cancelled without killing the
+            # workers; a task already running finishes and its result is dropped.
+            if not self.started:
+                for ref in pending:
+                    try:
+                        ray.cancel(ref, force=False)
+                    except Exception:
+                        pass
             raise
 
     def close(self) -> None:
