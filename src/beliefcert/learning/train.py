@@ -352,6 +352,10 @@ def _train(problem, seed, out, work, cfg, state, say, env_overrides) -> TrainRes
         exploration_fraction=cfg.exploration_fraction,
         exploration_final_eps=cfg.exploration_final_eps, max_grad_norm=cfg.max_grad_norm,
         policy_kwargs=task.policy_kwargs, seed=int(seed), device="cpu", verbose=0)
+    # a logger without outputs: SB3's default creates an empty /tmp/SB3-<date> folder per
+    # learn() call (it only records; the training is the same)
+    from stable_baselines3.common.logger import Logger
+    model.set_logger(Logger(folder=None, output_formats=[]))
     if cfg.guide is not None:            # exploratory actions: guide w.p. guide_prob
         from .guides import GuidedDiscrete
         try:                             # fail now, not deep inside SB3, if it does not fit
