@@ -331,3 +331,18 @@ def test_valid_inputs_keep_their_results():
     tr = bc.simulate(bc.make("antenna", horizon=1.0), "ref+bcbf", seed=5, n_particles=300)
     assert tr.metrics.n_measurements == 50 and tr.filter_status == {"optimal": 10, "inactive": 40}
     assert float(tr.R_eps[-1]) == 0.1974840874957444 and float(tr.mean[-1][0]) == 0.7701979631765709
+
+
+@pytest.mark.parametrize("factory", ["cpomcpow", "cpft-dpw"])
+def test_planner_factories_called_directly_check_their_options(factory):
+    # defect: make_cpomcpow(problem, queries=nan) was built without a word (only the registry checked)
+    from beliefcert.planners.cpft_dpw import make_cpft_dpw
+    from beliefcert.planners.cpomcpow import make_cpomcpow
+
+    make = {"cpomcpow": make_cpomcpow, "cpft-dpw": make_cpft_dpw}[factory]
+    p = problems.make("lightdark")
+    for bad, rule in ((dict(queries=float("nan")), r"integer in \[1, 1000000\]"),
+                      (dict(depth=0), r"integer in \[1, 100\]"), (dict(c=-1.0), r">= 0")):
+        with pytest.raises(InvalidParameterError, match=rf"option '{next(iter(bad))}' of '{factory}' must be an {rule}|option '{next(iter(bad))}' of '{factory}' must be a finite number {rule}"):
+            make(p, **bad)
+    assert make(p, queries=50, depth=4).options["queries"] == 50

@@ -148,6 +148,9 @@ def make_stack(name: str, plan, problem, options: dict, table: dict) -> ControlS
     if unknown:
         raise InvalidParameterError(
             f"controller {name!r} has no option {sorted(unknown)[0]!r}; valid: {', '.join(sorted(table))}")
+    from ..control.registry import check_options
+
+    options = check_options(table, name, **options)   # also when called directly from Python
     opts = {k: o.default for k, o in table.items()}
     opts.update({k: v for k, v in options.items() if v is not None})
     opts["stop"] = flag(opts["stop"])
