@@ -335,17 +335,13 @@ def _running(pid: int) -> bool:
         return False
 
 
-@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs /proc")
-@pytest.mark.parametrize("controller, delay", [
-    ("ref", 0.5),     # while both workers run episodes
-    ("ours", 0.2),    # while the workers start (their initializer imports torch, ~1 s): the
-])                    # case that printed ~70-150 lines of worker tracebacks before
-def test_ctrl_c_with_workers_prints_one_line_and_leaves_no_worker(controller, delay):
+def _interrupt_once_workers_run(args: list, delay: float) -> tuple[int, str, set]:
+    """Start ``beliefcert ARGS`` in its own process group, wait until two workers exist and
+    ``delay`` more seconds, send SIGINT to the group (what Ctrl-C does); returns the exit
+    status, stderr and the worker pids seen."""
     env = dict(os.environ, PYTHONPATH=str(Path(bc.__file__).parents[1]))
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "beliefcert", "evaluate", "--env", "lightdark", "--controller",
-         controller, "--episodes", "400", "--workers", "2", "--quiet"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, env=env)
+    proc = subprocess.Popen([sys.executable, "-m", "beliefcert", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, start_new_session=True, env=env)
     seen: set[int] = set()
     try:
         t0 = time.time()
@@ -354,15 +350,27 @@ def test_ctrl_c_with_workers_prints_one_line_and_leaves_no_worker(controller, de
             time.sleep(0.02)
         time.sleep(delay)
         seen |= _children(proc.pid)
-        assert proc.poll() is None, "the evaluation ended before it could be interrupted"
-        os.killpg(proc.pid, signal.SIGINT)         # what Ctrl-C does: the whole process group
-        out, err = proc.communicate(timeout=60)
+        assert proc.poll() is None, "the run ended before it could be interrupted"
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    assert proc.returncode == 130
-    lines = [ln for ln in err.decode().splitlines() if ln.strip()]
-    assert lines == ["interrupted"], err.decode()
+    return proc.returncode, err.decode(), seen
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs /proc")
+@pytest.mark.parametrize("controller, delay", [
+    ("ref", 0.5),     # while both workers run episodes
+    ("ours", 0.2),    # while the workers start (their initializer imports torch, ~1 s): the
+])                    # case that printed ~70-150 lines of worker tracebacks before
+def test_ctrl_c_with_workers_prints_one_line_and_leaves_no_worker(controller, delay):
+    rc, err, seen = _interrupt_once_workers_run(
+        ["evaluate", "--env", "lightdark", "--controller", controller, "--episodes", "400",
+         "--workers", "2", "--quiet"], delay)
+    assert rc == 130
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert lines == ["interrupted"], err
     assert len(seen) >= 2                          # the workers had started
     time.sleep(0.2)
     assert [c for c in seen if _running(c)] == []
@@ -372,29 +380,13 @@ def test_ctrl_c_with_workers_prints_one_line_and_leaves_no_worker(controller, de
 def test_ctrl_c_during_reproduce_prints_one_line_besides_progress(tmp_path):
     import re
 
-    env = dict(os.environ, PYTHONPATH=str(Path(bc.__file__).parents[1]))
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "beliefcert", "reproduce", "table-comparison", "--episodes", "400",
-         "--workers", "2", "--only", "u_ref", "--out", str(tmp_path / "rep")],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, env=env)
-    seen: set[int] = set()
-    try:
-        t0 = time.time()
-        while len(seen) < 2 and time.time() - t0 < 60 and proc.poll() is None:
-            seen |= _children(proc.pid)
-            time.sleep(0.02)
-        time.sleep(0.5)
-        seen |= _children(proc.pid)
-        assert proc.poll() is None
-        os.killpg(proc.pid, signal.SIGINT)
-        out, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-    assert proc.returncode == 130
+    rc, err, seen = _interrupt_once_workers_run(
+        ["reproduce", "table-comparison", "--episodes", "400", "--workers", "2", "--only",
+         "u_ref", "--out", str(tmp_path / "rep")], 0.5)
+    assert rc == 130
     progress = re.compile(r"\d+/\d+ \[")                 # tqdm's "12/400 [00:01<...]"
-    lines = [ln for ln in re.split(r"[\r\n]", err.decode()) if ln.strip() and not progress.search(ln)]
-    assert lines == ["interrupted"], err.decode()
+    lines = [ln for ln in re.split(r"[\r\n]", err) if ln.strip() and not progress.search(ln)]
+    assert lines == ["interrupted"], err
     assert len(seen) >= 2
     time.sleep(0.2)
     assert [c for c in seen if _running(c)] == []
