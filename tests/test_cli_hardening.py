@@ -418,3 +418,30 @@ def test_workers_ignore_sigint_and_the_parent_terminates_them_on_interrupt(monke
     assert time.perf_counter() - t0 < 20           # did not run the other 390-odd episodes
     assert len(seen) == 2 and not any(p.is_alive() for p in seen)
     assert all(p.exitcode is not None for p in seen)
+
+
+class _HalfBuilt:
+    """Like a progress bar hit by Ctrl-C inside its constructor: ``__del__`` needs an attribute
+    ``__init__`` never set (seen in CI: tqdm's ``'tqdm_asyncio' object has no attribute 'pos'``)."""
+
+    def __init__(self):
+        raise KeyboardInterrupt
+
+    def __del__(self):
+        abs(self.pos)
+
+
+def test_ctrl_c_inside_a_constructor_prints_no_unraisable_traceback(capsys, monkeypatch):
+    seen = []
+    monkeypatch.setattr(sys, "unraisablehook", seen.append)
+    cli = importlib.import_module("beliefcert.cli")
+    monkeypatch.setattr(cli, "_check_args", lambda args: _HalfBuilt())
+    assert cli.main(["list"]) == 130
+    assert capsys.readouterr().err == "interrupted\n"
+    assert seen == []                                   # the half-built object's error was dropped
+    assert sys.unraisablehook == seen.append            # and the caller's hook is back
+    class _Later:
+        def __del__(self):
+            raise RuntimeError("after the interrupt")
+    _Later()
+    assert len(seen) == 1                               # later errors reach the caller's hook again

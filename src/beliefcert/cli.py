@@ -613,14 +613,39 @@ def main(argv: list[str] | None = None) -> int:
             print(f"beliefcert: error: {exc}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:
-            print("interrupted", file=sys.stderr)
-            return 130
+            # silence before the traceback goes (its half-built objects die with it)
+            hook, sys.unraisablehook = sys.unraisablehook, _ignore_unraisable
         except BrokenPipeError:     # `beliefcert list | head`: the reader left, not an error
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
             return 0
         except OSError as exc:      # e.g. an input file name too long, a full disk
             print(f"beliefcert: error: {exc}", file=sys.stderr)
             return 2
+    # only a Ctrl-C gets here: every other path of the try returns
+    _drop_interrupted_objects(hook)
+    print("interrupted", file=sys.stderr)
+    return 130
+
+
+def _ignore_unraisable(_unraisable) -> None:
+    pass
+
+
+def _drop_interrupted_objects(hook) -> None:
+    """Free what a Ctrl-C left half-built, without its ``__del__`` noise.
+
+    A Ctrl-C can land inside a constructor (seen: inside ``tqdm.__init__``, before it set
+    ``pos``); the half-built object lives on in the traceback and its ``__del__`` later prints
+    "Exception ignored in ... Traceback" to stderr.  The traceback is gone once the ``except``
+    block has ended, so the unraisable hook is silenced inside that block and, after a
+    collection here has ended objects caught in cycles, restored to ``hook`` so an in-process
+    caller keeps its own."""
+    import gc
+
+    try:
+        gc.collect()
+    finally:
+        sys.unraisablehook = hook
 
 
 if __name__ == "__main__":
