@@ -56,3 +56,65 @@ def test_custom_problem_example_runs_from_the_cli_as_module_factory():
     assert res.returncode == 0, res.stderr[-2000:]
     assert res.stdout.startswith("beacon-world / ref+bcbf seed=0:")
     assert "duration=2.00s (timeout)" in res.stdout      # --set horizon=2 applied to the object
+
+
+def _import_example(name):
+    sys.path.insert(0, str(EXAMPLES))
+    try:
+        return __import__(name)
+    finally:
+        sys.path.remove(str(EXAMPLES))
+
+
+def test_reuse_circle_example_runs_at_a_tiny_budget(tmp_path):
+    """The script as a user runs it: figure, JSON and table for both initial beliefs."""
+    res = subprocess.run([sys.executable, str(EXAMPLES / "reuse_circle.py"), "--episodes", "1",
+                          "--horizon", "2", "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=300,
+                         env={**__import__("os").environ, "MPLBACKEND": "Agg"})
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert [ln.split(":")[0] for ln in res.stdout.splitlines()] == ["IC1", "IC2"]
+    import json
+
+    data = json.loads((tmp_path / "fig-reuse.json").read_text())
+    assert set(data["table"]) == {"IC1", "IC2"} and data["horizon"] == 2.0
+    assert (tmp_path / "fig-reuse.png").stat().st_size > 10_000
+    assert (tmp_path / "fig-reuse.md").read_text().count("| IC") == 2
+
+
+def test_reuse_circle_problem_is_checked_and_reuses_the_bumper_bclf_unchanged():
+    import numpy as np
+
+    from beliefcert.problem import check_problem
+
+    rc = _import_example("reuse_circle")
+    p = rc.CircleBumper()
+    check_problem(p)                                  # incl. the dense avoid-boundary probe
+    stack = rc.controller(p)
+    bumper = __import__("beliefcert").make("bumper")
+    from beliefcert.control.lyapunov import LearnedBCLF
+
+    X = bumper.sample_initial(200, np.random.default_rng(0))
+    np.testing.assert_array_equal(stack.ig.bclf.q_values(X), LearnedBCLF.for_problem(bumper).q_values(X))
+    # the new avoid set: both discs, and nothing of the Bumper's own obstacle
+    assert p.in_unsafe(np.array([[1.5, 1.5], [3.2, 1.5], [2.9, 1.8]])).tolist() == [True, True, False]
+    # the tracking law: on the target it is the feed-forward velocity (speed, tangent)
+    pt, v = p.target(3.0)
+    u = rc.track_circle(p, pt, 3.0)
+    np.testing.assert_allclose(u, v)
+    assert abs(np.linalg.norm(v) - p.circle_speed) < 1e-12 and abs(np.dot(v, pt - [1.5, 1.5])) < 1e-12
+
+
+def test_reuse_circle_tracking_beats_the_goal_seeking_reference():
+    """Swapping the reference is what makes the robot track: the same stack with the default
+    (goal-seeking) law stays far from the circle."""
+    rc = _import_example("reuse_circle")
+    p = rc.CircleBumper(horizon=10.0)
+    mean, std = rc.INITIAL_CONDITIONS["IC1"]
+    x0, parts = rc.gaussian_start(p, mean, std, p.n_particles, 7)
+    import beliefcert as bc
+
+    own = bc.simulate(p, rc.controller(p), seed=7, initial_state=x0, initial_particles=parts)
+    default = bc.simulate(p, "ours", seed=7, initial_state=x0, initial_particles=parts)
+    e_own, e_def = rc.score(p, own)["track_error"], rc.score(p, default)["track_error"]
+    assert e_own < 0.5 * e_def, (e_own, e_def)

@@ -2,7 +2,7 @@
 
 Time is owned here.  With fine step ``dt`` (the safety-filter rate), at fine step k:
 
-1. every ``ig_period``: ``u_ref = reference(mean)``; ``u_ig = ig.act(belief, u_ref, t)``
+1. every ``ig_period``: ``u_ref = reference(mean, t)`` (the stack's reference law); ``u_ig = ig.act(belief, u_ref, t)``
    (the nominal input is held between IG updates);
 2. every step: ``u = filter.certify(belief, u_ig).u`` (or u_ig without a filter);
 3. the true state takes an Euler-Maruyama step of the SDE under u (its own noise), the
@@ -27,7 +27,6 @@ import numpy as np
 
 from .belief import ParticleBelief
 from .control import registry
-from .control.reference import reference_input
 from .control.types import ControlStack, Decision
 from . import resources, validate
 from .errors import InvalidParameterError
@@ -192,7 +191,7 @@ def simulate(problem: ReachAvoidProblem, controller: ControlStack | str = "ref",
     while terminated != "goal" and k < n_steps:
         t = k * dt
         if k % k_ig == 0:
-            u_ref = reference_input(problem, belief.mean)
+            u_ref = stack.reference_input(problem, belief.mean, t)
             decision = stack.ig.act(belief, u_ref, t) if stack.ig is not None else Decision(u_ref)
         u_nom = np.asarray(decision.u, dtype=float)
         if stack.filter is not None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -58,6 +58,30 @@ class ControlStack:
     filter: SafetyFilter | None = None
     ig_period: float | None = None
     options: dict = field(default_factory=dict)
+    #: the state-based reference law ``reference(problem, mean, t) -> u`` (None: the library's
+    #: `beliefcert.control.reference.reference_input`, which drives the mean to the goal
+    #: centre).  A new task with the same sensing (e.g. tracking a circle instead of reaching
+    #: a goal, Section ablationReuse) swaps only this and the problem's barrier; the BCLF and
+    #: the BCBF stay as they are.  The result is saturated at the problem's input bounds.
+    reference: Callable[..., np.ndarray] | None = None
+
+    def reference_input(self, problem, mean: np.ndarray, t: float) -> np.ndarray:
+        """u_ref at time ``t`` for the belief mean ``mean`` (saturated at the input box)."""
+        if self.reference is None:
+            from .reference import reference_input
+            return reference_input(problem, mean)
+        from ..errors import InvalidParameterError
+
+        out = self.reference(problem, mean, t)
+        try:
+            u = np.asarray(out, dtype=float)
+        except (TypeError, ValueError):
+            u = None
+        if u is None or u.shape != (problem.m,) or not np.isfinite(u).all():
+            raise InvalidParameterError(
+                f"the reference law of {self.name!r} returned {out!r} at t = {t:g}; it must return "
+                f"a finite ({problem.m},) input")
+        return np.clip(u, problem.u_low, problem.u_high)
 
     def reset(self, problem, rng: np.random.Generator) -> None:
         if self.ig is not None:
