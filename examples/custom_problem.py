@@ -3,16 +3,18 @@
 Written only against the documented contract (`beliefcert.problem.ReachAvoidProblem`): a
 frozen dataclass of constants plus vectorised functions of all particles ``X`` (N, n).  The
 script checks it (`check_problem`), runs one episode of the reference controller behind the
-BCBF safety filter and evaluates it over a few episodes with two workers, passing the problem
+BCBF safety filter, evaluates it over a few episodes with two workers, trains a BCLF for it
+(briefly) and evaluates the full architecture `ours` with that model, passing the problem
 object itself to every entry point (no registration needed; the same works on the command line
 as ``beliefcert evaluate --env custom_problem:BeaconWorld`` from this folder).
 
-    python examples/custom_problem.py [--episodes K]
+    python examples/custom_problem.py [--episodes K] [--train-steps S] [--out DIR]
 """
 from __future__ import annotations
 
 import argparse
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -98,7 +100,7 @@ class BeaconWorld:
         return self.sample_initial(1, rng)[0]
 
 
-def main(episodes: int = 10) -> dict:
+def main(episodes: int = 10, train_steps: int = 3000, out: str | None = None) -> dict:
     world = BeaconWorld()
     check_problem(world)                                    # raises naming what is wrong
     traj = bc.simulate(world, "ref+bcbf", seed=0)
@@ -107,13 +109,34 @@ def main(episodes: int = 10) -> dict:
     res = bc.evaluate(world, "ref+bcbf", episodes=episodes, seed=0, workers=2)
     print(f"ref+bcbf over {episodes} episodes on {res.env}: reach {res.reach:.2f} "
           f"avoid {res.avoid:.2f} success {res.success:.2f}")
+    out_dict = {"episode": traj.metrics, "evaluation": res}
+    if train_steps > 0:
+        # a short BCLF training on the object itself (DQN over beliefs; TrainConfig() defaults,
+        # fewer steps -- a real model wants 50k-150k), then the full architecture with it
+        import tempfile
+        from beliefcert.learning.train import train
+
+        folder = Path(out) if out else Path(tempfile.mkdtemp(prefix="beacon-bclf-"))
+        model = folder / "beacon-world.pt"
+        train(world, steps=train_steps, out=model, work_dir=folder / "run", progress=False,
+              learning_starts=min(500, train_steps // 2), eval_every=0, checkpoint_every=0,
+              exploration_fraction=0.5)
+        ours = bc.evaluate(world, "ours", episodes=episodes, seed=0, workers=2,
+                           options={"model": str(model)})
+        print(f"ours ({train_steps}-step BCLF {model}) over {episodes} episodes: reach "
+              f"{ours.reach:.2f} avoid {ours.avoid:.2f} success {ours.success:.2f}")
+        out_dict["ours"] = ours
     # the name-based alternative (for `beliefcert reproduce`-style configs that name problems):
     # beliefcert.problems.register(world.name, BeaconWorld, "2-D robot, range beacon, disc obstacle")
     # bc.evaluate(world.name, "ref+bcbf", ...)
-    return {"episode": traj.metrics, "evaluation": res}
+    return out_dict
 
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--episodes", type=int, default=10)
-    main(ap.parse_args().episodes)
+    ap.add_argument("--episodes", type=int, default=10, help="evaluation episodes per controller")
+    ap.add_argument("--train-steps", type=int, default=3000,
+                    help="BCLF training steps (0: skip training and `ours`)")
+    ap.add_argument("--out", default=None, help="folder for the trained BCLF (default: a temporary one)")
+    a = ap.parse_args()
+    main(a.episodes, a.train_steps, a.out)

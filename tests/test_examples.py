@@ -8,15 +8,20 @@ from pathlib import Path
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
-def test_custom_problem_example_checks_and_evaluates_the_object_itself():
+def test_custom_problem_example_checks_and_evaluates_the_object_itself(tmp_path):
     """The script passes its (unregistered) problem object to `evaluate` with two workers."""
-    res = subprocess.run([sys.executable, str(EXAMPLES / "custom_problem.py"), "--episodes", "4"],
+    res = subprocess.run([sys.executable, str(EXAMPLES / "custom_problem.py"), "--episodes", "4",
+                          "--train-steps", "300", "--out", str(tmp_path)],
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     line = next(ln for ln in res.stdout.splitlines()
                 if ln.startswith("ref+bcbf over 4 episodes on beacon-world:"))
     avoid = float(line.split("avoid ")[1].split()[0])
     assert avoid == 1.0          # the BCBF keeps every episode out of the disc
+    # the short BCLF training wrote a checkpoint for the object, and `ours` ran with it
+    assert (tmp_path / "beacon-world.pt").stat().st_size > 10_000
+    line = next(ln for ln in res.stdout.splitlines() if ln.startswith("ours (300-step BCLF"))
+    assert float(line.split("avoid ")[1].split()[0]) == 1.0
 
 
 def test_custom_problem_with_a_too_small_barrier_is_refused():
