@@ -341,22 +341,33 @@ def cmd_bench(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    from .experiments import FIGURES, TABLES, names
+    from .experiments import COMPOSITES, FIGURES, TABLES, names
     from .experiments.runner import markdown, reproduce
 
     if args.name == "list":
-        print("\n".join(names()))
+        print("\n".join(["all"] + names()))
         return 0
+    if args.readme is not None and args.name != "all":
+        raise InvalidParameterError("--readme applies to `reproduce all` only")
+    if args.results is not None and args.name != "fig-boxplot":
+        raise InvalidParameterError("--results applies to fig-boxplot only")
     kw = {"episodes": args.episodes, "only": args.only}       # a figure refuses both
     ex = _executor_args(args)
-    if args.name not in FIGURES:
+    if args.name in TABLES or args.name == "all":
         kw.update(workers=args.workers, seed=args.seed, **ex)
     elif ex["executor"] != "local":
-        raise InvalidParameterError(f"{args.name} is a figure (one episode, run here); "
-                                    f"--executor applies to tables")
+        raise InvalidParameterError(f"{args.name} is a figure (run here); --executor applies to tables")
+    elif args.name in COMPOSITES:
+        kw.update(workers=args.workers, results=args.results)
+    if args.readme is not None:
+        check_output_path(args.readme, what="--readme")
     res = reproduce(args.name, args.out, **kw)
-    if "rows" in res:
+    if "rows" in res and args.name in TABLES:
         print(markdown(res, TABLES.get(args.name)))
+    if args.readme is not None:
+        from .experiments.summary import update_readme
+        changed = update_readme(args.readme, args.out)
+        print(f"{args.readme}: generated blocks {'updated' if changed else 'already current'}")
     print(f"results in {args.out}/")
     return 0
 
@@ -523,14 +534,21 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("reproduce", help="regenerate a table or figure of the paper",
                        description="Run a named experiment (`beliefcert reproduce list` lists them) "
-                                   "and write JSON, a Markdown table and plots to --out.")
-    p.add_argument("name", help="experiment name, or 'list'")
+                                   "and write JSON, a Markdown table and plots to --out; `all` runs "
+                                   "every table and figure into --out (figures in --out/figures) "
+                                   "and writes --out/summary.md.")
+    p.add_argument("name", help="experiment name, 'all', or 'list'")
     p.add_argument("--episodes", type=int, default=None, help="episodes per cell (default: the paper's 100)")
     p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (default 0)")
     p.add_argument("--out", default="out/reproduce", help="output folder (default out/reproduce)")
     p.add_argument("--only", nargs="+", metavar="TEXT",
                    help="only the cells whose env/controller/label contains one of these strings")
+    p.add_argument("--results", metavar="DIR", default=None,
+                   help="fig-boxplot: the folder holding the cached table-bumper cells "
+                        "(default: the parent of --out)")
+    p.add_argument("--readme", metavar="FILE", default=None,
+                   help="all: rewrite the generated results blocks of this README from --out")
     _add_executor(p, "episodes of a table")
     p.set_defaults(func=cmd_reproduce)
 

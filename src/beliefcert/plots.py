@@ -158,3 +158,208 @@ def animate_episode(traj, path: str, fps: int = 10) -> None:
             anim.save(str(tmp), writer=PillowWriter(fps=fps))
     finally:
         plt.close(fig)
+
+
+# ------------------------------------------------------------------ paper figures (issue 10)
+# These draw from *run records* (`beliefcert.experiments.composite.run_record`: plain lists,
+# so a figure can be redrawn from cached runs without simulating again).
+_OUTCOME_COLOURS = {"success": "#2ca02c", "unsafe": "#dc214d", "timeout": "0.35"}
+
+
+def outcome_text(metrics: dict) -> str:
+    """One line: success / reached but unsafe / not reached (+ safe or unsafe), time, path."""
+    if metrics["success"]:
+        what = "success"
+    elif metrics["reached"]:
+        what = "reached, entered S_a"
+    else:
+        what = "not reached, " + ("safe" if metrics["avoided"] else "entered S_a")
+    return f"{what} ({metrics['duration']:.1f} s, path {metrics['path_length']:.1f} m)"
+
+
+def _save(fig, path, plt) -> None:
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=120, format=_format(path))
+    finally:
+        plt.close(fig)
+
+
+def _particles(ax, P, colour, label, alpha=0.5, s=3):
+    P = np.asarray(P, float)
+    if P.size:
+        ax.scatter(P[:, 0], P[:, 1], s=s, color=colour, alpha=alpha, label=label, lw=0)
+
+
+def _map_legend_handles():
+    from matplotlib.patches import Patch
+
+    return [Patch(color="#2ca02c", alpha=0.45, label="goal set S_g"),
+            Patch(color="#dc214d", alpha=0.45, label="avoid set S_a")]
+
+
+def plot_conflict(problem, off: dict, on: dict, path: str, *, counts: list | None = None) -> None:
+    """Fig. ConflictRes: the same start with the conflict monitor off and on.
+
+    Left: the map, the initial (post-bump) particles, the particles at the end of the run
+    without the monitor (trapped), both true paths.  Right: W_b(b) over time for both runs,
+    with the instants the monitor acted marked.  ``counts``: optional rows of the 100-episode
+    table, printed under the plot."""
+    path = check_output_path(path, what="plot", suffixes=plot_formats())
+    plt = _plt()
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 5.4), gridspec_kw={"width_ratios": [1.25, 1]})
+    draw_map(a1, problem)
+    _particles(a1, off["particles_first"], "#96c8ff", "initial belief (after the right-wall bump)")
+    _particles(a1, off["particles_last"], "#0064de", "belief at timeout, monitor off", alpha=0.6)
+    xo, xn = np.asarray(off["x_fine"]), np.asarray(on["x_fine"])
+    a1.plot(xo[:, 0], xo[:, 1], color="0.2", lw=1.6, label="true path, monitor off")
+    a1.plot(xn[:, 0], xn[:, 1], color="#ff7f0e", lw=1.6, label="true path, monitor on")
+    a1.plot(*xo[0, :2], "ko", ms=6, label="true start")
+    a1.plot(*xo[-1, :2], "s", color="0.2", ms=6)
+    a1.plot(*xn[-1, :2], "s", color="#ff7f0e", ms=6)
+    handles, _ = a1.get_legend_handles_labels()
+    a1.legend(handles=handles + _map_legend_handles(), loc="upper left", fontsize=7, framealpha=0.9)
+    a1.set_xlabel("x [m]")
+    a1.set_ylabel("y [m]")
+    a1.set_title(f"seed {off['seed']}: off: {outcome_text(off['metrics'])}\n"
+                 f"on: {outcome_text(on['metrics'])}", fontsize=9)
+    for rec, colour, name in ((off, "0.2", "monitor off"), (on, "#ff7f0e", "monitor on")):
+        t, W = np.asarray(rec["t"], float), np.array([np.nan if w is None else w for w in rec["W"]], float)
+        a2.plot(t, W, color=colour, lw=1.6, label=f"W_b(b), {name}")
+        hit = [i for i, m in enumerate(rec["mode"]) if m == "conflict"]
+        if hit:
+            a2.plot(t[hit], W[hit], "v", color=colour, ms=4, label="conflict monitor acting")
+    a2.set_xlabel("t [s]")
+    a2.set_ylabel("W_b(b) = -max_u Q(b, u)")
+    a2.set_xlim(0, problem.horizon)
+    a2.axhline(0, color="k", lw=0.5)
+    a2.legend(loc="best", fontsize=8)
+    a2.set_title("BCLF value: stagnates while trapped", fontsize=9)
+    if counts:
+        text = "   ".join(f"{r['label']}: trapped {r['trapped']}, reached {r['reached']}, "
+                          f"avoided {r['avoided']} of {r['episodes']}" for r in counts)
+        fig.text(0.5, 0.01, text, ha="center", fontsize=8)
+        fig.tight_layout(rect=(0, 0.04, 1, 1))
+    else:
+        fig.tight_layout()
+    _save(fig, path, plt)
+
+
+def plot_boxplot(rows: list, path: str, *, title: str = "") -> None:
+    """Fig. boxplots_merged: path lengths of the successful episodes per cell (box: median
+    and IQR, whiskers: min/max as in the paper), the paper's mean path length as a diamond;
+    ``rows``: dicts with ``label``, ``paths`` (list of m), ``success`` and ``paper_pl``."""
+    path = check_output_path(path, what="plot", suffixes=plot_formats())
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(10, 4.8))
+    data = [np.asarray(r["paths"], float) for r in rows]
+    pos = np.arange(1, len(rows) + 1)
+    keep = [i for i, d in enumerate(data) if d.size]
+    if keep:
+        ax.boxplot([data[i] for i in keep], positions=pos[keep], whis=(0, 100), widths=0.55,
+                   patch_artist=True, boxprops={"facecolor": "#96c8ff"},
+                   medianprops={"color": "#0064de", "lw": 2})
+    for i, r in enumerate(rows):
+        if r.get("paper_pl") is not None:
+            ax.plot(pos[i], r["paper_pl"], "D", color="#dc214d", ms=6,
+                    label="paper: mean path length" if i == 0 else None)
+    ax.set_xticks(pos)
+    ax.set_xticklabels([f"{r['label']}\nSR {r['success']:.2f}, n={len(r['paths'])}" for r in rows],
+                       fontsize=8)
+    ax.set_ylabel("path length of successful episodes [m]")
+    from matplotlib.patches import Patch
+    handles, _ = ax.get_legend_handles_labels()
+    ax.legend(handles=[Patch(facecolor="#96c8ff", edgecolor="k", label="ours: median, IQR, min/max")]
+              + handles, loc="upper left", fontsize=8)
+    ax.set_title(title, fontsize=10)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    _save(fig, path, plt)
+
+
+def plot_panels(problem, records: list, path: str, *, title: str = "", ncols: int = 3) -> None:
+    """One panel per run on the same map (Fig. AntennaSim): initial and final particles, the
+    belief mean and the true path; the outcome in each panel's title."""
+    path = check_output_path(path, what="plot", suffixes=plot_formats())
+    plt = _plt()
+    nrows = -(-len(records) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.6 * ncols, 3.9 * nrows + 0.6), squeeze=False)
+    for ax, rec in zip(axes.ravel(), records):
+        draw_map(ax, problem)
+        _particles(ax, rec["particles_first"], "#96c8ff", "initial belief", s=2)
+        _particles(ax, rec["particles_last"], "#0064de", "final belief", s=2, alpha=0.6)
+        x, mean = np.asarray(rec["x_fine"]), np.asarray(rec["mean"])
+        ax.plot(mean[:, 0], mean[:, 1], color="#0064de", lw=1, ls="--", label="belief mean")
+        m = rec["metrics"]
+        colour = _OUTCOME_COLOURS["success" if m["success"] else "unsafe" if not m["avoided"] else "timeout"]
+        ax.plot(x[:, 0], x[:, 1], color=colour, lw=1.6, label="true path")
+        ax.plot(*x[0, :2], "ko", ms=4)
+        ax.set_title(f"{rec['label']}\n{outcome_text(m)}", fontsize=9, color=colour)
+        ax.set_xlabel("x [m]", fontsize=8)
+        ax.set_ylabel("y [m]", fontsize=8)
+    for ax in axes.ravel()[len(records):]:
+        ax.axis("off")
+    handles, _ = axes.ravel()[0].get_legend_handles_labels()
+    from matplotlib.lines import Line2D
+    handles += _map_legend_handles() + [
+        Line2D([], [], color="#dc214d", marker="x", ls="", label="antenna" if hasattr(problem, "antenna_x") else ""),
+        Line2D([], [], color=_OUTCOME_COLOURS["success"], label="true path: success"),
+        Line2D([], [], color=_OUTCOME_COLOURS["unsafe"], label="true path: entered S_a"),
+        Line2D([], [], color=_OUTCOME_COLOURS["timeout"], label="true path: safe, not reached")]
+    handles = [h for h in handles if h.get_label()]
+    fig.legend(handles=handles, loc="lower center", ncol=min(5, len(handles)), fontsize=8)
+    fig.suptitle(title, fontsize=11)
+    fig.tight_layout(rect=(0, 0.07, 1, 0.97))
+    _save(fig, path, plt)
+
+
+def plot_envs(items: list, path: str, *, title: str = "") -> None:
+    """Fig. envs: each environment with its goal and avoid sets and the initial belief.
+    ``items``: dicts with ``problem``, ``particles`` (N, n) and ``state`` (n,)."""
+    path = check_output_path(path, what="plot", suffixes=plot_formats())
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(items), figsize=(5.2 * len(items), 5.6),
+                             gridspec_kw={"width_ratios": [1.2 if it["problem"].n == 1 else 1 for it in items]})
+    for ax, it in zip(np.atleast_1d(axes), items):
+        p, P, x = it["problem"], np.asarray(it["particles"], float), np.asarray(it["state"], float)
+        if p.n == 1:
+            lo, hi = p.bounds[0]
+            xs = np.linspace(lo - 1, hi + 3, 800)[:, None]
+            ax.fill_between(xs[:, 0], 0, 1, where=p.in_goal(xs), color="#2ca02c", alpha=0.45,
+                            transform=ax.get_xaxis_transform(), label="goal set S_g")
+            ax.fill_between(xs[:, 0], 0, 1, where=p.in_unsafe(xs), color="#dc214d", alpha=0.45,
+                            transform=ax.get_xaxis_transform(), label="avoid set S_a")
+            ax.hist(P[:, 0], bins=40, density=True, color="#0064de", alpha=0.45, label="initial belief (particles)")
+            ax.axvline(x[0], color="k", lw=1.5, label="true initial state")
+            ax.set_xlim(xs[0, 0], xs[-1, 0])
+            ax.set_xlabel("x [m]")
+            ax.set_ylabel("particle density [1/m]")
+            handles, _ = ax.get_legend_handles_labels()
+            if hasattr(p, "obs_std"):           # Lightdark: where the light is
+                a2 = ax.twinx()
+                (line,) = a2.plot(xs[:, 0], p.obs_std(xs), color="#ff7f0e", lw=1.2,
+                                  label="measurement noise std sigma(x)")
+                a2.set_ylabel("sigma(x) [m]", color="#ff7f0e")
+                handles.append(line)
+            ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.17), ncol=2, fontsize=7)
+        else:
+            draw_map(ax, p)
+            _particles(ax, P, "#0064de", "initial belief (particles)", s=2)
+            ax.plot(*x[:2], "ko", ms=5, label="true initial state")
+            handles, _ = ax.get_legend_handles_labels()
+            from matplotlib.lines import Line2D
+            extra = _map_legend_handles()
+            if hasattr(p, "antenna_x"):
+                extra.append(Line2D([], [], color="#dc214d", marker="x", ls="", mew=2, label="antenna"))
+            if hasattr(p, "notch_x"):
+                from matplotlib.patches import Patch
+                extra.append(Patch(color="0.3", label="solid notch (wall)"))
+            ax.legend(handles=handles + extra, loc="upper center", bbox_to_anchor=(0.5, -0.17), ncol=2,
+                      fontsize=7)
+            ax.set_xlabel("x [m]")
+            ax.set_ylabel("y [m]")
+        ax.set_title(it.get("title", p.name), fontsize=10)
+    if title:
+        fig.suptitle(title, fontsize=11)
+    fig.tight_layout()
+    _save(fig, path, plt)

@@ -26,6 +26,8 @@ class Table:
     cells: tuple
     episodes: int = 100
     paper: dict = field(default_factory=dict)   #: (env, label) -> (reach, avoid, success) of the paper
+    #: what the three numbers of ``paper`` are (table-bumper: reach, avoid, path length)
+    paper_fields: tuple = ("reach", "avoid", "success")
 
 
 @dataclass(frozen=True)
@@ -37,6 +39,18 @@ class Figure:
     seed: int = 0
     options: dict = field(default_factory=dict)
     env_overrides: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Composite:
+    """A figure made of several runs or of cached results (`composite`): ``kind`` is
+    ``conflict``, ``boxplot``, ``panels`` or ``envs``; ``params`` are the kind's settings."""
+
+    name: str
+    title: str
+    kind: str
+    seed: int = 0
+    params: dict = field(default_factory=dict)
 
 
 _MCTS = [("cpomcpow", "CPOMCPOW"), ("cpft-dpw", "CPFT-DPW")]
@@ -94,7 +108,7 @@ TABLES: dict[str, Table] = {
               if c.controller in ("ref", "ref+bcbf", "ref+bclf", "ours")), paper=PAPER_COMPARISON),
     "table-bumper": Table(
         "table-bumper", "Table PLA_singlecol_PL: Lyapunov coefficients and SC on Constrained Bumper",
-        tuple(_bumper_cells()), paper=PAPER_BUMPER),
+        tuple(_bumper_cells()), paper=PAPER_BUMPER, paper_fields=("reach", "avoid", "path_length")),
 }
 
 FIGURES: dict[str, Figure] = {
@@ -110,5 +124,33 @@ FIGURES: dict[str, Figure] = {
 }
 
 
+COMPOSITES: dict[str, Composite] = {
+    # Section "Using the BCLF to resolve conflict".  Start: `scenarios.BumperRightBump` (the
+    # uniform belief after a bump on the right wall).  eta = 0.1: with the default eta = 1.5 no
+    # input is admissible from this belief, the BCLF takes the steepest-descent input and never
+    # follows u_ref, so the conflict the paper describes (u_ref admissible, blocked by the
+    # filter) does not arise and the monitor changed no outcome (40 episodes at the exploration
+    # seed 900: reach 0.50 off and on); with eta = 0.1 u_ref is admissible and the filter stops
+    # it (reach 0.25 off, 0.375 on; same seed 900).  Figure seeds 0..49 (rule in
+    # `composite.run_conflict`); count seed 7000 (used for nothing else).
+    "fig-conflict": Composite("fig-conflict", "Fig. ConflictRes: conflict resolution on Bumper",
+                              "conflict", params={"options": {"bclf": "finite", "eta": 0.1},
+                                                  "figure_seeds": (0, 50), "count_seed": 7000,
+                                                  "episodes": 100}),
+    "fig-boxplot": Composite("fig-boxplot", "Fig. boxplots_merged: path length per Bumper cell",
+                             "boxplot", params={"table": "table-bumper"}),
+    # seed 1: the start of fig-antenna
+    "fig-antenna-all": Composite("fig-antenna-all", "Fig. AntennaSim: every controller on Antenna",
+                                 "panels", seed=1, params={"table": "table-comparison", "env": "antenna"}),
+    "fig-envs": Composite("fig-envs", "Fig. envs: the three simulation environments", "envs", seed=0),
+}
+
+#: what `beliefcert reproduce all` runs, in this order (table-comparison-ours is a subset of
+#: table-comparison's cells and is left out; fig-boxplot reads table-bumper, so it follows it)
+ALL: tuple = ("table-comparison", "table-bumper", "fig-uq", "fig-envs", "fig-antenna",
+              "fig-antenna-all", "fig-bumper", "fig-bumper-sc", "fig-boxplot", "fig-conflict",
+              "fig-space", "fig-space-goal")
+
+
 def names() -> list[str]:
-    return sorted(TABLES) + sorted(FIGURES)
+    return sorted(TABLES) + sorted(FIGURES) + sorted(COMPOSITES)

@@ -33,6 +33,7 @@ import math
 import numbers
 import os
 import re
+import time
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +41,7 @@ import numpy as np
 from .. import validate
 from ..errors import BeliefCertError, InvalidParameterError, UnknownNameError
 from ..io import FolderLock, atomic_write_json, atomic_write_text, check_output_dir, check_output_path
-from . import FIGURES, TABLES, Figure, Table
+from . import COMPOSITES, FIGURES, TABLES, Figure, Table
 
 #: cell files larger than this are not read (a 100-episode cell is about 30 kB)
 MAX_CELL_BYTES = 256 * 2**20
@@ -410,6 +411,7 @@ def run_table(table: Table, out: Path, *, episodes: int | None = None, workers: 
                      f"avoid={js['avoid']:.2f} success={js['success']:.2f}")
             else:
                 live = stream_path(cell_dir, cell, episodes, seed)
+                t0 = time.perf_counter()
                 res = evaluate(cell.env, cell.controller, episodes=episodes, seed=seed, workers=workers,
                                options=cell.options, env_overrides=cell.env_overrides, progress=True,
                                executor=lazy.get(), stream=live, restart_stream=True)
@@ -419,7 +421,9 @@ def run_table(table: Table, out: Path, *, episodes: int | None = None, workers: 
                 except ValueError as exc:               # pragma: no cover - a bug, not an input
                     raise BeliefCertError(f"cell {_name(cell)}/{cell.label}: the evaluation gave an "
                                           f"invalid result ({exc}); not cached") from None
-                atomic_write_json(cell_path(cell_dir, cell, episodes, seed), {"key": key, "result": js})
+                # wall_s: this computation's wall time (episodes resumed from a stream not included)
+                atomic_write_json(cell_path(cell_dir, cell, episodes, seed),
+                                  {"key": key, "result": js, "wall_s": round(time.perf_counter() - t0, 2)})
                 live.unlink(missing_ok=True)         # the cell file now holds every episode
                 echo(f"  {_name(cell):<10} {cell.label:<20} reach={res.reach:.2f} avoid={res.avoid:.2f} "
                      f"success={res.success:.2f}")
@@ -502,9 +506,38 @@ def _json_safe(obj):
     return obj
 
 
-def run_figure(fig: Figure, out: Path, echo=print) -> dict:
+def figure_key(fig: Figure) -> dict:
+    """What a figure's episode depends on (stored in its JSON as ``"key"``)."""
+    from . import Cell
+    from .composite import run_key
+
+    return {**run_key(Cell(fig.env, fig.controller, fig.name, fig.options, fig.env_overrides),
+                      fig.seed), "record_particles": FIGURE_PARTICLES}
+
+
+#: particles recorded per snapshot for a figure's plot and animation
+FIGURE_PARTICLES = 300
+
+
+def figure_is_current(fig: Figure, out) -> bool:
+    """True when ``out`` holds the figure's PNG, GIF and a JSON written for its current
+    `figure_key` (so `beliefcert reproduce all` need not simulate it again)."""
+    out = Path(out)
+    paths = [out / f"{fig.name}{ext}" for ext in (".png", ".gif", ".json")]
+    if not all(p.is_file() and p.stat().st_size > 0 for p in paths):
+        return False
+    try:
+        data = json.loads(paths[2].read_text(encoding="utf-8"))
+    except (OSError, ValueError, UnicodeDecodeError):
+        return False
+    return isinstance(data, dict) and data.get("key") == figure_key(fig)
+
+
+def run_figure(fig: Figure, out: Path, echo=print, *, reuse: bool = False) -> dict:
     """Simulate the figure's episode and write ``<out>/<name>.png``, ``.gif`` and ``.json``
-    (paths checked before the simulation; the folder locked while it runs)."""
+    (paths checked before the simulation; the folder locked while it runs).  The JSON holds
+    the episode's time series and its ``"key"`` (`figure_key`); with ``reuse`` a figure whose
+    files are current (`figure_is_current`) is not simulated again."""
     from ..evaluate import make_problem
     from ..plots import animate_episode, plot_episode
     from ..sim import simulate
@@ -515,27 +548,43 @@ def run_figure(fig: Figure, out: Path, echo=print) -> dict:
         check_output_path(p, what="figure file")
     with FolderLock(out):
         _remove_temps(out)
+        if reuse and figure_is_current(fig, out):
+            js = json.loads(targets[2].read_text(encoding="utf-8"))
+            echo(f"  {fig.name}: current (cached), {js.get('metrics')}")
+            return js
         problem = make_problem(fig.env, fig.env_overrides)
         traj = simulate(problem, fig.controller, seed=fig.seed, controller_options=fig.options,
-                        record_particles=300)
+                        record_particles=FIGURE_PARTICLES)
         plot_episode(traj, str(targets[0]))
         animate_episode(traj, str(targets[1]))
         js = json.loads(json.dumps(traj.to_json(), default=str))
-        atomic_write_json(targets[2], _json_safe(js))
+        js["key"] = figure_key(fig)
+        js = _json_safe(js)
+        atomic_write_json(targets[2], js)
     echo(f"  wrote {out / fig.name}.png/.gif/.json: {traj.metrics}")
     return js
 
 
 def reproduce(name: str, out: str = "out/reproduce", *, episodes: int | None = None,
               workers: int = 1, seed: int = 0, only: list[str] | None = None, echo=print,
-              executor: str = "local", address: str | None = None) -> dict:
+              executor: str = "local", address: str | None = None, results=None) -> dict:
     """Run the named table or figure into the folder ``out``; returns its result dictionary.
 
     Everything is checked before the work (see `run_table`): an unknown name raises
     `UnknownNameError`, a bad count, seed, ``only`` or output folder `InvalidParameterError`,
     a folder in use by another run `beliefcert.io.FolderLockedError`.  ``episodes`` and
-    ``only`` apply to tables; a figure is one fixed episode and refuses them.  ``executor`` and
-    ``address``: where a table's episodes run (`beliefcert.executors`); a figure runs here."""
+    ``only`` apply to tables; a figure is one fixed episode and refuses them (a composite
+    figure: ``episodes`` only for fig-conflict's counts, ``workers`` for its evaluations;
+    ``results``: where fig-boxplot finds the cached tables, default the parent of ``out``).
+    ``executor`` and ``address``: where a table's episodes run (`beliefcert.executors`); a
+    figure runs here.  ``"all"`` runs every table and figure (`summary.run_all`; ``out`` is
+    the results folder: tables there, figures in ``out/figures``)."""
+    if name == "all":
+        if episodes is not None or only is not None:
+            raise InvalidParameterError("all runs every table at its own episode count; episodes "
+                                        "and only apply to one table")
+        from .summary import run_all
+        return run_all(out, workers=workers, seed=seed, echo=echo, executor=executor, address=address)
     if name in TABLES:
         return run_table(TABLES[name], out, episodes=episodes, workers=workers, seed=seed,
                          only=only, echo=echo, executor=executor, address=address)
@@ -545,4 +594,11 @@ def reproduce(name: str, out: str = "out/reproduce", *, episodes: int | None = N
                 f"{name} is a figure (one episode, seed {FIGURES[name].seed}); episodes and only "
                 f"apply to tables ({', '.join(sorted(TABLES))})")
         return run_figure(FIGURES[name], out, echo=echo)
-    raise UnknownNameError("experiment", name, sorted(TABLES) + sorted(FIGURES))
+    if name in COMPOSITES:
+        if only is not None:
+            raise InvalidParameterError(f"{name} is a figure; only applies to tables "
+                                        f"({', '.join(sorted(TABLES))})")
+        from .composite import run_composite
+        return run_composite(COMPOSITES[name], out, episodes=episodes, workers=workers,
+                             results=results, echo=echo)
+    raise UnknownNameError("experiment", name, ["all"] + sorted(TABLES) + sorted(FIGURES) + sorted(COMPOSITES))
