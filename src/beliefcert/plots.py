@@ -188,7 +188,8 @@ def _save(fig, path, plt) -> None:
 def _particles(ax, P, colour, label, alpha=0.5, s=3):
     P = np.asarray(P, float)
     if P.size:
-        ax.scatter(P[:, 0], P[:, 1], s=s, color=colour, alpha=alpha, label=label, lw=0)
+        ax.scatter(P[:, 0], P[:, 1], s=s, color=colour, alpha=alpha, label=label, lw=0, zorder=3,
+                   clip_on=False)
 
 
 def _map_legend_handles():
@@ -209,11 +210,12 @@ def plot_conflict(problem, off: dict, on: dict, path: str, *, counts: list | Non
     plt = _plt()
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 5.4), gridspec_kw={"width_ratios": [1.25, 1]})
     draw_map(a1, problem)
-    _particles(a1, off["particles_first"], "#96c8ff", "initial belief (after the right-wall bump)")
-    _particles(a1, off["particles_last"], "#0064de", "belief at timeout, monitor off", alpha=0.6)
+    _particles(a1, off["particles_first"], "#96c8ff", "initial belief (after the right-wall bump)",
+               alpha=0.8, s=10)
+    _particles(a1, off["particles_last"], "#0064de", "belief at timeout, monitor off", alpha=0.6, s=6)
     xo, xn = np.asarray(off["x_fine"]), np.asarray(on["x_fine"])
-    a1.plot(xo[:, 0], xo[:, 1], color="0.2", lw=1.6, label="true path, monitor off")
-    a1.plot(xn[:, 0], xn[:, 1], color="#ff7f0e", lw=1.6, label="true path, monitor on")
+    a1.plot(xo[:, 0], xo[:, 1], color="0.2", lw=4, alpha=0.6, label="true path, monitor off", zorder=4)
+    a1.plot(xn[:, 0], xn[:, 1], color="#ff7f0e", lw=1.5, label="true path, monitor on", zorder=5)
     a1.plot(*xo[0, :2], "ko", ms=6, label="true start")
     a1.plot(*xo[-1, :2], "s", color="0.2", ms=6)
     a1.plot(*xn[-1, :2], "s", color="#ff7f0e", ms=6)
@@ -228,7 +230,11 @@ def plot_conflict(problem, off: dict, on: dict, path: str, *, counts: list | Non
         a2.plot(t, W, color=colour, lw=1.6, label=f"W_b(b), {name}")
         hit = [i for i, m in enumerate(rec["mode"]) if m == "conflict"]
         if hit:
-            a2.plot(t[hit], W[hit], "v", color=colour, ms=4, label="conflict monitor acting")
+            a2.plot(t[hit], W[hit], "v", color=colour, ms=7, label=f"conflict monitor acting ({name})")
+        free = [i for i, m in enumerate(rec["mode"]) if m == "ref" and i > 0]
+        if free:
+            a2.axvspan(t[free[0]] - 0.1, t[free[-1]] + 0.1, color=colour, alpha=0.08,
+                       label=f"localised, following u_ref ({name})")
     a2.set_xlabel("t [s]")
     a2.set_ylabel("W_b(b) = -max_u Q(b, u)")
     a2.set_xlim(0, problem.horizon)
