@@ -175,7 +175,7 @@ def test_fig_antenna_all_smoke(tmp_path, monkeypatch):
     spec = Composite("fig-antenna-all", "tiny panels", "panels", seed=1, params={"cells": cells})
     res = composite.run_composite(spec, tmp_path, **QUIET)
     assert [r["label"] for r in res["runs"]] == ["u_ref", "CPOMCPOW", "Ours"]
-    recs = [json.loads(p.read_text())["record"] for p in sorted((tmp_path / "fig-antenna-all" / "runs").iterdir())]
+    recs = [json.loads(p.read_text())["record"] for p in sorted((tmp_path / "fig-antenna-all" / "episodes").iterdir())]
     starts = {tuple(np.round(r["x_fine"][0], 9)) for r in recs}
     assert len(starts) == 1                                    # the same true start in every panel
     assert (tmp_path / "fig-antenna-all.png").read_bytes()[:4] == b"\x89PNG"
@@ -232,12 +232,15 @@ def test_the_shipped_caches_are_current():
     for name in ("table-comparison", "table-bumper"):
         ok, n, _ = summary._cells_status(name, REPO / "results", 0)
         assert ok == n, f"{name}: only {ok} of {n} shipped cells are current"
+    stale = [f for f in FIGURES if not runner.figure_is_current(FIGURES[f], REPO / "results" / "figures")]
+    assert not stale, f"shipped figures not written for their current key: {stale}"
 
 
 # ------------------------------------------------------------------ README
 def test_readme_results_blocks_are_rendered_from_results():
     text = (REPO / "README.md").read_text(encoding="utf-8")
-    assert text.count("<!-- generated:") == len(summary.readme_blocks(REPO / "results"))
+    found = [m[1] for m in summary._BLOCK.findall(text)]
+    assert sorted(found) == sorted(summary.readme_blocks(REPO / "results"))
     assert summary.render_readme(text, REPO / "results") == text, \
         "README results blocks are stale: run `beliefcert reproduce all --out results --readme README.md`"
 

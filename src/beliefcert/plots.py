@@ -289,7 +289,7 @@ def plot_panels(problem, records: list, path: str, *, title: str = "", ncols: in
     path = check_output_path(path, what="plot", suffixes=plot_formats())
     plt = _plt()
     nrows = -(-len(records) // ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(4.6 * ncols, 3.9 * nrows + 0.6), squeeze=False)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.6 * ncols, 4.3 * nrows + 0.8), squeeze=False)
     for ax, rec in zip(axes.ravel(), records):
         draw_map(ax, problem)
         _particles(ax, rec["particles_first"], "#96c8ff", "initial belief", s=2)
@@ -298,7 +298,7 @@ def plot_panels(problem, records: list, path: str, *, title: str = "", ncols: in
         ax.plot(mean[:, 0], mean[:, 1], color="#0064de", lw=1, ls="--", label="belief mean")
         m = rec["metrics"]
         colour = _OUTCOME_COLOURS["success" if m["success"] else "unsafe" if not m["avoided"] else "timeout"]
-        ax.plot(x[:, 0], x[:, 1], color=colour, lw=1.6, label="true path")
+        ax.plot(x[:, 0], x[:, 1], color=colour, lw=1.6)
         ax.plot(*x[0, :2], "ko", ms=4)
         ax.set_title(f"{rec['label']}\n{outcome_text(m)}", fontsize=9, color=colour)
         ax.set_xlabel("x [m]", fontsize=8)
@@ -315,7 +315,7 @@ def plot_panels(problem, records: list, path: str, *, title: str = "", ncols: in
     handles = [h for h in handles if h.get_label()]
     fig.legend(handles=handles, loc="lower center", ncol=min(5, len(handles)), fontsize=8)
     fig.suptitle(title, fontsize=11)
-    fig.tight_layout(rect=(0, 0.07, 1, 0.97))
+    fig.tight_layout(rect=(0, 0.07, 1, 0.97), h_pad=2.0)
     _save(fig, path, plt)
 
 

@@ -1,7 +1,10 @@
 """Named experiment configurations: one per table or figure of the paper's evaluation.
 
 ``beliefcert reproduce NAME`` runs one (see `runner`).  Each `Table` is a list of `Cell`s,
-each cell one `evaluate` call; the result is written as JSON and as a Markdown table.
+each cell one `evaluate` call; the result is written as JSON and as a Markdown table.  A
+`Figure` is one episode (plot, animation, JSON); a `Composite` is a figure of several runs or
+of cached results (`composite`: fig-conflict, fig-boxplot, fig-antenna-all, fig-envs).
+``beliefcert reproduce all`` runs `ALL` in order and writes ``summary.md`` (`summary`).
 """
 from __future__ import annotations
 

@@ -11,7 +11,7 @@
   initial belief.
 
 **Caching.**  Each simulated run is saved as a *run record* (plain JSON: metrics, time series,
-the true path, the first and last particle snapshots) under ``<out>/<figure>/runs/`` with the
+the true path, the first and last particle snapshots) under ``<out>/<figure>/episodes/`` with the
 key it was computed for (controller, options, seed, problem fingerprint, checkpoint, version,
 see `runner.fingerprint`); a rerun reuses a record whose key matches, so a figure is redrawn
 without simulating and an interrupted run resumes.  The conflict counts are `Cell`s cached as
@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from pathlib import Path
 
 import numpy as np
@@ -145,6 +146,7 @@ def _run_count_cells(cells, cell_dir: Path, episodes: int, seed: int, workers: i
         js = _cached(cell_dir, cell, key, echo)
         if js is None:
             live = stream_path(cell_dir, cell, episodes, seed)
+            t0 = time.perf_counter()
             res = evaluate(cell.env, cell.controller, episodes=episodes, seed=seed, workers=workers,
                            options=cell.options, progress=True, stream=live, restart_stream=True)
             js = json.loads(json.dumps(res.to_json(), default=str))
@@ -152,7 +154,8 @@ def _run_count_cells(cells, cell_dir: Path, episodes: int, seed: int, workers: i
                 check_cell_result(js, cell, key)
             except ValueError as exc:               # pragma: no cover - a bug, not an input
                 raise BeliefCertError(f"{cell.label}: invalid evaluation ({exc})") from None
-            atomic_write_json(cell_path(cell_dir, cell, episodes, seed), {"key": key, "result": js})
+            atomic_write_json(cell_path(cell_dir, cell, episodes, seed),
+                              {"key": key, "result": js, "wall_s": round(time.perf_counter() - t0, 2)})
             live.unlink(missing_ok=True)
             echo(f"  {cell.label:<12} {episodes} episodes: reach={js['reach']:.2f} avoid={js['avoid']:.2f}")
         else:
@@ -194,7 +197,7 @@ def run_conflict(spec: Composite, out: Path, *, episodes: int | None = None, wor
     lo, hi = prm.get("figure_seeds", (0, 50))
     png, js_path = _targets(out, spec.name)
     cjson, cmd = _targets(out, f"{spec.name}-counts", (".json", ".md"))
-    run_dir = out / spec.name / "runs"
+    run_dir = out / spec.name / "episodes"
     check_output_dir(run_dir, what="run folder")
     off_cell, on_cell = conflict_cells(spec)
     chosen, scanned = None, []
@@ -293,7 +296,7 @@ def run_panels(spec: Composite, out: Path, *, echo=print) -> dict:
 
     cells = antenna_cells(spec)
     png, js_path = _targets(out, spec.name)
-    run_dir = out / spec.name / "runs"
+    run_dir = out / spec.name / "episodes"
     check_output_dir(run_dir, what="run folder")
     records = []
     for cell in cells:
@@ -365,3 +368,35 @@ def run_composite(spec: Composite, out, *, episodes: int | None = None, workers:
         if spec.kind == "envs":
             return run_envs(spec, out, echo=echo)
     raise InvalidParameterError(f"unknown composite kind {spec.kind!r}")  # pragma: no cover
+
+
+def cache_status(spec: Composite, out) -> str:
+    """What of a composite figure is cached in ``out`` now (for `summary`): its current run
+    records and count cells; the seeds of fig-conflict are those its last JSON scanned."""
+    from .runner import cell_key, cell_path, read_cell
+
+    out = Path(out)
+    run_dir = out / spec.name / "episodes"
+
+    def current(path, cell, seed):
+        data = _read_json(path)
+        return isinstance(data, dict) and data.get("key") == run_key(cell, seed)
+
+    if spec.kind == "envs":
+        return "nothing to cache (drawn directly)"
+    if spec.kind == "boxplot":
+        return "draws the cached table cells"
+    if spec.kind == "panels":
+        cells = antenna_cells(spec)
+        n = sum(current(run_dir / f"{_slugify(c.label)}_s{spec.seed}.json", c, spec.seed) for c in cells)
+        return f"{n} of {len(cells)} runs"
+    off_cell, on_cell = conflict_cells(spec)
+    prev = _read_json(out / f"{spec.name}.json") or {}
+    runs = [(s["seed"], k) for s in prev.get("scanned", []) for k in ("off", "on")
+            if k == "off" or s.get("off_trapped")]
+    n_runs = sum(current(run_dir / f"s{seed}_{k}.json", off_cell if k == "off" else on_cell, seed)
+                 for seed, k in runs)
+    episodes, seed = int(spec.params.get("episodes", 100)), int(spec.params.get("count_seed", 7000))
+    n_cells = sum(read_cell(cell_path(out / spec.name / "cells", c, episodes, seed), c,
+                            cell_key(c, episodes, seed))[0] == "ok" for c in (off_cell, on_cell))
+    return f"{n_runs} of {len(runs)} runs (last scan), {n_cells} of 2 count cells"

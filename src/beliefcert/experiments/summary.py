@@ -58,7 +58,7 @@ def run_all(out="results", *, workers: int = 1, seed: int = 0, echo=print, execu
     """Run every experiment of ``names`` (default `ALL`) into ``out`` and write
     ``<out>/summary.md`` and ``summary.json``; returns the summary dictionary."""
     from .. import validate
-    from .composite import run_composite
+    from .composite import cache_status, run_composite
     from .runner import _check_out, figure_is_current, run_figure, run_table
 
     names = list(ALL if names is None else names)
@@ -82,6 +82,7 @@ def run_all(out="results", *, workers: int = 1, seed: int = 0, echo=print, execu
             item["cached"] = figure_is_current(FIGURES[name], figs)
             run_figure(FIGURES[name], figs, echo=echo, reuse=True)
         else:
+            item["cached"] = cache_status(COMPOSITES[name], figs)
             run_composite(COMPOSITES[name], figs, workers=workers, results=out, echo=echo)
         item["wall_s"] = round(time.perf_counter() - t0, 1)
         items.append(item)
@@ -165,16 +166,37 @@ def _figure_line(name: str, results: Path) -> str:
     return f"| {name} | {what} | [{png}]({png}) |"
 
 
+def _composite_compute(name: str, results: Path) -> str:
+    """The compute time recorded in a composite figure's cached runs and count cells."""
+    folder = Path(results) / "figures" / name
+    runs = [(_load(p) or {}).get("record", {}).get("metrics", {}).get("wall_time")
+            for p in sorted((folder / "episodes").glob("*.json"))]
+    cells = [(_load(p) or {}).get("wall_s") for p in sorted((folder / "cells").glob("*.json"))]
+    if not runs and not cells:
+        return "-"
+    parts = []
+    if runs:
+        known = [w for w in runs if isinstance(w, (int, float))]
+        parts.append(f"{sum(known):.1f} ({len(runs)} runs)")
+    if cells:
+        known = [w for w in cells if isinstance(w, (int, float))]
+        parts.append(f"{sum(known):.0f} ({len(cells)} count cells)" if len(known) == len(cells)
+                     else f"{len(cells)} count cells: not recorded")
+    return " + ".join(parts)
+
+
 def render_summary(results, summary: dict | None = None) -> str:
     results = Path(results)
     if summary is None:
         summary = _load(results / "summary.json") or {"items": [], "command": "-", "wall_s": None}
     lines = ["# Reproduction summary", "",
              f"Written by `{summary['command']}` (one resumable run of every table and figure; "
-             "cached cells and current figures are reused, so the wall time of this run is "
-             "mostly reading caches; a cell's compute time is the one recorded when it was "
-             "computed, where it was recorded).", "",
-             "| item | command | this run [s] | cached before the run | cells' recorded compute time [s] |",
+             "cached cells, current figures and cached runs are reused, so \"this run\" is "
+             "mostly reading caches).  \"Recorded compute time\": the wall time stored when "
+             "the result was computed: a table cell's `wall_s` (cells computed before it was "
+             "recorded: not recorded), a figure's episode simulation (`metrics.wall_time`, "
+             "drawing not included), a composite figure's runs and count cells.", "",
+             "| item | command | this run [s] | cached before the run | recorded compute time [s] |",
              "|---|---|---|---|---|"]
     for it in summary["items"]:
         name = it["name"]
@@ -183,9 +205,12 @@ def render_summary(results, summary: dict | None = None) -> str:
             cached = f"{it.get('cached_cells', '-')} of {n} cells"
             comp = "not recorded" if wall is None else f"{wall:.0f}"
         elif name in FIGURES:
-            cached, comp = ("yes" if it.get("cached") else "no"), "-"
+            js = _load(results / "figures" / f"{name}.json") or {}
+            wall = (js.get("metrics") or {}).get("wall_time")
+            cached = "yes" if it.get("cached") else "no"
+            comp = "-" if wall is None else f"{wall:.1f} (the episode)"
         else:
-            cached, comp = "runs and cells reused when current", "-"
+            cached, comp = it.get("cached", "-"), _composite_compute(name, results)
         lines.append(f"| {name} | `{it['command']}` | {it['wall_s']:.1f} | {cached} | {comp} |")
     lines += ["", f"Total wall time of this run: {summary['wall_s']} s.", ""]
     for name in [n for n in (it["name"] for it in summary["items"]) if n in TABLES]:
