@@ -135,7 +135,9 @@ COMPOSITES: dict[str, Composite] = {
     # filter) does not arise and the monitor changed no outcome (40 episodes at the exploration
     # seed 900: reach 0.50 off and on); with eta = 0.1 u_ref is admissible and the filter stops
     # it (reach 0.25 off, 0.375 on; same seed 900).  Figure seeds 0..49 (rule in
-    # `composite.run_conflict`); count seed 7000 (used for nothing else).
+    # `composite.run_conflict`); count seed 7000 (used for nothing else).  What traps the
+    # robot here is the IG law's own local minimum (the admissible input closest to u_ref
+    # pushes into the notch face), not the safety filter: it never acts in a trapped episode.
     "fig-conflict": Composite("fig-conflict", "Fig. ConflictRes: conflict resolution on Bumper",
                               "conflict", params={"options": {"bclf": "finite", "eta": 0.1},
                                                   "figure_seeds": (0, 50), "count_seed": 7000,
