@@ -186,7 +186,11 @@ def test_reproduce_killed_inside_a_cell_resumes_that_cell(tmp_path):
     got = json.loads((out / "table-comparison-ours.json").read_text())
     assert got == json.loads((ref_out / "table-comparison-ours.json").read_text())
     cell = "table-comparison-ours/cells/lightdark_u_ref__e12_s3.json"
-    assert json.loads((out / cell).read_text()) == json.loads((ref_out / cell).read_text())
+    def stored(path):               # the cell without its wall time (a measurement, not a result)
+        data = json.loads(path.read_text())
+        data.pop("wall_s")
+        return data
+    assert stored(out / cell) == stored(ref_out / cell)
     assert (out / "table-comparison-ours.md").read_text() == \
         (ref_out / "table-comparison-ours.md").read_text()
     assert not live.exists()
