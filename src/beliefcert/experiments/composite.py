@@ -129,7 +129,11 @@ def _count_row(label: str, res: dict, options: dict) -> dict:
     n = len(per)
     ok = [e["path_length"] for e in per if e["success"]]
     return {"label": label, "options": options, "episodes": n,
-            "trapped": sum(is_trapped(e) for e in per), "reached": sum(e["reached"] for e in per),
+            "trapped": sum(is_trapped(e) for e in per),
+            # trapped episodes in which the safety filter changed the input at least once (the
+            # paper's trap is the filter blocking u_ref)
+            "trapped_filter_acted": sum(is_trapped(e) and e["n_filter_modified"] > 0 for e in per),
+            "reached": sum(e["reached"] for e in per),
             "avoided": sum(e["avoided"] for e in per), "success": sum(e["success"] for e in per),
             "path_length_median_successful": float(np.median(ok)) if ok else None}
 
@@ -168,13 +172,15 @@ def counts_markdown(counts: dict) -> str:
     lines = [f"**{counts['title']}**", "",
              f"{counts['episodes']} episodes from the post-bump start, evaluation seed "
              f"{counts['seed']} (episode seeds `SeedSequence({counts['seed']}).spawn({counts['episodes']})`); "
-             f"trapped = timeout with the true state outside the goal.", "",
-             "| conflict monitor | trapped | reached | avoided | success | median path (successful) [m] |",
-             "|---|---|---|---|---|---|"]
+             f"trapped = timeout with the true state outside the goal; \"filter acted\": trapped "
+             f"episodes in which the safety filter changed the input at least once.", "",
+             "| conflict monitor | trapped | trapped, filter acted | reached | avoided | success | median path (successful) [m] |",
+             "|---|---|---|---|---|---|---|"]
     for r in counts["rows"]:
         pl = "-" if r["path_length_median_successful"] is None else f"{r['path_length_median_successful']:.2f}"
         n = r["episodes"]
-        lines.append(f"| {r['label']} | {r['trapped']}/{n} | {r['reached']}/{n} | {r['avoided']}/{n} | "
+        lines.append(f"| {r['label']} | {r['trapped']}/{n} | {r.get('trapped_filter_acted', '-')}/{r['trapped']} | "
+                     f"{r['reached']}/{n} | {r['avoided']}/{n} | "
                      f"{r['success']}/{n} | {pl} |")
     return "\n".join(lines) + "\n"
 
