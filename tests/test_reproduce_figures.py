@@ -268,3 +268,33 @@ def test_cli_lists_and_runs_a_composite(tmp_path, capsys):
     assert (tmp_path / "fig-envs.png").is_file()
     assert main(["reproduce", "fig-envs", "--out", str(tmp_path), "--readme", "README.md"]) == 2
     assert main(["reproduce", "fig-envs", "--out", str(tmp_path), "--only", "x"]) == 2
+
+
+# ------------------------------------------------------------------ fig-reuse (examples/reuse_circle.py)
+def test_fig_reuse_runs_the_example_then_reuses_its_json(tmp_path, monkeypatch):
+    import beliefcert
+
+    tiny = Composite("fig-reuse", COMPOSITES["fig-reuse"].title, "example",
+                     params={"script": "reuse_circle.py", "episodes": 1, "horizon": 1.0})
+    monkeypatch.setitem(COMPOSITES, "fig-reuse", tiny)
+    res = runner.reproduce("fig-reuse", str(tmp_path))
+    assert set(res["table"]) == {"IC1", "IC2"} and res["table"]["IC1"]["episodes"] == 1
+    assert res["key"]["episodes"] == 1 and len(res["key"]["sha256"]) == 64
+    for ext in (".png", ".json", ".md"):
+        assert (tmp_path / f"fig-reuse{ext}").stat().st_size > 0
+    assert composite.cache_status(tiny, tmp_path) == "current"
+    _forbid_simulation(monkeypatch)
+    monkeypatch.setattr(beliefcert, "simulate", sim.simulate)     # the example calls bc.simulate
+    again = runner.reproduce("fig-reuse", str(tmp_path))
+    assert again == json.loads((tmp_path / "fig-reuse.json").read_text())
+    # another episode count is not the cached result
+    with pytest.raises(AssertionError, match="simulated although"):
+        runner.reproduce("fig-reuse", str(tmp_path), episodes=2)
+
+
+def test_fig_reuse_without_the_script_names_it(tmp_path, monkeypatch):
+    gone = Composite("fig-reuse", "x", "example", params={"script": "no_such_example.py"})
+    monkeypatch.setitem(COMPOSITES, "fig-reuse", gone)
+    with pytest.raises(InvalidParameterError, match="no_such_example.py"):
+        runner.reproduce("fig-reuse", str(tmp_path))
+    assert composite.cache_status(gone, tmp_path) == "script missing"

@@ -47,7 +47,8 @@ class Figure:
 @dataclass(frozen=True)
 class Composite:
     """A figure made of several runs or of cached results (`composite`): ``kind`` is
-    ``conflict``, ``boxplot``, ``panels`` or ``envs``; ``params`` are the kind's settings."""
+    ``conflict``, ``boxplot``, ``panels``, ``envs`` or ``example`` (a script of examples/ run
+    through its ``reproduce(out, episodes, progress)``); ``params`` are the kind's settings."""
 
     name: str
     title: str
@@ -148,13 +149,17 @@ COMPOSITES: dict[str, Composite] = {
     "fig-antenna-all": Composite("fig-antenna-all", "Fig. AntennaSim: every controller on Antenna",
                                  "panels", seed=1, params={"table": "table-comparison", "env": "antenna"}),
     "fig-envs": Composite("fig-envs", "Fig. envs: the three simulation environments", "envs", seed=0),
+    # Section ablationReuse: examples/reuse_circle.py (public API only), run as it stands; its
+    # own seeds (figure 0, table 100..119) are documented there
+    "fig-reuse": Composite("fig-reuse", "Fig. NewTask: circle tracking reusing the Bumper BCLF",
+                           "example", params={"script": "reuse_circle.py", "episodes": 20}),
 }
 
 #: what `beliefcert reproduce all` runs, in this order (table-comparison-ours is a subset of
 #: table-comparison's cells and is left out; fig-boxplot reads table-bumper, so it follows it)
 ALL: tuple = ("table-comparison", "table-bumper", "fig-uq", "fig-envs", "fig-antenna",
               "fig-antenna-all", "fig-bumper", "fig-bumper-sc", "fig-boxplot", "fig-conflict",
-              "fig-space", "fig-space-goal")
+              "fig-space", "fig-space-goal", "fig-reuse")
 
 
 def names() -> list[str]:

@@ -347,6 +347,56 @@ def run_envs(spec: Composite, out: Path, *, echo=print) -> dict:
     return result
 
 
+# ------------------------------------------------------------------ an example script
+EXAMPLES = Path(__file__).resolve().parents[3] / "examples"
+
+
+def _example_key(spec: Composite, episodes: int) -> dict:
+    import hashlib
+
+    from .. import __version__
+
+    script = EXAMPLES / spec.params["script"]
+    if not script.is_file():
+        raise InvalidParameterError(
+            f"{spec.name} runs {script}, which is not there (it ships with the source tree, "
+            f"not with an installed wheel: run from a checkout of the repository)")
+    return {"script": spec.params["script"], "sha256": hashlib.sha256(script.read_bytes()).hexdigest(),
+            "episodes": episodes, "horizon": spec.params.get("horizon"), "version": __version__}
+
+
+def run_example(spec: Composite, out: Path, *, episodes: int | None = None, echo=print) -> dict:
+    """Run ``examples/<script>``'s ``reproduce(out, episodes, progress=True)`` (its figure,
+    JSON and Markdown table named after the composite), unless ``out/<name>.json`` already
+    records the same script (SHA-256), episode count and library version."""
+    import importlib.util
+
+    episodes = int(spec.params.get("episodes", 20)) if episodes is None else episodes
+    png, js_path = _targets(out, spec.name)
+    key = _example_key(spec, episodes)
+    prev = _read_json(js_path)
+    if isinstance(prev, dict) and prev.get("key") == key and png.is_file():
+        echo(f"  {spec.name}: cached ({js_path.name} records the same script, episodes and version)")
+        return prev
+    script = EXAMPLES / spec.params["script"]
+    mod_spec = importlib.util.spec_from_file_location(f"_beliefcert_example_{script.stem}", script)
+    module = importlib.util.module_from_spec(mod_spec)
+    import sys
+
+    sys.modules[mod_spec.name] = module     # (dataclasses look their module up while defining)
+    try:
+        mod_spec.loader.exec_module(module)
+    except BaseException:
+        sys.modules.pop(mod_spec.name, None)
+        raise
+    kw = {"horizon": spec.params["horizon"]} if "horizon" in spec.params else {}
+    result = module.reproduce(out, episodes=episodes, progress=True, **kw)
+    result = {**result, "key": key}
+    atomic_write_json(js_path, result)
+    echo(f"  wrote {png.name}, {js_path.name}, {spec.name}.md")
+    return result
+
+
 # ------------------------------------------------------------------ dispatch
 def run_composite(spec: Composite, out, *, episodes: int | None = None, workers: int = 1,
                   results=None, echo=print) -> dict:
@@ -356,9 +406,9 @@ def run_composite(spec: Composite, out, *, episodes: int | None = None, workers:
     from .runner import _check_out, _remove_temps
 
     if episodes is not None:
-        if spec.kind != "conflict":
+        if spec.kind not in ("conflict", "example"):
             raise InvalidParameterError(f"{spec.name} has no episode count (episodes applies to "
-                                        f"tables and fig-conflict's counts)")
+                                        f"tables, fig-conflict's counts and fig-reuse's table)")
         episodes = validate.count("episodes", episodes)
     workers = validate.count("workers", workers)
     out = _check_out(out)
@@ -373,6 +423,8 @@ def run_composite(spec: Composite, out, *, episodes: int | None = None, workers:
             return run_panels(spec, out, echo=echo)
         if spec.kind == "envs":
             return run_envs(spec, out, echo=echo)
+        if spec.kind == "example":
+            return run_example(spec, out, episodes=episodes, echo=echo)
     raise InvalidParameterError(f"unknown composite kind {spec.kind!r}")  # pragma: no cover
 
 
@@ -390,6 +442,13 @@ def cache_status(spec: Composite, out) -> str:
 
     if spec.kind == "envs":
         return "nothing to cache (drawn directly)"
+    if spec.kind == "example":
+        data = _read_json(out / f"{spec.name}.json")
+        try:
+            key = _example_key(spec, int(spec.params.get("episodes", 20)))
+        except InvalidParameterError:
+            return "script missing"
+        return "current" if isinstance(data, dict) and data.get("key") == key else "not current"
     if spec.kind == "boxplot":
         return "draws the cached table cells"
     if spec.kind == "panels":
