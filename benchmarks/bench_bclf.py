@@ -7,6 +7,11 @@ particles (one torch thread, inference mode, in-place activations), the decrease
 9 inputs and the minimum-deviation choice.  The alternative in the same run is the obvious
 implementation: the same network with autograd enabled, normalisation in float64 numpy, a fresh
 tensor per activation (``nn.Sequential``) and torch's default thread count.
+
+``bclf_act_subsets16_<env>_N<N>``: the same decision with the subset view of the BCLF
+(option ``subsets`` = 16: 16 random 128-particle subsets, one batched forward pass, Q and W
+averaged), beside the default view on all N particles in the same run (``ratio`` = all /
+subsets; > 1 means the subset view is faster).
 """
 from __future__ import annotations
 
@@ -63,4 +68,41 @@ def bclf_act_space_N8000() -> dict:
             "naive_threads": default_threads, "goal_s": 0.005}
 
 
-BENCHMARKS = {"bclf_act_space_N8000": bclf_act_space_N8000}
+def _views(env: str, N: int, k: int = 16) -> dict:
+    """One IG decision with the subset view (``subsets`` = k, k x 128 particles in one batched
+    pass) beside the same decision on all N particles (the default view), same belief."""
+    import torch
+
+    import beliefcert as bc
+    from beliefcert.control.lyapunov import BCLFController, LearnedBCLF
+    from beliefcert.control.reference import reference_input
+
+    p = bc.make(env)
+    b = bc.ParticleBelief.initial(p, np.random.default_rng(0), N, track_history=False)
+    u_ref = reference_input(p, b.mean)
+    times = {}
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        for view in (0, k):
+            ctrl = BCLFController(LearnedBCLF.for_problem(p, subsets=view), conflict_time=0.0)
+            times[view] = measure(lambda: ctrl.act(b, u_ref, 0.0), repeat=300, max_time=5.0)
+    finally:
+        torch.set_num_threads(threads)
+    return {"name": f"bclf_act_subsets{k}_{env}_N{N}", "median_s": times[k]["median_s"],
+            "min_s": times[k]["min_s"], "repeats": times[k]["repeats"],
+            "all_particles_median_s": times[0]["median_s"],
+            "ratio": times[0]["median_s"] / times[k]["median_s"]}
+
+
+def bclf_act_subsets16_lightdark_N1000() -> dict:
+    return _views("lightdark", 1000)
+
+
+def bclf_act_subsets16_space_N8000() -> dict:
+    return _views("space", 8000)
+
+
+BENCHMARKS = {"bclf_act_space_N8000": bclf_act_space_N8000,
+              "bclf_act_subsets16_lightdark_N1000": bclf_act_subsets16_lightdark_N1000,
+              "bclf_act_subsets16_space_N8000": bclf_act_subsets16_space_N8000}

@@ -43,6 +43,7 @@ EPILOG = """examples:
   beliefcert train --env antenna --seeds 0-3 --select-seeds 1000,2000 --select-episodes 20
   beliefcert simulate --env mypkg.world:make_world --controller ref+bcbf   (your own problem)
   beliefcert analyze two-particle --plot bclf.png
+  beliefcert analyze decrease-test --env lightdark --json dec.json
   beliefcert bench --only pf_step
 """
 
@@ -416,18 +417,58 @@ def _cmd_train_sweep(args, ex: dict) -> int:
 
 
 def cmd_analyze(args) -> int:
+    if args.json is not None:
+        check_output_path(args.json, what="--json")
+    if args.what == "decrease-test":
+        return _analyze_decrease(args)
+    if args.env is not None:
+        raise InvalidParameterError("--env is for 'analyze decrease-test' (the two-particle "
+                                    "analysis has its own system)")
     from .learning.two_particle import analyze
 
     _check_plot(args.plot, "--plot")
-    if args.json is not None:
-        check_output_path(args.json, what="--json")
-    res = analyze(args.model, plot=args.plot, json_path=args.json, n=args.samples, eta=args.eta,
-                  c=args.c, seed=args.seed)
+    res = analyze(args.model, plot=args.plot, json_path=args.json, n=args.samples,
+                  eta=0.4 if args.eta is None else args.eta, c=args.c, seed=args.seed)
     print(res.markdown())
     for f in (args.plot, args.json):
         if f:
             print(f"wrote {f}")
     return 0
+
+
+def _analyze_decrease(args) -> int:
+    """``analyze decrease-test``: the BCLF decrease test against Monte Carlo."""
+    from .control.lyapunov import SUBSETS
+    from .learning.decrease_test import DEFAULT_BELIEFS, DEFAULT_MC, DEFAULT_Z, decrease_test
+
+    if args.env is None:
+        raise InvalidParameterError("analyze decrease-test needs --env NAME (lightdark, "
+                                    "antenna, bumper, space, ...)")
+    if args.plot is not None:
+        raise InvalidParameterError("--plot is for 'analyze two-particle'")
+    if args.subsets is None:
+        views = [SUBSETS] + [k for k in (0, 8) if k != SUBSETS]
+    else:
+        views = [int(v) if v.strip().isdigit() else _bad_subsets(args.subsets)
+                 for v in args.subsets.split(",")]
+    for flag in ("beliefs", "mc"):
+        if getattr(args, flag) is not None:
+            validate.count(f"--{flag}", getattr(args, flag), lo=2 if flag == "mc" else 1)
+    res = decrease_test(_env(args), beliefs=args.beliefs or DEFAULT_BELIEFS, mc=args.mc or DEFAULT_MC,
+                        seed=args.seed, subsets=views, condition=args.bclf or "finite",
+                        eta=1.5 if args.eta is None else args.eta,
+                        c=0.95 if args.c is None else args.c, model=args.model,
+                        z=DEFAULT_Z if args.z is None else args.z, progress=not args.quiet,
+                        json_path=args.json)
+    print(res.markdown())
+    if args.json:
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _bad_subsets(text: str):
+    raise InvalidParameterError(f"--subsets must be integers >= 0 separated by commas "
+                                f"(0 = all particles), got {text!r}")
 
 
 def cmd_demo(args) -> int:
@@ -566,15 +607,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("analyze", help="two-particle BCLF analysis (Fig. BCLF, Table BCLFConditions)")
-    p.add_argument("what", choices=("two-particle",), help="the analysis to run")
-    p.add_argument("--model", default=None, help="checkpoint (default models/two-particle.pt)")
-    p.add_argument("--plot", metavar="FILE.png", help="plot of W_b over (x1, x2) with its sub-zero set")
-    p.add_argument("--json", metavar="FILE", help="write the table as JSON")
-    p.add_argument("--samples", type=int, default=10_000, help="sampled beliefs (default 10000)")
-    p.add_argument("--eta", type=_finite_float, default=0.4, help="finite-time coefficient (default 0.4)")
-    p.add_argument("--c", type=_finite_float, default=None, help="asymptotic coefficient (default c_min)")
+    p = sub.add_parser("analyze", help="BCLF analyses: two-particle (Fig. BCLF, Table "
+                       "BCLFConditions) or decrease-test (prediction vs Monte Carlo)",
+                       description="two-particle: the two-particle BCLF analysis (Section "
+                                   "'Analysis of Theoretical Properties'). decrease-test: the "
+                                   "BCLF's admissibility verdicts E W_b(F(b,u)) = (r - Q)/gamma "
+                                   "against a Monte Carlo estimate over closed-loop beliefs "
+                                   "(docs/bclf.md).")
+    p.add_argument("what", choices=("two-particle", "decrease-test"), help="the analysis to run")
+    p.add_argument("--env", default=None, metavar="NAME|MODULE:FACTORY",
+                   help="decrease-test: the environment (its shipped BCLF unless --model)")
+    p.add_argument("--model", default=None, help="checkpoint (default models/two-particle.pt, "
+                   "or the environment's shipped model)")
+    p.add_argument("--plot", metavar="FILE.png", help="two-particle: plot of W_b over (x1, x2) with its sub-zero set")
+    p.add_argument("--json", metavar="FILE", help="write the results as JSON")
+    p.add_argument("--samples", type=int, default=10_000, help="two-particle: sampled beliefs (default 10000)")
+    p.add_argument("--beliefs", type=int, default=None,
+                   help="decrease-test: closed-loop beliefs (default 40)")
+    p.add_argument("--mc", type=int, default=None,
+                   help="decrease-test: Monte Carlo next beliefs per belief and input (default 32)")
+    p.add_argument("--subsets", default=None, metavar="K[,K...]",
+                   help="decrease-test: views of the network to compare, 0 = all particles, K = "
+                        "mean over K training-size subsets; the first is the JSON's headline "
+                        "(default: the controller's default view, then the other of 0 and 8)")
+    p.add_argument("--z", type=_finite_float, default=None,
+                   help="decrease-test: a pair is clear-cut when |MC - threshold| > z SE (default 3)")
+    p.add_argument("--bclf", choices=("finite", "asymptotic"), default=None,
+                   help="decrease-test: the decrease condition (default finite)")
+    p.add_argument("--eta", type=_finite_float, default=None,
+                   help="finite-time coefficient (default 0.4 two-particle, 1.5 decrease-test)")
+    p.add_argument("--c", type=_finite_float, default=None,
+                   help="asymptotic coefficient (default c_min two-particle, 0.95 decrease-test)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--quiet", action="store_true", help="decrease-test: no progress bars")
     p.set_defaults(func=cmd_analyze)
 
     p = sub.add_parser("demo", help="the main job on its defaults (what `make demo` runs)")

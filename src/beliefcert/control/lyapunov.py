@@ -48,6 +48,8 @@ from .registry import Option
 from .types import ControlStack, Decision
 
 CONDITIONS = ("finite", "asymptotic")
+#: default number of particle-subset views of the BCLF (option ``subsets``; 0: all particles)
+SUBSETS = 0
 
 
 # --------------------------------------------------------------------------- the conditions
@@ -106,24 +108,49 @@ class BCLFEval:
 
 
 class LearnedBCLF:
-    """W_b and Q from a `BCLFCheckpoint` with the set network (acts on all particles).
+    """W_b and Q from a `BCLFCheckpoint` with the set network.
 
-    ``act_particles`` > 0 feeds a random subset of that size instead (the training view);
-    0 (default) uses every particle.  Inference runs under ``torch.inference_mode``.
+    How the network looks at a belief (the *view*):
+
+    * ``subsets`` = 0, ``act_particles`` = 0: one pass on every particle (the max-pooled
+      network is permutation invariant, so it accepts any number of particles);
+    * ``subsets`` = 0, ``act_particles`` = n > 0: one pass on one random subset of n particles;
+    * ``subsets`` = K > 0: K random subsets of ``act_particles`` particles each (0: the
+      training size, the checkpoint's ``obs_particles`` = 128), all K in one batched forward
+      pass; ``Q(b, u) = mean_k Q(o_k, u)`` and ``W_b(b) = mean_k (-max_u Q(o_k, u))``.
+
+    Why subsets: DQN fitted ``Q(o, u) ~ E[r + gamma max_a Q(o', a)]`` where o and o' are
+    random 128-particle subsets of the belief (`BeliefEnv` observations).  Averaging over
+    subsets gives the function that Bellman equation is about: ``mean_k Q(o_k, u)`` estimates
+    ``E_o Q(o, u)`` and ``mean_k (-max_a Q(o_k, a))`` estimates ``E_o' W(o')``, the value the
+    target bootstraps from, so ``E{W_b(F(b,u))} = (r - Q(b,u)) / gamma`` holds for this W_b.
+    On all 1000 particles the max-pool sees more extreme particles than it was trained on,
+    and the prediction is biased (docs/bclf.md, "A faithful decrease test").  Subsets of one
+    permutation of the particles are disjoint; K * n > N draws further permutations.
+    Inference runs under ``torch.inference_mode`` on one torch thread.
     """
 
-    def __init__(self, checkpoint, *, act_particles: int = 0):
+    def __init__(self, checkpoint, *, act_particles: int = 0, subsets: int = 0):
         from ..learning.network import Normaliser
 
         if checkpoint.arch.get("kind") != "set":
             raise CheckpointError(f"{checkpoint.path!r} is not a particle-set BCLF "
                                   f"(network kind {checkpoint.arch.get('kind')!r})")
+        if not (isinstance(subsets, (int, np.integer)) and not isinstance(subsets, bool)
+                and subsets >= 0):
+            raise InvalidParameterError(f"subsets must be an integer >= 0 (0: one pass), got {subsets!r}")
+        if not (isinstance(act_particles, (int, np.integer)) and not isinstance(act_particles, bool)
+                and act_particles >= 0):
+            raise InvalidParameterError(f"act_particles must be an integer >= 0 (0: all), got {act_particles!r}")
         self.checkpoint = checkpoint
         self.net = checkpoint.net
         self.actions = np.asarray(checkpoint.actions, float)
         self.gamma = float(checkpoint.gamma)
         self.normalise = Normaliser(checkpoint.bounds)
         self.act_particles = int(act_particles)
+        self.subsets = int(subsets)
+        #: particles per subset in the subset view
+        self.subset_size = self.act_particles or int(checkpoint.obs_particles)
         self.rng = np.random.default_rng(0)
 
     @classmethod
@@ -131,8 +158,30 @@ class LearnedBCLF:
         """Load ``model`` (default: the shipped models/<env>.pt) and check it fits ``problem``."""
         return cls(_load_cached(problem, model), **kwargs)
 
-    def q_values(self, X: np.ndarray) -> np.ndarray:
-        """Q(b, .) for the particle set X (N, n), float64 (K,).
+    @property
+    def view(self) -> str:
+        """The view in words: ``all``, ``one subset of n`` or ``K subsets of n``."""
+        if self.subsets:
+            return f"{self.subsets} subsets of {self.subset_size}"
+        return f"one subset of {self.act_particles}" if self.act_particles else "all"
+
+    def _index(self, N: int) -> np.ndarray | None:
+        """Row indices (V, n) of the views of an N-particle belief, or None for all of them."""
+        rng = self.rng
+        if self.subsets:
+            s = self.subset_size
+            if s >= N:
+                return None
+            per = N // s
+            perms = -(-self.subsets // per)
+            idx = np.concatenate([rng.permutation(N)[: per * s] for _ in range(perms)])
+            return idx[: self.subsets * s].reshape(self.subsets, s)
+        if 0 < self.act_particles < N:
+            return rng.choice(N, self.act_particles, replace=False)[None]
+        return None
+
+    def _forward(self, x: np.ndarray) -> np.ndarray:
+        """The network on a float32 array (..., n_particles, n): float64 (..., K_actions).
 
         The forward pass runs on one torch thread (the caller's setting is restored after):
         the network is small, and a second OpenMP thread competing with the simulation, the
@@ -142,29 +191,59 @@ class LearnedBCLF:
         particle's row is computed alone; checked on the four shipped models)."""
         import torch
 
-        X = np.asarray(X)
-        if 0 < self.act_particles < X.shape[0]:
-            X = X[self.rng.choice(X.shape[0], self.act_particles, replace=False)]
         threads = torch.get_num_threads()
         if threads != 1:
             torch.set_num_threads(1)
         try:
             with torch.inference_mode():
-                q = self.net(torch.from_numpy(self.normalise(X)))
+                q = self.net(torch.from_numpy(np.ascontiguousarray(x)))
         finally:
             if threads != 1:
                 torch.set_num_threads(threads)
         return q.numpy().astype(float)
 
+    def view_q(self, X: np.ndarray) -> np.ndarray:
+        """Q of every view of the particle set X (N, n): float64 (V, K_actions) (V = 1 unless
+        ``subsets`` > 0), one forward pass."""
+        X = np.asarray(X)
+        idx = self._index(X.shape[0])
+        x = self.normalise(X) if idx is None else self.normalise(X[idx.ravel()]).reshape(
+            idx.shape + (X.shape[1],))
+        return self._forward(x if idx is not None else x[None])
+
+    def view_q_many(self, Xs: np.ndarray) -> np.ndarray:
+        """`view_q` of B beliefs with the same number of particles, (B, N, n) -> (B, V, K)
+        in one forward pass (the Monte Carlo of `beliefcert.learning.decrease_test`)."""
+        Xs = np.asarray(Xs)
+        B, N, n = Xs.shape
+        idx = [self._index(N) for _ in range(B)]
+        if idx[0] is None:
+            x = self.normalise(Xs.reshape(B * N, n)).reshape(B, 1, N, n)
+        else:
+            rows = np.concatenate([i.ravel() + b * N for b, i in enumerate(idx)])
+            x = self.normalise(Xs.reshape(B * N, n)[rows]).reshape((B,) + idx[0].shape + (n,))
+        return self._forward(x)
+
+    @staticmethod
+    def reduce(qv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(Q, W) from per-view Q-values (..., V, K): ``Q = mean_v Q_v`` and
+        ``W = mean_v (-max_u Q_v)`` (for one view: Q and -max_u Q)."""
+        qv = np.asarray(qv, float)
+        return qv.mean(axis=-2), (-qv.max(axis=-1)).mean(axis=-1)
+
+    def q_values(self, X: np.ndarray) -> np.ndarray:
+        """Q(b, .) for the particle set X (N, n), float64 (K,) (the mean over the views)."""
+        return self.view_q(X).mean(axis=0)
+
     def value(self, X: np.ndarray) -> float:
-        """W_b(b) = -max_u Q(b, u)."""
-        return -float(self.q_values(X).max())
+        """W_b(b): -max_u Q(b, u) for one view, the mean over views of -max_u Q otherwise."""
+        return float(self.reduce(self.view_q(X))[1])
 
     def evaluate(self, belief) -> BCLFEval:
-        Q = self.q_values(belief.X)
+        Q, W = self.reduce(self.view_q(belief.X))
         R = float(belief.uncertainty())
         r = -1.0 - R if math.isfinite(R) else -math.inf
-        return BCLFEval(Q=Q, W=-float(Q.max()), R_eps=R, r=r,
+        return BCLFEval(Q=Q, W=float(W), R_eps=R, r=r,
                         expected_next=expected_next_value(Q, r, self.gamma))
 
 
@@ -335,7 +414,11 @@ _BCLF_OPTIONS = {
                             "the max-decrease input (Section conflict; 0: off)", lo=0.0),
     "conflict_tol": Option(float, 0.02, "relative W_b drop in [0, 1] that counts as progress for "
                            "the monitor", lo=0.0, hi=1.0),
-    "act_particles": Option(int, 0, "particles >= 0 fed to the BCLF per decision (0: all)", lo=0),
+    "act_particles": Option(int, 0, "particles >= 0 fed to the BCLF per view (0: all; with "
+                            "subsets > 0: the training size)", lo=0),
+    "subsets": Option(int, SUBSETS, "views >= 0 the BCLF averages per decision: K random particle "
+                      "subsets of the training size in one forward pass (0: one pass on "
+                      "act_particles / all particles)", lo=0),
     "relocalize": Option(float, None, "hysteresis in metres, >= 0 or inf: once localised, gather "
                          "information again only when R_eps > relocalize (0: the per-step rule of "
                          "Eq. LyapControl; inf: never; default: the problem's ig_hysteresis)",
@@ -363,52 +446,55 @@ def _hysteresis(problem, relocalize) -> float:
 
 
 def _controller(problem, bclf, eta, c, model, conflict_time, conflict_tol, act_particles,
-                relocalize):
-    f = LearnedBCLF.for_problem(problem, model, act_particles=act_particles)
+                relocalize, subsets):
+    f = LearnedBCLF.for_problem(problem, model, act_particles=act_particles,
+                                subsets=SUBSETS if subsets is None else subsets)
     return BCLFController(f, condition=bclf, eta=eta, c=c, conflict_time=conflict_time,
                           conflict_tol=conflict_tol, relocalize=_hysteresis(problem, relocalize))
 
 
 def make_ref_bclf(problem, *, bclf="finite", eta=1.5, c=0.95, model=None, conflict_time=1.0,
-                  conflict_tol=0.02, act_particles=0, relocalize=None) -> ControlStack:
+                  conflict_tol=0.02, act_particles=0, relocalize=None,
+                  subsets=SUBSETS) -> ControlStack:
     """ref+bclf: reference + minimum-deviation BCLF information gathering, no safety filter."""
-    bclf, eta, c, model, conflict_time, conflict_tol, act_particles, relocalize = _checked(
+    bclf, eta, c, model, conflict_time, conflict_tol, act_particles, relocalize, subsets = _checked(
         make_ref_bclf.options, "ref+bclf", bclf=bclf, eta=eta, c=c, model=model,
         conflict_time=conflict_time, conflict_tol=conflict_tol, act_particles=act_particles,
-        relocalize=relocalize).values()
+        relocalize=relocalize, subsets=subsets).values()
     ig = _controller(problem, bclf, eta, c, model, conflict_time, conflict_tol, act_particles,
-                     relocalize)
+                     relocalize, subsets)
     return ControlStack(name="ref+bclf", ig=ig, filter=None, ig_period=None)
 
 
 def make_ours(problem, *, bclf="finite", eta=1.5, c=0.95, model=None, conflict_time=1.0,
               conflict_tol=0.02, act_particles=0, relocalize=None, delta_a_bar=None,
-              gamma=None) -> ControlStack:
+              gamma=None, subsets=SUBSETS) -> ControlStack:
     """ours: reference + BCLF (IG period) + BCBF safety filter (every fine step)."""
     from .barrier import BeliefCBF
 
     (bclf, eta, c, model, conflict_time, conflict_tol, act_particles, relocalize, delta_a_bar,
-     gamma) = _checked(make_ours.options, "ours", bclf=bclf, eta=eta, c=c, model=model,
-                       conflict_time=conflict_time, conflict_tol=conflict_tol,
-                       act_particles=act_particles, relocalize=relocalize,
-                       delta_a_bar=delta_a_bar, gamma=gamma).values()
+     gamma, subsets) = _checked(make_ours.options, "ours", bclf=bclf, eta=eta, c=c, model=model,
+                                conflict_time=conflict_time, conflict_tol=conflict_tol,
+                                act_particles=act_particles, relocalize=relocalize,
+                                delta_a_bar=delta_a_bar, gamma=gamma, subsets=subsets).values()
 
     ig = _controller(problem, bclf, eta, c, model, conflict_time, conflict_tol, act_particles,
-                     relocalize)
+                     relocalize, subsets)
     ig.safety = BeliefCBF(problem, delta_a_bar=delta_a_bar, alpha=gamma)   # previewed by the monitor
     return ControlStack(name="ours", ig=ig, filter=ig.safety, ig_period=None)
 
 
 def make_sc(problem, *, model=None, act_particles=0, relocalize=None,
-            delta_a_bar=None, gamma=None) -> ControlStack:
+            delta_a_bar=None, gamma=None, subsets=SUBSETS) -> ControlStack:
     """sc: max-information policy until R_eps <= 0, then the reference; behind the BCBF."""
     from .barrier import BeliefCBF
 
-    model, act_particles, relocalize, delta_a_bar, gamma = _checked(
+    model, act_particles, relocalize, delta_a_bar, gamma, subsets = _checked(
         make_sc.options, "sc", model=model, act_particles=act_particles, relocalize=relocalize,
-        delta_a_bar=delta_a_bar, gamma=gamma).values()
+        delta_a_bar=delta_a_bar, gamma=gamma, subsets=subsets).values()
 
-    ig = SwitchingController(LearnedBCLF.for_problem(problem, model, act_particles=act_particles),
+    ig = SwitchingController(LearnedBCLF.for_problem(problem, model, act_particles=act_particles,
+                                                     subsets=SUBSETS if subsets is None else subsets),
                              relocalize=_hysteresis(problem, relocalize))
     return ControlStack(name="sc", ig=ig, filter=BeliefCBF(problem, delta_a_bar=delta_a_bar, alpha=gamma),
                         ig_period=None)
@@ -417,4 +503,4 @@ def make_sc(problem, *, model=None, act_particles=0, relocalize=None,
 make_ref_bclf.options = dict(_BCLF_OPTIONS)
 make_ours.options = {**_BCLF_OPTIONS, **_FILTER_OPTIONS}
 make_sc.options = {"model": _BCLF_OPTIONS["model"], "act_particles": _BCLF_OPTIONS["act_particles"],
-                   "relocalize": _BCLF_OPTIONS["relocalize"], **_FILTER_OPTIONS}
+                   "subsets": _BCLF_OPTIONS["subsets"], "relocalize": _BCLF_OPTIONS["relocalize"], **_FILTER_OPTIONS}
