@@ -447,7 +447,7 @@ def _analyze_decrease(args) -> int:
     if args.plot is not None:
         raise InvalidParameterError("--plot is for 'analyze two-particle'")
     if args.subsets is None:
-        views = [SUBSETS] + [k for k in (0, 8) if k != SUBSETS]
+        views = [SUBSETS] + [k for k in (0, 16) if k != SUBSETS]
     else:
         views = [int(v) if v.strip().isdigit() else _bad_subsets(args.subsets)
                  for v in args.subsets.split(",")]
@@ -629,7 +629,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--subsets", default=None, metavar="K[,K...]",
                    help="decrease-test: views of the network to compare, 0 = all particles, K = "
                         "mean over K training-size subsets; the first is the JSON's headline "
-                        "(default: the controller's default view, then the other of 0 and 8)")
+                        "(default: the controller's default view, then the other of 0 and 16)")
     p.add_argument("--z", type=_finite_float, default=None,
                    help="decrease-test: a pair is clear-cut when |MC - threshold| > z SE (default 3)")
     p.add_argument("--bclf", choices=("finite", "asymptotic"), default=None,
