@@ -141,14 +141,35 @@ def test_next_beliefs_step_as_the_belief_env_does():
     assert not np.allclose(Xn[0], Xn[1])                         # independent samples
 
 
+def test_next_beliefs_draw_the_true_state_from_the_belief(monkeypatch):
+    from beliefcert.learning.belief_env import BeliefEnv
+
+    p = bc.make("lightdark")
+    X = np.r_[np.full((500, 1), -5.0), np.full((500, 1), 5.0)] + \
+        0.01 * np.random.default_rng(2).standard_normal((1000, 1))
+    env = BeliefEnv(p, n_particles=1000, obs_particles=1000)
+    drawn, step = [], env.step
+
+    def spy(action):
+        drawn.append(env.x.copy())
+        assert env.k == 0 and env.fine == 0 and np.array_equal(env.belief.X, X)
+        return step(action)
+
+    monkeypatch.setattr(env, "step", spy)
+    dt.next_beliefs(env, X, 3, 200, np.random.default_rng(0))
+    drawn = np.array(drawn)
+    assert all((np.abs(X - x).sum(axis=1) == 0).any() for x in drawn)   # particles of b
+    assert 0.38 < (drawn[:, 0] > 0).mean() < 0.62                      # equally weighted
+
+
 # ------------------------------------------------------------------ against Monte Carlo
 def test_decrease_test_agrees_with_monte_carlo_on_clear_cut_pairs():
     """A fixed set of closed-loop Lightdark beliefs (one `ours` episode, seed 7): over the
     clear-cut pairs (|MC - threshold| > 3 SE) the subset view's verdict is wrong on at most
     10 % as false admissions and at most 10 % as false rejections (measured at 40 beliefs x
-    32 samples on tuning seed 1000: 1.7 % / 0.8 %, docs/bclf.md).  Catches a wrong sign or
-    gamma in the Bellman shortcut, a swapped threshold and a next-belief sampler that does
-    not move the belief as BeliefEnv.step does."""
+    32 samples on tuning seed 1000: 1.7 % / 0.8 %, docs/bclf.md).  Catches a wrong sign in
+    the Bellman shortcut and a next-belief sampler that does not apply the input (measured:
+    23 % false admissions)."""
     res = dt.decrease_test("lightdark", beliefs=8, mc=12, seed=7, episodes=1, subsets=(16,))
     s = res.views[0].summary
     assert s["clear_pairs"] >= 25
