@@ -197,6 +197,10 @@ def decision_clear_cut(actions: np.ndarray, u_ref: np.ndarray, mc: np.ndarray, s
     return bool(np.all(mc[others] - mc[j] > z * np.hypot(se[others], se[j])))
 
 
+def _rate(x: float) -> str:
+    return "n/a" if not math.isfinite(x) else f"{x:.3f}"
+
+
 def _plain(obj):
     if isinstance(obj, dict):
         return {k: _plain(v) for k, v in obj.items()}
@@ -251,15 +255,15 @@ class DecreaseTestResult:
                  f"{c['mc']} Monte Carlo next beliefs per (belief, input), {cond}, clear-cut: "
                  f"|MC - threshold| > {c['z']} SE, seed {c['seed']}", "",
                  "| view | clear-cut pairs | false admit | false reject | admitted pred / true "
-                 "| input change | bias (pred - MC) | mean abs error | per decision |",
+                 "| input change (clear decisions) | bias (pred - MC) | mean abs error | per decision |",
                  "|---|---|---|---|---|---|---|---|---|"]
         for v in self.views:
             s = v.summary
             lines.append(
-                f"| {v.name} | {s['clear_pairs']} / {s['pairs']} | {s['false_admit_rate']:.3f} | "
-                f"{s['false_reject_rate']:.3f} | {s['admitted_predicted']} / {s['admitted_true']} | "
-                f"{s['input_change_rate']:.3f} | {s['bias']:+.3f} | {s['mean_abs_error']:.3f} | "
-                f"{1e3 * v.decision_s:.2f} ms |")
+                f"| {v.name} | {s['clear_pairs']} / {s['pairs']} | {_rate(s['false_admit_rate'])} | "
+                f"{_rate(s['false_reject_rate'])} | {s['admitted_predicted']} / {s['admitted_true']} | "
+                f"{_rate(s['input_change_rate'])} ({s['clear_decisions']}) | {s['bias']:+.3f} | "
+                f"{s['mean_abs_error']:.3f} | {1e3 * v.decision_s:.2f} ms |")
         return "\n".join(lines)
 
 
