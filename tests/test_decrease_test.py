@@ -191,11 +191,13 @@ def test_decrease_test_agrees_with_monte_carlo_slow(env):
 def test_cli_decrease_test_smoke(tmp_path, capsys):
     out = tmp_path / "dec.json"
     assert main(["analyze", "decrease-test", "--env", "lightdark", "--beliefs", "2", "--mc", "3",
-                 "--subsets", "4,0", "--seed", "3", "--json", str(out), "--quiet"]) == 0
+                 "--subsets", "4,0", "--seed", "3", "--json", str(out), "--quiet",
+                 "--terminal", "network"]) == 0
     text = capsys.readouterr().out
     assert "false admit" in text and f"wrote {out}" in text
     js = json.loads(out.read_text())
     assert js["env"] == "lightdark" and js["view"] == "4 subsets of 128"
+    assert js["terminal_zero"] is False
     assert [v["name"] for v in js["views"]] == ["4 subsets of 128", "all"]
     for key in ("false_admit_rate", "false_reject_rate", "input_change_rate"):
         assert key in js and (js[key] is None or 0.0 <= js[key] <= 1.0)
@@ -208,6 +210,8 @@ def test_cli_decrease_test_smoke(tmp_path, capsys):
     (["analyze", "decrease-test", "--env", "lightdark", "--mc", "1"], "--mc"),
     (["analyze", "decrease-test", "--env", "nowhere"], "nowhere"),
     (["analyze", "two-particle", "--env", "lightdark"], "--env"),
+    (["analyze", "two-particle", "--mc", "4"], "--mc is for 'analyze decrease-test'"),
+    (["analyze", "decrease-test", "--env", "lightdark", "--samples", "5"], "--samples is for"),
 ])
 def test_cli_decrease_test_bad_input_exits_2(argv, msg, capsys):
     assert main(argv) == 2

@@ -421,13 +421,15 @@ def cmd_analyze(args) -> int:
         check_output_path(args.json, what="--json")
     if args.what == "decrease-test":
         return _analyze_decrease(args)
-    if args.env is not None:
-        raise InvalidParameterError("--env is for 'analyze decrease-test' (the two-particle "
-                                    "analysis has its own system)")
+    for flag in ("env", "beliefs", "mc", "subsets", "z", "bclf", "terminal"):
+        if getattr(args, flag) is not None:
+            raise InvalidParameterError(f"--{flag} is for 'analyze decrease-test' (the "
+                                        "two-particle analysis has its own system)")
     from .learning.two_particle import analyze
 
     _check_plot(args.plot, "--plot")
-    res = analyze(args.model, plot=args.plot, json_path=args.json, n=args.samples,
+    res = analyze(args.model, plot=args.plot, json_path=args.json,
+                  n=10_000 if args.samples is None else args.samples,
                   eta=0.4 if args.eta is None else args.eta, c=args.c, seed=args.seed)
     print(res.markdown())
     for f in (args.plot, args.json):
@@ -444,8 +446,9 @@ def _analyze_decrease(args) -> int:
     if args.env is None:
         raise InvalidParameterError("analyze decrease-test needs --env NAME (lightdark, "
                                     "antenna, bumper, space, ...)")
-    if args.plot is not None:
-        raise InvalidParameterError("--plot is for 'analyze two-particle'")
+    for flag in ("plot", "samples"):
+        if getattr(args, flag) is not None:
+            raise InvalidParameterError(f"--{flag} is for 'analyze two-particle'")
     if args.subsets is None:
         views = [SUBSETS] + [k for k in (0, 16) if k != SUBSETS]
     else:
@@ -459,6 +462,7 @@ def _analyze_decrease(args) -> int:
                         eta=1.5 if args.eta is None else args.eta,
                         c=0.95 if args.c is None else args.c, model=args.model,
                         z=DEFAULT_Z if args.z is None else args.z, progress=not args.quiet,
+                        terminal_zero=args.terminal != "network",
                         json_path=args.json)
     print(res.markdown())
     if args.json:
@@ -621,7 +625,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "or the environment's shipped model)")
     p.add_argument("--plot", metavar="FILE.png", help="two-particle: plot of W_b over (x1, x2) with its sub-zero set")
     p.add_argument("--json", metavar="FILE", help="write the results as JSON")
-    p.add_argument("--samples", type=int, default=10_000, help="two-particle: sampled beliefs (default 10000)")
+    p.add_argument("--samples", type=int, default=None, help="two-particle: sampled beliefs (default 10000)")
     p.add_argument("--beliefs", type=int, default=None,
                    help="decrease-test: closed-loop beliefs (default 40)")
     p.add_argument("--mc", type=int, default=None,
@@ -634,6 +638,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="decrease-test: a pair is clear-cut when |MC - threshold| > z SE (default 3)")
     p.add_argument("--bclf", choices=("finite", "asymptotic"), default=None,
                    help="decrease-test: the decrease condition (default finite)")
+    p.add_argument("--terminal", choices=("zero", "network"), default=None,
+                   help="decrease-test: W_b of a next belief with R_eps <= 0 - zero (the "
+                        "terminal target of training, default) or the network's value")
     p.add_argument("--eta", type=_finite_float, default=None,
                    help="finite-time coefficient (default 0.4 two-particle, 1.5 decrease-test)")
     p.add_argument("--c", type=_finite_float, default=None,
