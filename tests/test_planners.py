@@ -55,8 +55,11 @@ def test_depth_cost_and_options():
     assert generative_model(problem, 0.1, stop=False).stop == -1
     with pytest.raises(InvalidParameterError):
         generative_model(problem, 0.03)                   # not a multiple of problem.dt
+    with pytest.raises(InvalidParameterError, match="no compiled planner kernel"):
+        generative_model(make("toy1d"), 0.1, kernel="compiled")   # toy1d declares none
+    assert generative_model(make("toy1d"), 0.1).generic           # ... and gets the generic one
     with pytest.raises(InvalidParameterError):
-        generative_model(make("toy1d"), 0.1)              # no MCTS definition
+        generative_model(problem, 0.1, kernel="numba")
     with pytest.raises(InvalidParameterError):
         SearchConfig(leaf="nope")
     assert model.lambda_max(0.0) == math.inf

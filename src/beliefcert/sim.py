@@ -10,6 +10,9 @@ Time is owned here.  With fine step ``dt`` (the safety-filter rate), at fine ste
 4. every ``meas_period``: a measurement of the true state updates the belief; the episode
    ends as soon as the belief is in the belief goal set S_b, or at the timeout.
 
+Steps 3 and 4 are `beliefcert.closed_loop.ClosedLoop.step`, shared with the BCLF's RL
+environment (`beliefcert.learning.belief_env.BeliefEnv`).
+
 Scoring (Section "Evaluation"): *reached* = the true state is in S_g at the end; *avoided* =
 the true state was never in S_a at any fine step; *success* = both; *path length* = length of
 the polyline through the true positions at the measurement instants (the path length of an SDE
@@ -31,7 +34,8 @@ from .control.reference import reference_input
 from .control.types import ControlStack, Decision
 from . import resources, validate
 from .errors import InvalidParameterError
-from .problem import ReachAvoidProblem, em_step, rate_steps
+from .closed_loop import ClosedLoop
+from .problem import ReachAvoidProblem, rate_steps
 
 
 @dataclass(frozen=True)
@@ -148,7 +152,7 @@ def simulate(problem: ReachAvoidProblem, controller: ControlStack | str = "ref",
     wall0 = time.perf_counter()
     r_true, r_meas, r_belief, r_ctrl = episode_streams(seed)
     dt = problem.dt
-    k_meas = rate_steps(problem.meas_period, dt, "meas_period")
+    rate_steps(problem.meas_period, dt, "meas_period")     # (checked before any work)
     k_ig = rate_steps(stack.ig_period or problem.ig_period, dt, "ig_period")
     n_steps = int(round(problem.horizon / dt))
 
@@ -186,6 +190,7 @@ def simulate(problem: ReachAvoidProblem, controller: ControlStack | str = "ref",
             step = max(1, belief.N // record_particles)
             snaps.append(belief.X[::step][:record_particles].copy())
 
+    loop = ClosedLoop(problem, x, belief, r_true, r_meas)
     record(0.0)
     terminated = "goal" if belief.in_goal_set() else "timeout"
     k = 0
@@ -203,14 +208,12 @@ def simulate(problem: ReachAvoidProblem, controller: ControlStack | str = "ref",
             n_modified += bool(action.modified)
         else:
             u = np.clip(u_nom, problem.u_low, problem.u_high)
-        x = em_step(problem, x[None], u, dt, r_true)[0]
+        z = loop.step(u)                    # true state, belief, and a measurement if due
+        x = loop.x
         unsafe = unsafe or bool(problem.in_unsafe(x[None])[0])
-        belief.propagate(u, dt)
         k += 1
         xs[k] = x
-        if k % k_meas == 0:
-            z = problem.measure(x[None], r_meas)[0]
-            belief.update(z)
+        if z is not None:
             path += float(np.linalg.norm(x[loc] - rec_x[-1][loc]))
             record(k * dt)
             if belief.in_goal_set():

@@ -7,7 +7,8 @@ Eq. discretebeliefdyn, ``b_{k+1} = Delta(b_bar_{k+1}, z_{k+1}) = F(b_k, u_k, w_k
   one information-gathering period;
 * the true state and every particle take the fine Euler-Maruyama steps of the simulator
   (``dt``, then the walls' ``constrain``), and at each measurement instant the belief is
-  conditioned on a measurement of the true state (weighting + systematic resampling);
+  conditioned on a measurement of the true state (weighting + systematic resampling): the
+  simulator's own closed-loop step, `beliefcert.closed_loop.ClosedLoop`, with u held;
 * the reward is ``r(b_k, u_k) = -1 - R_eps(b_k)`` (Eq. reward), computed on the belief the
   action is taken in; since ``R_eps(b_k) > 0`` outside the goal set, ``r <= R_max = -1 < 0``
   as Theorems BCLF_value / FBCLF_value require;
@@ -35,7 +36,8 @@ import numpy as np
 from ..belief import ParticleBelief
 from ..conformal import min_samples
 from ..errors import InvalidParameterError
-from ..problem import ReachAvoidProblem, em_step, rate_steps
+from ..closed_loop import ClosedLoop
+from ..problem import ReachAvoidProblem, rate_steps
 from .network import Normaliser
 
 DEFAULT_TRAIN_PARTICLES = 1000
@@ -95,17 +97,15 @@ class BeliefEnv(gym.Env):
     def step(self, action):
         if self.belief is None:
             raise RuntimeError("call reset() before step()")
-        p, rng = self.problem, self.np_random
         u = self.actions[int(action)]
         reward = bclf_reward(self.R)
-        x = self.x[None]
-        for _ in range(self.k_step):
-            x = em_step(p, x, u, p.dt, rng)
-            self.belief.propagate(u, p.dt)
-            self.fine += 1
-            if self.fine % self.k_meas == 0:
-                self.belief.update(p.measure(x, rng)[0])
-        self.x = x[0]
+        # the simulator's closed-loop step with u held for one IG period; one generator (the
+        # gym API's seed) for the motion, the belief and the sensor.  Built from the state
+        # fields at every step, so a restored resume state (learning.resume_state) carries on
+        rng = self.np_random
+        loop = ClosedLoop(self.problem, self.x, self.belief, rng, rng, fine=self.fine)
+        loop.hold(u, self.k_step)
+        self.x, self.fine = loop.x, loop.fine
         self.k += 1
         self.R = self.belief.uncertainty()
         terminated = bool(self.R <= 0.0)

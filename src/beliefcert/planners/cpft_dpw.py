@@ -205,14 +205,15 @@ def plan_cpft_dpw(model: GenerativeModel, particles: np.ndarray, rng: np.random.
     leaf = LEAF_CODES[config.leaf]
 
     def step(nq, lam):
-        return _run(model.kind, model.params, model.actions, model.stop, X, rng, nq, depth,
+        return _run(model.kind, P, model.actions, model.stop, X, rng, nq, depth,
                     float(config.c), float(config.k_obs), float(config.alpha_obs),
                     float(config.dual_step), tau, lam_max, model.gamma, leaf, lam, cnt,
                     node_N, node_r, node_c, node_next, node_term, b_X, b_T,
                     an_N, an_Q, an_Qc, an_C, an_nchild, an_head, path_a, path_r, path_c,
                     s, sp, z, Y, T, w, b1, b2, b3)
 
-    lam, trace = run_chunks(step, Qn, cnt, config, t0)
+    with model.kernel_params(rng) as P:     # the generic model: its live-call token
+        lam, trace = run_chunks(step, Qn, cnt, config, t0)
     best = int(root_best(an_N, an_Q, an_Qc, A, lam))
     nn = int(cnt[0])
     tree = dict(an_N=an_N[:nn * A], an_nchild=an_nchild[:nn * A], an_Q=an_Q[:nn * A],

@@ -172,14 +172,15 @@ def plan_cpomcpow(model: GenerativeModel, particles: np.ndarray, rng: np.random.
     leaf = LEAF_CODES[config.leaf]
 
     def step(nq, lam):
-        return _run(model.kind, model.params, model.actions, model.stop, X, rng, nq, depth,
+        return _run(model.kind, P, model.actions, model.stop, X, rng, nq, depth,
                     float(config.c), float(config.k_obs), float(config.alpha_obs),
                     float(config.dual_step), tau, lam_max, model.gamma, leaf, lam, cnt,
                     node_N, node_z, node_phead, node_wsum, node_next,
                     an_N, an_Q, an_Qc, an_C, an_nchild, an_head, p_X, p_w, p_next,
                     path_a, path_r, path_c, s, sp, s2, z, b1, b2, b3)
 
-    lam, trace = run_chunks(step, Qn, cnt, config, t0)
+    with model.kernel_params(rng) as P:     # the generic model: its live-call token
+        lam, trace = run_chunks(step, Qn, cnt, config, t0)
     action = tolerant_choice(an_N, an_Q, an_Qc, A, lam, float(config.final_tol), rng)
     nn = int(cnt[0])
     tree = dict(an_N=an_N[:nn * A], an_nchild=an_nchild[:nn * A], an_Q=an_Q[:nn * A],

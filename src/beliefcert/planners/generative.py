@@ -7,9 +7,20 @@ an expected-cost budget.  A `GenerativeModel` is that view: plain data (a kernel
 parameter vector, the action table) plus numba kernels that act on one state at a time (the
 tree search calls them inside compiled loops) and vectorised wrappers over particles.
 
-Transition (velocity environments, Lightdark and Antenna)
-    ``s' = s + u_a dt + sigma sqrt(dt) w`` with the environment's own process noise, i.e. the
-    SDE integrated over one planning step with one Euler-Maruyama step.
+Every problem has one: the *generic* model built from the problem's contract
+(`beliefcert.planners.generic`: the simulator's Euler-Maruyama motion with the input held for
+dt, ``measure`` / ``log_likelihood``, the unsafe set for the cost and the goal margin for the
+reward; kernel id ``KIND_GENERIC``, whose kernels call back into Python).  A problem may declare
+a compiled kernel instead (``planner_kernel()``, `beliefcert.planners.settings`); Lightdark and
+Antenna do (``KIND_LIGHTDARK``, ``KIND_ANTENNA``), and the tests check that each agrees with the
+generic model: the same transition, observation, reward and cost statistics.  The action set,
+rewards, discount and budget come from the problem's `PlannerSettings` for both.
+
+Transition (compiled kernels of the velocity environments, Lightdark and Antenna)
+    ``s' = s + u_a dt + sigma sqrt(dt) w`` with the environment's own process noise: the SDE
+    over one planning step in one exact Gaussian step (the generic model takes the
+    simulator's fine steps; for these drift-free single integrators without walls the two
+    have the same distribution).
 Observation
     the environment's sensor evaluated at ``s'`` (one observation per planning step).
 Reward (per planning step)
@@ -24,12 +35,13 @@ Cost (per planning step), ``cost="indicator"`` (default)
     S_a)`` -- the "distance to the unsafe set" read the only way a cost can be read (a cost
     growing with the distance *from* S_a would reward entering it); it is zero outside S_a.
 
-Adding an environment means one parameter builder (``_BUILDERS``) and, if its geometry is
-new, one kernel branch; the tree algorithms never look at the environment.
+Adding an environment needs nothing here; a compiled kernel for it is one kernel branch and
+its ``planner_kernel()``.  The tree algorithms never look at the environment.
 """
 from __future__ import annotations
 
 import math
+from contextlib import nullcontext
 from dataclasses import dataclass
 
 import numba
@@ -37,15 +49,20 @@ import numpy as np
 
 from ..errors import InvalidParameterError
 from ..problem import rate_steps
+from .generic import (GenericDynamics, cb_goal_dist, cb_in_goal, cb_loglik, cb_mean_next,
+                      cb_observe, cb_propagate, cb_transition, session)
+from .settings import (DeclaresPlannerKernel, PlannerKernel, PlannerSettings,
+                       planner_settings)
 
 # ----------------------------------------------------------------------------- layout
 KIND_LIGHTDARK = 0   #: 1-D, z ~ N(x, (|x - light|/sqrt 2 + floor)^2), unsafe x >= light
 KIND_ANTENNA = 1     #: 2-D, range sensor, wall with a corridor
 KIND_TWO_PATH = 2    #: tiny constrained decision problem with a known optimum (tests, docs)
+KIND_GENERIC = 3     #: any problem: callbacks into `beliefcert.planners.generic.GenericDynamics`
 
 # common entries of the parameter vector P
 I_DT, I_NOISE, I_RGOAL, I_RFAIL, I_STEP, I_WDIST, I_COST, I_STOP, I_GOALTERM = range(9)
-I_ENV = 9            #: first kernel-specific entry
+I_ENV = 9            #: first kernel-specific entry (KIND_GENERIC: the live call's token)
 
 COST_MODES = ("indicator", "depth")
 
@@ -79,16 +96,31 @@ class GenerativeModel:
     r_max: float             #: largest one-step reward
     cost: str = "indicator"
     default_leaf: dict | None = None   #: planner name -> leaf estimator (the anchors' choice)
+    #: KIND_GENERIC: the problem's transition / observation / reward (`GenericDynamics`)
+    dynamics: GenericDynamics | None = None
+    settings: PlannerSettings | None = None   #: what the model was built from (None: tests)
 
     @property
     def n_actions(self) -> int:
         return int(self.actions.shape[0])
+
+    @property
+    def generic(self) -> bool:
+        return self.kind == KIND_GENERIC
 
     def lambda_max(self, tau: float) -> float:
         """(R_max - R_min) / ((1 - gamma) tau); infinite when tau = 0."""
         if tau <= 0.0:
             return math.inf
         return (self.r_max - self.r_min) / ((1.0 - self.gamma) * tau)
+
+    def kernel_params(self, rng: np.random.Generator):
+        """Context manager giving the parameter vector one planning call passes to the compiled
+        search: ``params`` itself, or for the generic model a copy that names the live call
+        (whose callbacks draw from ``rng``, the call's generator)."""
+        if self.kind == KIND_GENERIC:
+            return session(self.dynamics, self.params, I_ENV, rng)
+        return nullcontext(self.params)
 
     # ------------------------------------------------------------------ vectorised API
     def step(self, X: np.ndarray, a: int, rng: np.random.Generator) -> Transition:
@@ -97,26 +129,65 @@ class GenerativeModel:
         a = int(a)
         if not 0 <= a < self.n_actions:
             raise InvalidParameterError(f"action index {a} outside [0, {self.n_actions})")
+        if self.kind == KIND_GENERIC:
+            d = self.dynamics
+            Xn = d.propagate(X, a, rng)
+            r, c, t = d.transition(X, a, Xn)
+            return Transition(Xn, d.observe(Xn, rng), r, c, t)
         N = X.shape[0]
         Xn, Z = np.empty_like(X), np.empty((N, self.dz))
         out = np.empty((N, 3))
         _batch_step(self.kind, self.params, self.actions, X, a, rng, Xn, Z, out)
         return Transition(Xn, Z, out[:, 0].copy(), out[:, 1].copy(), out[:, 2] > 0.5)
 
+    def mean_next(self, X: np.ndarray, a: int) -> np.ndarray:
+        """The noise-free next states (the greedy leaf heuristic's prediction)."""
+        X = np.ascontiguousarray(X, dtype=np.float64).reshape(-1, self.n)
+        if self.kind == KIND_GENERIC:
+            return self.dynamics.mean_next(X, int(a))
+        out = np.empty_like(X)
+        for i in range(X.shape[0]):
+            mean_next(self.kind, self.params, self.actions, X[i], int(a), out[i])
+        return out
+
+    def reward_cost(self, X: np.ndarray, a: int, Xn: np.ndarray):
+        """(reward, cost, terminal) arrays of given transitions X --a--> Xn."""
+        X = np.ascontiguousarray(X, dtype=np.float64).reshape(-1, self.n)
+        Xn = np.ascontiguousarray(Xn, dtype=np.float64).reshape(-1, self.n)
+        if self.kind == KIND_GENERIC:
+            return self.dynamics.transition(X, int(a), Xn)
+        out = [transition(self.kind, self.params, self.actions, X[i], int(a), Xn[i])
+               for i in range(X.shape[0])]
+        r, c, t = (np.array(v) for v in zip(*out)) if out else (np.empty(0),) * 3
+        return r.astype(float), c.astype(float), t.astype(bool)
+
     def log_likelihood(self, z: np.ndarray, X: np.ndarray) -> np.ndarray:
         """log p(z | s') for every row of X (constants dropped)."""
         X = np.ascontiguousarray(X, dtype=np.float64).reshape(-1, self.n)
         z = np.ascontiguousarray(z, dtype=np.float64).reshape(self.dz)
+        if self.kind == KIND_GENERIC:
+            return self.dynamics.loglik(z, X)
         out = np.empty(X.shape[0])
         _batch_loglik(self.kind, self.params, z, X, out)
         return out
 
     def goal_distance(self, X: np.ndarray) -> np.ndarray:
         X = np.ascontiguousarray(X, dtype=np.float64).reshape(-1, self.n)
+        if self.kind == KIND_GENERIC:
+            return self.dynamics.goal_dist(X)
         return np.array([goal_dist(self.kind, self.params, X[i]) for i in range(X.shape[0])])
+
+    def in_goal(self, X: np.ndarray) -> np.ndarray:
+        X = np.ascontiguousarray(X, dtype=np.float64).reshape(-1, self.n)
+        if self.kind == KIND_GENERIC:
+            return self.dynamics.in_goal(X)
+        return np.array([in_goal(self.kind, self.params, X[i]) for i in range(X.shape[0])],
+                        dtype=bool)
 
     def state_cost(self, X: np.ndarray) -> np.ndarray:
         X = np.ascontiguousarray(X, dtype=np.float64).reshape(-1, self.n)
+        if self.kind == KIND_GENERIC:
+            return self.dynamics.state_cost(X)
         return np.array([state_cost(self.kind, self.params, X[i]) for i in range(X.shape[0])])
 
 
@@ -124,6 +195,11 @@ class GenerativeModel:
 @numba.njit(cache=True)
 def goal_dist(kind, P, s):
     """Distance of s to the goal set (0 inside)."""
+    if kind == KIND_GENERIC:
+        tok = P[I_ENV]
+        with numba.objmode(d="float64"):
+            d = cb_goal_dist(tok, s)
+        return d
     if kind == KIND_LIGHTDARK:
         return max(0.0, abs(s[0]) - P[I_ENV + 2])
     if kind == KIND_ANTENNA:
@@ -134,6 +210,11 @@ def goal_dist(kind, P, s):
 
 @numba.njit(cache=True)
 def in_goal(kind, P, s):
+    if kind == KIND_GENERIC:
+        tok = P[I_ENV]
+        with numba.objmode(g="boolean"):
+            g = cb_in_goal(tok, s)
+        return g
     if kind == KIND_LIGHTDARK:
         return abs(s[0]) < P[I_ENV + 2]
     if kind == KIND_ANTENNA:
@@ -158,6 +239,11 @@ def state_cost(kind, P, s):
 @numba.njit(cache=True)
 def propagate(kind, P, U, s, a, rng, out):
     """s' for state s and action index a (writes ``out``); noise from ``rng``."""
+    if kind == KIND_GENERIC:
+        tok = P[I_ENV]
+        with numba.objmode():
+            cb_propagate(tok, s, a, out)
+        return
     if kind == KIND_TWO_PATH:
         if s[0] == 0.0:
             out[0] = 1.0 if a == 1 else 2.0
@@ -179,6 +265,11 @@ def propagate(kind, P, U, s, a, rng, out):
 @numba.njit(cache=True)
 def mean_next(kind, P, U, s, a, out):
     """Noise-free s' (used by the greedy leaf heuristic)."""
+    if kind == KIND_GENERIC:
+        tok = P[I_ENV]
+        with numba.objmode():
+            cb_mean_next(tok, s, a, out)
+        return
     if kind == KIND_TWO_PATH:
         out[0] = (1.0 if a == 1 else 2.0) if s[0] == 0.0 else s[0]
         return
@@ -190,6 +281,11 @@ def mean_next(kind, P, U, s, a, out):
 @numba.njit(cache=True)
 def transition(kind, P, U, s, a, sp):
     """(reward, cost, terminal) of the transition s --a--> sp."""
+    if kind == KIND_GENERIC:
+        tok = P[I_ENV]
+        with numba.objmode(r="float64", c="float64", t="boolean"):
+            r, c, t = cb_transition(tok, s, a, sp)
+        return r, c, t
     if kind == KIND_TWO_PATH:
         if s[0] == 0.0:
             return (P[I_ENV + 1] if a == 1 else P[I_ENV]), 0.0, False
@@ -224,12 +320,22 @@ def _obs_mean(kind, P, sp):
 @numba.njit(cache=True)
 def observe(kind, P, sp, rng, z):
     """Sample the observation of state sp into z."""
+    if kind == KIND_GENERIC:
+        tok = P[I_ENV]
+        with numba.objmode():
+            cb_observe(tok, sp, z)
+        return
     z[0] = _obs_mean(kind, P, sp) + _obs_std(kind, P, sp) * rng.standard_normal()
 
 
 @numba.njit(cache=True)
 def loglik(kind, P, z, sp):
     """log p(z | sp) up to a constant."""
+    if kind == KIND_GENERIC:
+        tok = P[I_ENV]
+        with numba.objmode(v="float64"):
+            v = cb_loglik(tok, z, sp)
+        return v
     sd = _obs_std(kind, P, sp)
     r = (z[0] - _obs_mean(kind, P, sp)) / sd
     return -0.5 * r * r - math.log(sd)
@@ -258,58 +364,63 @@ def _common(dt, noise, r_goal, r_fail, step_penalty, w_dist, cost, stop, goal_te
             float(stop), 1.0 if goal_terminal else 0.0]
 
 
-def _lightdark(problem, dt: float, cost: str, stop: bool) -> GenerativeModel:
-    actions = np.array([-10.0, -5.0, -1.0, 0.0, 1.0, 5.0, 10.0])[:, None]
-    s = 3 if stop else -1
-    P = _common(dt, float(problem.process_noise), 100.0, -100.0, 1.0, 1.0, cost, s, False)
-    P += [float(problem.light), float(problem.noise_floor), float(problem.goal_radius)]
-    width = float(np.max(problem.bounds[:, 1] - problem.bounds[:, 0]))
-    r_min = min(-100.0 if stop else -1.0, -1.0 - width)
-    return GenerativeModel(
-        name=problem.name, kind=KIND_LIGHTDARK, params=np.array(P), actions=actions, n=1, dz=1,
-        dt=dt, gamma=0.95, budget=0.5, stop=s, r_min=r_min, r_max=100.0 if stop else 0.0,
-        cost=cost, default_leaf={"cpomcpow": "true-cost", "cpft-dpw": "heuristic"})
+KERNELS = ("auto", "generic", "compiled")
 
 
-def _antenna(problem, dt: float, cost: str, stop: bool) -> GenerativeModel:
-    step = float(problem.speed)             # velocities: moves of 0.1 per 0.1 s at 1 m/s
-    grid = np.array([(i, j) for i in (-1.0, 0.0, 1.0) for j in (-1.0, 0.0, 1.0)]) * step
-    s = 4 if stop else -1                   # (0, 0): the stop action of the authors' script
-    P = _common(dt, float(problem.process_noise), 100.0, -100.0, 10.0, 1.0, cost, s, True)
-    P += [float(problem.antenna_x), float(problem.antenna_y), float(problem.noise_floor),
-          float(problem.wall_x), float(problem.corridor_half), float(problem.goal_x),
-          float(problem.goal_y), float(problem.goal_radius)]
-    width = float(np.hypot(*(problem.bounds[:, 1] - problem.bounds[:, 0])))
-    r_min = min(-100.0 if stop else -10.0, -10.0 - width)
-    return GenerativeModel(
-        name=problem.name, kind=KIND_ANTENNA, params=np.array(P), actions=grid, n=2, dz=1,
-        dt=dt, gamma=0.99, budget=0.0, stop=s, r_min=r_min, r_max=100.0, cost=cost,
-        default_leaf={"cpomcpow": "random", "cpft-dpw": "random"})
-
-
-#: environment name -> builder(problem, dt, cost, stop); the anchors' MCTS definitions
-_BUILDERS = {"lightdark": _lightdark, "antenna": _antenna}
-
-
-def supported() -> list[str]:
-    return sorted(_BUILDERS)
+def _measurement_width(problem) -> int:
+    rng = np.random.default_rng(0)           # a private generator: no episode stream is touched
+    z = np.asarray(problem.measure(problem.sample_initial(1, rng), rng), dtype=float)
+    if z.ndim != 2 or z.shape[0] != 1:
+        raise InvalidParameterError(f"{problem.name}: measure must return (N, dz), got {z.shape}")
+    return int(z.shape[1])
 
 
 def generative_model(problem, dt: float = 0.1, *, cost: str = "indicator", stop: bool = True,
-                     gamma: float | None = None, budget: float | None = None) -> GenerativeModel:
-    """The tree-search view of a registered environment with planning step ``dt``.
+                     gamma: float | None = None, budget: float | None = None,
+                     kernel: str = "auto") -> GenerativeModel:
+    """The tree-search view of any problem with planning step ``dt``.
 
-    ``dt`` must be a whole multiple of the problem's fine step (the simulator holds the
-    planner's input for dt seconds).  ``gamma`` and ``budget`` override the anchors' values.
+    Built from the problem's `PlannerSettings` (declared by ``planner_settings()``, else the
+    defaults) and its contract.  ``kernel``: ``"auto"`` uses the problem's compiled kernel when
+    it declares one (``planner_kernel()``, `DeclaresPlannerKernel`), else the generic model;
+    ``"generic"`` always the generic model (`beliefcert.planners.generic`); ``"compiled"``
+    requires a declared kernel.  ``dt`` must be a whole multiple of the problem's fine step
+    (the simulator holds the planner's input for dt seconds).  ``gamma`` and ``budget``
+    override the settings' values.
     """
-    if problem.name not in _BUILDERS:
-        raise InvalidParameterError(
-            f"no generative model for {problem.name!r}; supported: {', '.join(supported())}")
     if cost not in COST_MODES:
         raise InvalidParameterError(f"cost must be one of {COST_MODES}, got {cost!r}")
+    if kernel not in KERNELS:
+        raise InvalidParameterError(f"kernel must be one of {KERNELS}, got {kernel!r}")
     dt = float(dt)
     rate_steps(dt, problem.dt, "planning dt")
-    model = _BUILDERS[problem.name](problem, dt, cost, bool(stop))
+    settings = planner_settings(problem)
+    U = settings.action_table(problem)
+    s = int(settings.stop) if (stop and settings.stop is not None) else -1
+    r_min, r_max = settings.reward_bounds(problem, bool(stop))
+    compiled = isinstance(problem, DeclaresPlannerKernel) and kernel != "generic"
+    if kernel == "compiled" and not compiled:
+        raise InvalidParameterError(
+            f"{problem.name}: declares no compiled planner kernel (planner_kernel()); use "
+            f"kernel='auto' or 'generic'")
+    dyn = None
+    if compiled:
+        pk = problem.planner_kernel()
+        if not isinstance(pk, PlannerKernel):
+            raise InvalidParameterError(
+                f"{problem.name}: planner_kernel() must return a PlannerKernel, got {pk!r}")
+        kind, noise, extra = int(pk.kind), float(pk.noise), [float(v) for v in pk.params]
+    else:
+        kind, noise, extra = KIND_GENERIC, 0.0, [0.0]      # extra[0]: the live call's token
+        dyn = GenericDynamics(problem, dt, settings, U, s, cost)
+    P = _common(dt, noise, float(settings.r_goal), float(settings.r_fail),
+                float(settings.step_penalty), float(settings.w_dist), cost, s,
+                bool(settings.goal_terminal)) + extra
+    model = GenerativeModel(
+        name=problem.name, kind=kind, params=np.array(P), actions=U, n=int(problem.n),
+        dz=_measurement_width(problem), dt=dt, gamma=float(settings.gamma),
+        budget=float(settings.budget), stop=s, r_min=r_min, r_max=r_max, cost=cost,
+        default_leaf=dict(settings.leaf), dynamics=dyn, settings=settings)
     return _with(model, gamma, budget)
 
 

@@ -10,8 +10,10 @@ the simulator owns the episode, the planner then holds u = 0 until the simulator
 `reset` (the episode's controller stream), so a seed fixes every action; a wall-clock
 ``time_limit`` trades that reproducibility for a bounded planning time.
 
-Per-environment defaults (the paper's comparison, Jamgochian et al. hyperparameters) are in
-`PAPER_SETTINGS`; options left at ``None`` resolve from it.
+Options left at ``None`` (queries, depth, budget, gamma; the leaf at ``auto``) resolve from the
+problem's `PlannerSettings` (`beliefcert.planners.settings.planner_settings`): the defaults for
+any problem, or what the problem declares (Lightdark and Antenna declare the paper's
+comparison settings, Jamgochian et al.'s hyperparameters).
 """
 from __future__ import annotations
 
@@ -20,15 +22,10 @@ import numpy as np
 from ..control.registry import Option
 from ..control.types import ControlStack, Decision
 from ..errors import InvalidParameterError
-from .generative import GenerativeModel, generative_model
+from .generative import KERNELS, GenerativeModel, generative_model
+from .settings import planner_settings
 from .tree import SearchConfig, update_budget
 
-#: environment -> the paper's hyperparameters (queries = CPOMCPOW tree queries and CPFT-DPW
-#: iterations; depth = max depth); everything else is shared (c 90, k 5, alpha 1/15, ...)
-PAPER_SETTINGS = {
-    "lightdark": {"queries": 10_000, "depth": 10, "n_particles": 1_000},
-    "antenna": {"queries": 1_000, "depth": 20, "n_particles": 10_000},
-}
 DEFAULT_DT = 0.1   #: the planning step of the authors' scripts (the paper also runs dt = 1)
 #: largest accepted queries per planning call and tree depth (the planners preallocate
 #: queries x depth particle slots)
@@ -54,27 +51,33 @@ COMMON_OPTIONS = {
     "dt": Option(float, DEFAULT_DT, "planning time step [s] > 0, a whole multiple of the "
                  "problem's dt (the paper compares 1 and 0.1); the planner re-plans every dt, the "
                  "outer filter still updates at the sensor rate", lo=0.0, hi=1e6, lo_open=True),
-    "queries": Option(int, None, "simulations per planning call, in [1, 1e6] (default: paper, 1e4 "
-                      "Lightdark / 1e3 Antenna)", lo=1, hi=MAX_QUERIES),
-    "depth": Option(int, None, "max tree depth in [1, 100] (default: paper, 10 Lightdark / 20 Antenna)",
-                    lo=1, hi=MAX_DEPTH),
+    "queries": Option(int, None, "simulations per planning call, in [1, 1e6] (default: the "
+                      "problem's planner settings; paper 1e4 Lightdark / 1e3 Antenna, else 1e3)",
+                      lo=1, hi=MAX_QUERIES),
+    "depth": Option(int, None, "max tree depth in [1, 100] (default: the problem's planner "
+                    "settings; paper 10 Lightdark / 20 Antenna, else 10)", lo=1, hi=MAX_DEPTH),
     "c": Option(float, 90.0, "UCB exploration constant >= 0", lo=0.0),
     "k_obs": Option(float, 5.0, "progressive widening k > 0: a new child while #children <= k n^alpha",
                     lo=0.0, lo_open=True),
     "alpha_obs": Option(float, 1.0 / 15, "progressive widening alpha in [0, 1)", lo=0.0, hi=1.0,
                         hi_open=True),
     "dual_step": Option(float, 0.5, "constant dual-ascent step size on lambda, >= 0", lo=0.0),
-    "budget": Option(float, None, "expected discounted cost budget tau_0 >= 0 (default 0.5 "
-                     "Lightdark / 0 Antenna)", lo=0.0),
+    "budget": Option(float, None, "expected discounted cost budget tau_0 >= 0 (default: the "
+                     "problem's planner settings; 0.5 Lightdark, else 0)", lo=0.0),
     "budget_eps": Option(float, 1e-3, "eps >= 0 added to the budget after every real step", lo=0.0),
-    "gamma": Option(float, None, "discount per planning step in (0, 1) (default 0.95 Lightdark / "
-                    "0.99 Antenna)", lo=0.0, hi=1.0, lo_open=True, hi_open=True),
+    "gamma": Option(float, None, "discount per planning step in (0, 1) (default: the problem's "
+                    "planner settings; 0.99 Antenna, else 0.95)", lo=0.0, hi=1.0, lo_open=True,
+                    hi_open=True),
     "cost": Option(str, "indicator", "cost per step: indicator of S_a, or depth inside S_a",
                    choices=("indicator", "depth")),
-    "leaf": Option(str, "auto", "leaf estimator (auto: the anchors' choice per environment)",
+    "leaf": Option(str, "auto", "leaf estimator (auto: the problem's planner settings; the "
+                   "anchors' choice on Lightdark / Antenna, else zero)",
                    choices=("auto", "zero", "true-cost", "heuristic", "random")),
     "stop": Option(flag, True, "offer the terminal stop action where the environment has one"),
     "time_limit": Option(float, 0.0, "wall-clock budget per planning call [s], >= 0; 0 = none", lo=0.0),
+    "kernel": Option(str, "auto", "generative model: auto (the problem's compiled kernel where it "
+                     "declares one, else the generic model from its contract), generic, or "
+                     "compiled", choices=KERNELS),
 }
 
 
@@ -123,14 +126,16 @@ class TreePlanner:
         return Decision(m.actions[a].astype(float).copy(), mode="plan")
 
 
-def search_config(name: str, model: GenerativeModel, problem_name: str, opts: dict) -> SearchConfig:
-    paper = PAPER_SETTINGS.get(problem_name, {"queries": 1_000, "depth": 10})
+def search_config(name: str, model: GenerativeModel, problem, opts: dict) -> SearchConfig:
+    """The `SearchConfig` of planner ``name``: ``opts`` where given, else the problem's
+    `PlannerSettings` (queries, depth, leaf)."""
+    paper = planner_settings(problem)
     leaf = opts.get("leaf", "auto")
     if leaf in (None, "auto"):
         leaf = (model.default_leaf or {}).get(name, "zero")
     fields = dict(
-        queries=int(opts["queries"] if opts.get("queries") is not None else paper["queries"]),
-        depth=int(opts["depth"] if opts.get("depth") is not None else paper["depth"]),
+        queries=int(opts["queries"] if opts.get("queries") is not None else paper.queries),
+        depth=int(opts["depth"] if opts.get("depth") is not None else paper.depth),
         c=float(opts.get("c", 90.0)), k_obs=float(opts.get("k_obs", 5.0)),
         alpha_obs=float(opts.get("alpha_obs", 1.0 / 15)),
         dual_step=float(opts.get("dual_step", 0.5)), leaf=leaf,
@@ -158,10 +163,11 @@ def make_stack(name: str, plan, problem, options: dict, table: dict) -> ControlS
 
     def build(p):
         return generative_model(p, dt, cost=opts["cost"], stop=opts["stop"],
-                                gamma=opts.get("gamma"), budget=opts.get("budget"))
+                                gamma=opts.get("gamma"), budget=opts.get("budget"),
+                                kernel=opts.get("kernel", "auto"))
 
     model = build(problem)
-    config = search_config(name, model, problem.name, opts)
+    config = search_config(name, model, problem, opts)
     planner = TreePlanner(name, plan, model, config, budget_eps=float(opts["budget_eps"]),
                           build=build)
     return ControlStack(name=name, ig=planner, filter=None, ig_period=dt, options=opts)

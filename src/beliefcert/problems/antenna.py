@@ -175,3 +175,32 @@ class Antenna:
 
     def initial_state(self, rng):
         return self.sample_initial(1, rng)[0]
+
+    # ------------------------------------------------------------------ MCTS baselines
+    def planner_settings(self):
+        """The paper's MCTS comparison (Jamgochian et al.'s Antenna; `beliefcert.planners`):
+        moves {-1, 0, 1}^2 x speed with (0, 0) the stop action, -10 per move, +100 on entering
+        the goal, gamma 0.99, budget 0, 1e3 queries of depth 20 on a 10000-particle outer
+        filter, random rollouts."""
+        from ..planners.settings import PlannerSettings
+
+        grid = np.array([(i, j) for i in (-1.0, 0.0, 1.0) for j in (-1.0, 0.0, 1.0)]) * float(self.speed)
+        return PlannerSettings(
+            actions=const(grid), stop=4, step_penalty=10.0, w_dist=1.0, r_goal=100.0,
+            r_fail=-100.0, goal_terminal=True, gamma=0.99, budget=0.0, queries=1_000, depth=20,
+            n_particles=10_000, leaf={"cpomcpow": "random", "cpft-dpw": "random"})
+
+    def unsafe_depth(self, X):
+        """Penetration depth into the (exact) avoid set, for the planners' ``cost="depth"``."""
+        d = np.minimum(X[:, 0] - self.wall_x, np.abs(X[:, 1]) - self.corridor_half)
+        return np.maximum(d, 0.0)
+
+    def planner_kernel(self):
+        """The compiled Antenna generative model (agrees with the generic one; tests)."""
+        from ..planners.generative import KIND_ANTENNA
+        from ..planners.settings import PlannerKernel
+
+        return PlannerKernel(KIND_ANTENNA, float(self.process_noise), (
+            float(self.antenna_x), float(self.antenna_y), float(self.noise_floor),
+            float(self.wall_x), float(self.corridor_half), float(self.goal_x),
+            float(self.goal_y), float(self.goal_radius)))

@@ -123,3 +123,24 @@ class Lightdark:
 
     def initial_state(self, rng):
         return self.sample_initial(1, rng)[0]
+
+    # ------------------------------------------------------------------ MCTS baselines
+    def planner_settings(self):
+        """The paper's MCTS comparison (Jamgochian et al.'s Lightdark; `beliefcert.planners`):
+        moves {-10, -5, -1, 0, 1, 5, 10} with 0 the stop action, -1 per move, gamma 0.95,
+        budget 0.5, 1e4 queries of depth 10 on a 1000-particle outer filter."""
+        from ..planners.settings import PlannerSettings
+
+        return PlannerSettings(
+            actions=const([[-10.0], [-5.0], [-1.0], [0.0], [1.0], [5.0], [10.0]]), stop=3,
+            step_penalty=1.0, w_dist=1.0, r_goal=100.0, r_fail=-100.0, goal_terminal=False,
+            gamma=0.95, budget=0.5, queries=10_000, depth=10, n_particles=1000,
+            leaf={"cpomcpow": "true-cost", "cpft-dpw": "heuristic"})
+
+    def planner_kernel(self):
+        """The compiled Lightdark generative model (agrees with the generic one; tests)."""
+        from ..planners.generative import KIND_LIGHTDARK
+        from ..planners.settings import PlannerKernel
+
+        return PlannerKernel(KIND_LIGHTDARK, float(self.process_noise),
+                             (float(self.light), float(self.noise_floor), float(self.goal_radius)))
