@@ -19,8 +19,12 @@ from beliefcert.closed_loop import hold_state
 from beliefcert.control import registry
 from beliefcert.planners import (PlannerSettings, SearchConfig, generative_model, plan_cpft_dpw,
                                  plan_cpomcpow, planner_settings)
-from beliefcert.planners.generative import I_ENV, I_NOISE, KIND_ANTENNA, KIND_GENERIC, KIND_LIGHTDARK
+from beliefcert.planners.generative import KIND_ANTENNA, KIND_GENERIC, KIND_LIGHTDARK
+from beliefcert.errors import ProblemDefinitionError
+from beliefcert.planners.check import check_planner_kernel, same_statistics
+from beliefcert.planners.settings import PlannerKernel
 from beliefcert.problem import check_problem
+from beliefcert.problems.lightdark import Lightdark
 
 
 @dataclass(frozen=True, eq=False)
@@ -224,26 +228,6 @@ def test_generic_search_is_reproducible_and_finds_the_constrained_move(name):
 
 
 # ----------------------------------------------------------------------------- fast paths agree
-def _moments(v):
-    v = np.asarray(v, dtype=float)
-    m = v.mean(axis=0)
-    c = v - m
-    var = (c ** 2).mean(axis=0)
-    m4 = (c ** 4).mean(axis=0)
-    return m, var, m4
-
-
-def _agree(a, b, what, k=5.0):
-    """Two samples (N, ...) have the same mean and variance to within k standard errors."""
-    N = a.shape[0]
-    ma, va, m4a = _moments(a)
-    mb, vb, m4b = _moments(b)
-    se_m = np.sqrt((va + vb) / N)
-    se_v = np.sqrt(np.maximum(m4a - va ** 2, 0) / N + np.maximum(m4b - vb ** 2, 0) / N)
-    assert np.all(np.abs(ma - mb) <= k * se_m + 1e-12), (what, ma, mb, se_m)
-    assert np.all(np.abs(va - vb) <= k * se_v + 1e-12), (what, va, vb, se_v)
-
-
 STARTS = {
     "lightdark": np.array([[-3.0], [0.7], [9.99], [12.0], [0.999]]),
     "antenna": np.array([[0.0, 0.0], [0.96, 0.32], [1.75, 0.05], [1.2, 0.5], [1.62, 0.0]]),
@@ -253,66 +237,46 @@ STARTS = {
 @pytest.mark.parametrize("env", ["lightdark", "antenna"])
 @pytest.mark.parametrize("dt", [0.1, 1.0])
 def test_compiled_kernel_agrees_with_the_generic_model(env, dt):
+    """Same declared parts, same deterministic parts (1e-9), same statistics of s', z, reward,
+    cost and terminal from identical states (near the goal and the unsafe boundary included)."""
     p = make(env)
-    fast = generative_model(p, dt)
-    gen = generative_model(p, dt, kernel="generic")
-    assert fast.kind == (KIND_LIGHTDARK if env == "lightdark" else KIND_ANTENNA)
-    assert gen.kind == KIND_GENERIC
-    # exact equality of the declared parts
-    assert np.array_equal(fast.actions, gen.actions)
-    for attr in ("n", "dz", "dt", "gamma", "budget", "stop", "r_min", "r_max", "default_leaf"):
-        assert getattr(fast, attr) == getattr(gen, attr), attr
-    common = [i for i in range(I_ENV) if i != I_NOISE]
-    assert np.array_equal(fast.params[common], gen.params[common])
-    # deterministic parts on random workspace states (and the starts): equal to 1e-12
-    rng = np.random.default_rng(0)
-    lo, hi = p.bounds[:, 0], p.bounds[:, 1]
-    X = np.vstack([STARTS[env], lo + (hi - lo) * rng.random((2000, p.n))])
-    assert np.allclose(fast.goal_distance(X), gen.goal_distance(X), rtol=0, atol=1e-12)
-    assert np.array_equal(fast.in_goal(X), gen.in_goal(X))
-    assert np.array_equal(fast.state_cost(X), gen.state_cost(X))
-    for cost in ("depth",):
-        f2, g2 = generative_model(p, dt, cost=cost), generative_model(p, dt, cost=cost, kernel="generic")
-        assert np.allclose(f2.state_cost(X), g2.state_cost(X), rtol=0, atol=1e-12)
-        assert f2.state_cost(X).max() > 0
-    for z in p.measure(X[:5], rng):
-        assert np.allclose(fast.log_likelihood(z, X), gen.log_likelihood(z, X), rtol=0, atol=1e-9)
-    Y = X + 0.05 * rng.standard_normal(X.shape)
-    for a in range(fast.n_actions):
-        assert np.allclose(fast.mean_next(X, a), gen.mean_next(X, a), rtol=0, atol=1e-12)
-        rf, cf, tf = fast.reward_cost(X, a, Y)
-        rg, cg, tg = gen.reward_cost(X, a, Y)
-        assert np.allclose(rf, rg, rtol=0, atol=1e-12) and np.array_equal(cf, cg)
-        assert np.array_equal(tf, tg)
-    # the random parts: same statistics of s', z, reward, cost, terminal from identical states
-    N = 6000
-    r1, r2 = np.random.default_rng(1), np.random.default_rng(2)
-    checked_noise = False
-    for s0 in STARTS[env]:
-        S = np.repeat(s0[None], N, axis=0)
-        for a in range(fast.n_actions):
-            tf, tg = fast.step(S, a, r1), gen.step(S, a, r2)
-            _agree(tf.X, tg.X, f"{env} s'={s0} a={a}")
-            _agree(tf.z, tg.z, f"{env} z s={s0} a={a}")
-            _agree(tf.reward, tg.reward, f"{env} r s={s0} a={a}")
-            _agree(tf.cost, tg.cost, f"{env} c s={s0} a={a}")
-            _agree(tf.terminal.astype(float), tg.terminal.astype(float), f"{env} t s={s0} a={a}")
-            if a != fast.stop:
-                sd = p.process_noise * math.sqrt(dt)
-                assert np.allclose(tg.X.std(axis=0), sd, rtol=0.1)    # the noise is there
-                checked_noise = True
-    assert checked_noise
+    assert generative_model(p, dt).kind == (KIND_LIGHTDARK if env == "lightdark" else KIND_ANTENNA)
+    assert generative_model(p, dt, kernel="generic").kind == KIND_GENERIC
+    check_planner_kernel(p, dt, starts=STARTS[env])
+    # the statistics are not vacuous: the noise is there on both paths
+    S = np.repeat(STARTS[env][:1], 4000, axis=0)
+    for kernel in ("compiled", "generic"):
+        X = generative_model(p, dt, kernel=kernel).step(S, 0, np.random.default_rng(0)).X
+        assert np.allclose(X.std(axis=0), p.process_noise * math.sqrt(dt), rtol=0.1)
 
 
-def test_agreement_test_detects_a_wrong_kernel():
-    """The statistical comparison above fails for a kernel whose noise is off by 20 %."""
-    p = make("lightdark")
-    wrong = make("lightdark", process_noise=0.012)
-    fast = generative_model(wrong, 0.1)
-    gen = generative_model(p, 0.1, kernel="generic")
-    S = np.zeros((6000, 1))
-    with pytest.raises(AssertionError):
-        _agree(fast.step(S, 6, np.random.default_rng(1)).X, gen.step(S, 6, np.random.default_rng(2)).X, "x")
+@dataclass(frozen=True, eq=False)
+class NoisyKernelLightdark(Lightdark):
+    """A kernel 20 % noisier than the problem's SDE (a wrong fast path)."""
+
+    def planner_kernel(self):
+        k = super().planner_kernel()
+        return PlannerKernel(k.kind, 1.2 * k.noise, k.params)
+
+
+@dataclass(frozen=True, eq=False)
+class ShiftedKernelLightdark(Lightdark):
+    """A kernel whose light (sensor and unsafe boundary) sits 1 m off."""
+
+    def planner_kernel(self):
+        k = super().planner_kernel()
+        return PlannerKernel(k.kind, k.noise, (k.params[0] + 1.0,) + tuple(k.params[1:]))
+
+
+def test_kernel_check_rejects_a_wrong_kernel():
+    with pytest.raises(ProblemDefinitionError, match="s' statistics differ: variances"):
+        check_planner_kernel(NoisyKernelLightdark())
+    with pytest.raises(ProblemDefinitionError, match="disagrees with the generic model"):
+        check_planner_kernel(ShiftedKernelLightdark())
+    with pytest.raises(ProblemDefinitionError, match="declares no planner_kernel"):
+        check_planner_kernel(Pond())
+    assert same_statistics(np.zeros((10, 2)), np.zeros((10, 2))) is None
+    assert "means" in same_statistics(np.zeros((10, 1)), np.ones((10, 1)))
 
 
 def test_kernel_option_selects_the_path():

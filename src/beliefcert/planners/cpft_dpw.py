@@ -205,7 +205,7 @@ def plan_cpft_dpw(model: GenerativeModel, particles: np.ndarray, rng: np.random.
     leaf = LEAF_CODES[config.leaf]
 
     def step(nq, lam):
-        return _run(model.kind, P, model.actions, model.stop, X, rng, nq, depth,
+        return _run(model.kernel_kind, P, model.actions, model.stop, X, rng, nq, depth,
                     float(config.c), float(config.k_obs), float(config.alpha_obs),
                     float(config.dual_step), tau, lam_max, model.gamma, leaf, lam, cnt,
                     node_N, node_r, node_c, node_next, node_term, b_X, b_T,

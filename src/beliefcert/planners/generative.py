@@ -58,7 +58,7 @@ from .settings import (DeclaresPlannerKernel, PlannerKernel, PlannerSettings,
 KIND_LIGHTDARK = 0   #: 1-D, z ~ N(x, (|x - light|/sqrt 2 + floor)^2), unsafe x >= light
 KIND_ANTENNA = 1     #: 2-D, range sensor, wall with a corridor
 KIND_TWO_PATH = 2    #: tiny constrained decision problem with a known optimum (tests, docs)
-KIND_GENERIC = 3     #: any problem: callbacks into `beliefcert.planners.generic.GenericDynamics`
+KIND_GENERIC = 3     #: any problem: callbacks into `GenericDynamics` (kernels get kind=None)
 
 # common entries of the parameter vector P
 I_DT, I_NOISE, I_RGOAL, I_RFAIL, I_STEP, I_WDIST, I_COST, I_STOP, I_GOALTERM = range(9)
@@ -107,6 +107,14 @@ class GenerativeModel:
     @property
     def generic(self) -> bool:
         return self.kind == KIND_GENERIC
+
+    @property
+    def kernel_kind(self):
+        """The ``kind`` argument of the compiled kernels: the kernel id, or None for the
+        generic model.  Its callbacks sit in ``if kind is None`` branches that numba prunes at
+        compile time from the integer-kind specialisations, so the compiled kernels carry no
+        trace of them (and the generic specialisation none of the compiled branches)."""
+        return None if self.kind == KIND_GENERIC else int(self.kind)
 
     def lambda_max(self, tau: float) -> float:
         """(R_max - R_min) / ((1 - gamma) tau); infinite when tau = 0."""
@@ -195,7 +203,7 @@ class GenerativeModel:
 @numba.njit(cache=True)
 def goal_dist(kind, P, s):
     """Distance of s to the goal set (0 inside)."""
-    if kind == KIND_GENERIC:
+    if kind is None:                    # the generic model (pruned when compiled for an int)
         tok = P[I_ENV]
         with numba.objmode(d="float64"):
             d = cb_goal_dist(tok, s)
@@ -210,7 +218,7 @@ def goal_dist(kind, P, s):
 
 @numba.njit(cache=True)
 def in_goal(kind, P, s):
-    if kind == KIND_GENERIC:
+    if kind is None:                    # the generic model (pruned when compiled for an int)
         tok = P[I_ENV]
         with numba.objmode(g="boolean"):
             g = cb_in_goal(tok, s)
@@ -239,7 +247,7 @@ def state_cost(kind, P, s):
 @numba.njit(cache=True)
 def propagate(kind, P, U, s, a, rng, out):
     """s' for state s and action index a (writes ``out``); noise from ``rng``."""
-    if kind == KIND_GENERIC:
+    if kind is None:                    # the generic model (pruned when compiled for an int)
         tok = P[I_ENV]
         with numba.objmode():
             cb_propagate(tok, s, a, out)
@@ -265,7 +273,7 @@ def propagate(kind, P, U, s, a, rng, out):
 @numba.njit(cache=True)
 def mean_next(kind, P, U, s, a, out):
     """Noise-free s' (used by the greedy leaf heuristic)."""
-    if kind == KIND_GENERIC:
+    if kind is None:                    # the generic model (pruned when compiled for an int)
         tok = P[I_ENV]
         with numba.objmode():
             cb_mean_next(tok, s, a, out)
@@ -281,7 +289,7 @@ def mean_next(kind, P, U, s, a, out):
 @numba.njit(cache=True)
 def transition(kind, P, U, s, a, sp):
     """(reward, cost, terminal) of the transition s --a--> sp."""
-    if kind == KIND_GENERIC:
+    if kind is None:                    # the generic model (pruned when compiled for an int)
         tok = P[I_ENV]
         with numba.objmode(r="float64", c="float64", t="boolean"):
             r, c, t = cb_transition(tok, s, a, sp)
@@ -320,7 +328,7 @@ def _obs_mean(kind, P, sp):
 @numba.njit(cache=True)
 def observe(kind, P, sp, rng, z):
     """Sample the observation of state sp into z."""
-    if kind == KIND_GENERIC:
+    if kind is None:                    # the generic model (pruned when compiled for an int)
         tok = P[I_ENV]
         with numba.objmode():
             cb_observe(tok, sp, z)
@@ -331,7 +339,7 @@ def observe(kind, P, sp, rng, z):
 @numba.njit(cache=True)
 def loglik(kind, P, z, sp):
     """log p(z | sp) up to a constant."""
-    if kind == KIND_GENERIC:
+    if kind is None:                    # the generic model (pruned when compiled for an int)
         tok = P[I_ENV]
         with numba.objmode(v="float64"):
             v = cb_loglik(tok, z, sp)

@@ -83,6 +83,22 @@ class GenericDynamics:
             X = generic_step(self.problem, X, self.actions[a], self.problem.dt, Z)
         return X
 
+    def greedy_action(self, s: np.ndarray) -> int:
+        """The greedy leaf policy at one state s (n,): stop inside S_g (if a stop exists), else
+        the move whose noise-free next state lies closest to S_g (first of equals).  All moves
+        at once: the rows of the noise-free fine steps carry one action each."""
+        p = self.problem
+        if self.stop >= 0 and bool(self.in_goal(s[None, :])[0]):
+            return self.stop
+        R = np.repeat(s[None, :], self.actions.shape[0], axis=0)
+        for _ in range(self.k):
+            effect = np.einsum("nij,nj->ni", p.input_matrix(R), self.actions)
+            R = p.constrain(R + (p.drift(R) + effect) * p.dt)
+        d = self.goal_dist(R)
+        if self.stop >= 0:
+            d[self.stop] = np.inf
+        return int(np.argmin(d))
+
     def transition(self, X: np.ndarray, a: int, Xn: np.ndarray):
         """(reward, cost, terminal) arrays of the transitions X --a--> Xn."""
         s = self.settings
@@ -141,6 +157,11 @@ def cb_propagate(token, s, a, out):
 def cb_mean_next(token, s, a, out):
     dyn, _ = _get(token)
     out[:] = dyn.mean_next(s[None, :], int(a))[0]
+
+
+def cb_greedy(token, s):
+    dyn, _ = _get(token)
+    return dyn.greedy_action(s)
 
 
 def cb_transition(token, s, a, sp):

@@ -27,7 +27,8 @@ import numba
 import numpy as np
 
 from ..errors import InvalidParameterError
-from .generative import goal_dist, in_goal, mean_next, propagate, transition
+from .generative import I_ENV, goal_dist, in_goal, mean_next, propagate, transition
+from .generic import cb_greedy
 
 LEAF_CODES = {"zero": 0, "true-cost": 1, "heuristic": 2, "random": 3}
 
@@ -175,6 +176,11 @@ def dual_update(lam, step, qc, tau, lam_max):
 @numba.njit(cache=True)
 def greedy_action(kind, P, U, stop, s, buf):
     """Stop inside the goal (if a stop exists), else the move whose mean lands closest to it."""
+    if kind is None:                    # the generic model: all moves in one callback
+        tok = P[I_ENV]
+        with numba.objmode(g="int64"):
+            g = cb_greedy(tok, s)
+        return g
     if stop >= 0 and in_goal(kind, P, s):
         return stop
     best = 0
