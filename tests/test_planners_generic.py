@@ -292,3 +292,21 @@ def test_generic_lightdark_episode_runs_through_the_simulator():
     traj = simulate(make("lightdark", horizon=1.0), "cpomcpow", seed=2,
                     controller_options={"queries": 30, "dt": 1.0, "kernel": "generic"})
     assert traj.metrics.duration > 0 and "plan" in traj.mode
+
+
+def test_the_examples_beacon_world_plans_with_both_planners():
+    """examples/custom_problem.py's BeaconWorld, written without any planner declaration."""
+    import sys
+    from pathlib import Path
+
+    examples = str(Path(__file__).resolve().parents[1] / "examples")
+    sys.path.insert(0, examples)
+    try:
+        import custom_problem
+    finally:
+        sys.path.remove(examples)
+    world = custom_problem.BeaconWorld(horizon=1.0)
+    for name in ("cpomcpow", "cpft-dpw"):
+        traj = simulate(world, name, seed=0, controller_options=TINY)
+        assert traj.metrics.duration == pytest.approx(1.0) and "plan" in traj.mode
+        assert {tuple(u) for u in traj.u[1:]} <= {tuple(r) for r in world.ig_actions}
