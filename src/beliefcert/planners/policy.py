@@ -73,7 +73,8 @@ COMMON_OPTIONS = {
     "leaf": Option(str, "auto", "leaf estimator (auto: the problem's planner settings; the "
                    "anchors' choice on Lightdark / Antenna, else zero)",
                    choices=("auto", "zero", "true-cost", "heuristic", "random")),
-    "stop": Option(flag, True, "offer the terminal stop action where the environment has one"),
+    "stop": Option(flag, True, "offer the terminal stop action where the problem's planner "
+                 "settings have one (Lightdark, Antenna)"),
     "time_limit": Option(float, 0.0, "wall-clock budget per planning call [s], >= 0; 0 = none", lo=0.0),
     "kernel": Option(str, "auto", "generative model: auto (the problem's compiled kernel where it "
                      "declares one, else the generic model from its contract), generic, or "
