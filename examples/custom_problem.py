@@ -4,7 +4,8 @@ Written only against the documented contract (`beliefcert.problem.ReachAvoidProb
 frozen dataclass of constants plus vectorised functions of all particles ``X`` (N, n).  The
 script checks it (`check_problem`), runs one episode of the reference controller behind the
 BCBF safety filter, evaluates it over a few episodes with two workers, trains a BCLF for it
-(briefly) and evaluates the full architecture `ours` with that model, passing the problem
+(briefly), evaluates the full architecture `ours` with that model and runs the constrained
+MCTS baseline `cpomcpow` on it (the generic generative model), passing the problem
 object itself to every entry point (no registration needed; the same works on the command line
 as ``beliefcert evaluate --env custom_problem:BeaconWorld`` from this folder).
 
@@ -126,6 +127,13 @@ def main(episodes: int = 10, train_steps: int = 3000, out: str | None = None) ->
         print(f"ours ({train_steps}-step BCLF {model}) over {episodes} episodes: reach "
               f"{ours.reach:.2f} avoid {ours.avoid:.2f} success {ours.success:.2f}")
         out_dict["ours"] = ours
+    # the constrained MCTS baseline on the same object: the generic generative model built from
+    # the contract (no compiled kernel needed; small budgets: about 500 queries/s here)
+    mcts = bc.evaluate(world, "cpomcpow", episodes=min(episodes, 2), seed=0,
+                       options={"queries": 50, "dt": 0.5})
+    print(f"cpomcpow (50 queries every 0.5 s) over {mcts.episodes} episodes: reach "
+          f"{mcts.reach:.2f} avoid {mcts.avoid:.2f} success {mcts.success:.2f}")
+    out_dict["cpomcpow"] = mcts
     # the name-based alternative (for `beliefcert reproduce`-style configs that name problems):
     # beliefcert.problems.register(world.name, BeaconWorld, "2-D robot, range beacon, disc obstacle")
     # bc.evaluate(world.name, "ref+bcbf", ...)

@@ -22,6 +22,8 @@ def test_custom_problem_example_checks_and_evaluates_the_object_itself(tmp_path)
     assert (tmp_path / "beacon-world.pt").stat().st_size > 10_000
     line = next(ln for ln in res.stdout.splitlines() if ln.startswith("ours (300-step BCLF"))
     assert float(line.split("avoid ")[1].split()[0]) == 1.0
+    assert any(ln.startswith("cpomcpow (50 queries every 0.5 s) over 2 episodes: reach")
+               for ln in res.stdout.splitlines())
 
 
 def test_custom_problem_with_a_too_small_barrier_is_refused():
