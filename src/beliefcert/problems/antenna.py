@@ -53,7 +53,7 @@ from ._common import arr, const, eight_directions, gaussian_loglik, uniform_box
 
 
 @dataclass(frozen=True, eq=False)
-class Antenna:
+class Antenna(geo.GeometricBarrier):
     """Constrained Antenna.  Every field's valid values are declared with it (`Param`);
     ``u_low``, ``u_high``, ``ig_actions`` are derived from ``speed`` and ``goal_center`` from
     ``goal_x``, ``goal_y`` (overrides of derived fields are refused naming those)."""
@@ -134,29 +134,15 @@ class Antenna:
         r = self._range(X)
         return gaussian_loglik(float(z[0]), r, r + self.noise_floor)
 
-    def _field(self, X):
+    def barrier_geometry(self) -> geo.Node:
+        """``smax(1 - x, smin(0.3 - y, 0.3 + y))`` as a geometry tree: `GeometricBarrier` gives
+        the compiled ``barrier``, ``barrier_with_trace``, ``barrier_all`` and the numpy
+        ``barrier_grad`` / ``barrier_hess`` (the reference) from it."""
         k = self.smooth_k
-        wall = geo.affine(X, np.array([-1.0, 0.0]), self.wall_x)               # 1 - x
-        up = geo.affine(X, np.array([0.0, -1.0]), self.corridor_half)          # 0.3 - y
-        down = geo.affine(X, np.array([0.0, 1.0]), self.corridor_half)         # 0.3 + y
-        return geo.smooth_max([wall, geo.smooth_min([up, down], k)], k)
-
-    def barrier(self, X):
-        # h only (cheap path used at every propagation step for the history state)
-        k = self.smooth_k
-        a = self.wall_x - X[:, 0]
-        c = -np.logaddexp(-k * (self.corridor_half - X[:, 1]), -k * (self.corridor_half + X[:, 1])) / k
-        return np.logaddexp(k * a, k * c) / k - np.log(2.0) / k
-
-    def barrier_grad(self, X):
-        return self._field(X).grad
-
-    def barrier_hess(self, X):
-        return self._field(X).hess
-
-    def barrier_all(self, X):
-        """(h, grad, hess) in one pass (used by the safety filter)."""
-        return self._field(X)
+        wall = geo.Affine([-1.0, 0.0], self.wall_x)               # wall_x - x
+        up = geo.Affine([0.0, -1.0], self.corridor_half)          # 0.3 - y
+        down = geo.Affine([0.0, 1.0], self.corridor_half)         # 0.3 + y
+        return geo.SmoothMax([wall, geo.SmoothMin([up, down], k)], k)
 
     def in_goal(self, X):
         return self.goal_margin(X) > 0

@@ -41,7 +41,7 @@ from ._common import arr, binary_loglik, const, eight_directions, uniform_box
 
 
 @dataclass(frozen=True, eq=False)
-class Bumper:
+class Bumper(geo.GeometricBarrier):
     """Constrained Bumper.  Every field's valid values are declared with it (`Param`);
     ``u_low``, ``u_high``, ``ig_actions`` are derived from ``speed``, ``bounds`` from
     ``width``, ``height`` and ``goal_center`` from ``goal_x``, ``goal_y`` (overrides of
@@ -146,20 +146,10 @@ class Bumper:
     def log_likelihood(self, z, X):
         return binary_loglik(float(z[0]), self.contact(X), self.p_false)
 
-    def _field(self, X):
-        return geo.disc_distance(X, self.obstacle, self.obstacle_r)
-
-    def barrier(self, X):
-        return np.hypot(X[:, 0] - self.obstacle_x, X[:, 1] - self.obstacle_y) - self.obstacle_r
-
-    def barrier_grad(self, X):
-        return self._field(X).grad
-
-    def barrier_hess(self, X):
-        return self._field(X).hess
-
-    def barrier_all(self, X):
-        return self._field(X)
+    def barrier_geometry(self) -> geo.Node:
+        """``h = ||x - O|| - r_O`` (the paper's Bumper barrier) as a geometry tree
+        (`GeometricBarrier`: compiled barrier and BCBF fast paths, numpy reference)."""
+        return geo.Disc(self.obstacle, self.obstacle_r)
 
     def in_goal(self, X):
         return self.goal_margin(X) > 0

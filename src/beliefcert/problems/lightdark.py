@@ -18,13 +18,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import geometry as geo
 from ..problem import (array_param, derived, finish_parameters, fixed, identity, init_parameters,
                        int_param, nonnegative, positive, probability, real_param, require)
 from ._common import arr, const, gaussian_loglik, uniform_box
 
 
 @dataclass(frozen=True, eq=False)
-class Lightdark:
+class Lightdark(geo.GeometricBarrier):
     """Constrained Lightdark.  Every field's valid values are declared with it (`Param`,
     `beliefcert.problem`) and checked on construction and override; ``u_low``, ``u_high`` and
     ``ig_actions`` are derived from ``u_max`` (an override is refused: set ``u_max``)."""
@@ -97,14 +98,9 @@ class Lightdark:
     def log_likelihood(self, z, X):
         return gaussian_loglik(float(z[0]), X[:, 0], self.obs_std(X))
 
-    def barrier(self, X):
-        return self.light - X[:, 0]
-
-    def barrier_grad(self, X):
-        return -np.ones_like(X)
-
-    def barrier_hess(self, X):
-        return np.zeros((X.shape[0], 1, 1))
+    def barrier_geometry(self) -> geo.Node:
+        """``h = light - x`` (a half-line) as a geometry tree (`GeometricBarrier`)."""
+        return geo.Affine([-1.0], self.light)
 
     def in_goal(self, X):
         return np.abs(X[:, 0]) < self.goal_radius

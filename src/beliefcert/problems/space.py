@@ -411,6 +411,16 @@ class SpacePlatform:
         ahead = geo.Field(ahead_p.h, ahead_p.grad @ J, np.einsum("ai,nab,bj->nij", J, ahead_p.hess, J))
         return geo.poly_smooth_min(now, ahead, self.blend)
 
+    def barrier_geometry(self) -> geo.Node:
+        """The same barrier as a geometry tree: `geo.lookahead` of the polynomial smooth min
+        over the avoid boxes of `geo.box_outside` (max over the axes of the max over each
+        axis' two faces).  The problem keeps its hand-written kernels (``barrier``,
+        ``barrier_with_trace``, ``barrier_all``); `check_problem` compares them with the
+        tree's numpy evaluation and the tree's compiled kernel with both."""
+        k = self.blend
+        boxes = [geo.box_outside([x0, y0], [x1, y1], k) for x0, x1, y0, y1 in self._boxes]
+        return geo.lookahead(geo.poly_min_of(boxes, k), self.lookahead, (0, 1), (2, 3), 4, k)
+
     def _compiled(self, X, derivs: bool):
         X = np.ascontiguousarray(X, dtype=float)
         N = X.shape[0]

@@ -18,13 +18,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import geometry as geo
 from ..problem import (array_param, derived, finish_parameters, fixed, identity, init_parameters,
                        int_param, nonnegative, positive, probability, real_param, require)
 from ._common import arr, const, uniform_box
 
 
 @dataclass(frozen=True, eq=False)
-class Toy1D:
+class Toy1D(geo.GeometricBarrier):
     """Example 1.  Every field's valid values are declared with it (`Param`); ``u_low``,
     ``u_high``, ``ig_actions`` are derived from ``speed`` and ``goal_center`` from ``goal_lo``,
     ``goal_hi`` (overrides of derived fields are refused naming those)."""
@@ -98,14 +99,9 @@ class Toy1D:
     def log_likelihood(self, z, X):
         return np.where(self.sensed(X) == (float(z[0]) > 0.5), 0.0, -np.inf)
 
-    def barrier(self, X):
-        return self.unsafe_at - X[:, 0]
-
-    def barrier_grad(self, X):
-        return -np.ones_like(X)
-
-    def barrier_hess(self, X):
-        return np.zeros((X.shape[0], 1, 1))
+    def barrier_geometry(self) -> geo.Node:
+        """``h = unsafe_at - x`` as a geometry tree (`GeometricBarrier`)."""
+        return geo.Affine([-1.0], self.unsafe_at)
 
     def goal_margin(self, X):
         return np.minimum(X[:, 0] - self.goal_lo, self.goal_hi - X[:, 0])
