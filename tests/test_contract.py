@@ -67,7 +67,7 @@ def test_check_rejects_a_fast_path_that_disagrees(wrapper, what):
 def test_fast_paths_of_the_shipped_space_platform_are_checked_and_agree():
     p = problems.make("space")
     assert isinstance(p, FusedStep) and isinstance(p, BarrierAll) and isinstance(p, BarrierWithTrace)
-    assert set(FAST_PATHS) == {"fused_step", "barrier_all", "barrier_with_trace"}
+    assert set(FAST_PATHS) == {"fused_step", "barrier_all", "barrier_with_trace", "barrier_geometry"}
     rng = np.random.default_rng(1)
     X = p.sample_initial(64, rng)
     X[:8, 0] = 1e-3                      # next to the left wall, moving into it

@@ -595,12 +595,13 @@ def critical_points(expr: Node, pool, rng: np.random.Generator, n: int = 64,
                     scale: float = 1.0) -> np.ndarray:
     """States next to the zero level of ``expr`` and next to every smooth min/max switch.
 
-    For the root and for every combinator of the tree (depth first, as ``Node.walk``), pairs of
-    ``pool`` states on either side (h > 0 vs h < 0; a different dominant operand) are bisected
-    (50 halvings) to the crossing, and the crossings are returned with copies displaced by
-    ``scale 10^-u`` (u uniform in [0, 8]) in a random direction, so that the blending bands of
-    the smooth operators (their width is 1/k) are crossed at every scale.  At most ``n``
-    segments per test; fewer where the pool has no pair.
+    For the root and for every combinator of the tree, ``n`` segments joining two ``pool``
+    states on either side (h > 0 vs h <= 0; a different dominant operand, from the numpy
+    evaluation of the operands) are bisected (50 halvings) to the crossing; the crossings are
+    returned with copies displaced by ``scale 10^-u`` (u uniform in [0, 8]) in a random
+    direction, so that the blending bands of the smooth operators (width about 1/k) are
+    crossed at every scale.  A test whose pool holds no such pair contributes nothing.
+    Returns (m, dim) states (m <= 2 n (1 + number of combinators)).
     """
     pool = _points(pool, expr.dim)
     tests = [lambda Y: expr.value(Y) > 0.0]

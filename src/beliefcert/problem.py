@@ -43,7 +43,12 @@ on the workspace's faces, at four inputs and two step sizes):
 * `BarrierAll` ``barrier_all(X) -> (h, grad, hess)``: against ``barrier``, ``barrier_grad``,
   ``barrier_hess``;
 * `BarrierWithTrace` ``barrier_with_trace(X) -> (h, grad, tr(sigma sigma^T hess))``: against
-  ``barrier``, ``barrier_grad`` and the trace of ``barrier_hess``.
+  ``barrier``, ``barrier_grad`` and the trace of ``barrier_hess``;
+* `BarrierGeometry` ``barrier_geometry() -> beliefcert.geometry.Node``: the barrier as a tree
+  of geometry primitives, compiled into one kernel (`beliefcert.geometry_kernel`); its
+  compiled value, gradient, trace and Hessian against the tree's numpy evaluation, and the
+  problem's ``barrier`` / ``barrier_grad`` against the tree, also next to ``h = 0`` and next
+  to every smooth min / max switch of the tree (`beliefcert.geometry.critical_points`).
 
 Environment-specific fields (`ENVIRONMENT_SPECIFIC`) are read only by tools written for the
 shipped environments (the planners' compiled Lightdark / Antenna models, plot decorations drawn
@@ -172,11 +177,25 @@ class BarrierWithTrace(Protocol):
     def barrier_with_trace(self, X: np.ndarray) -> tuple: ...
 
 
+@runtime_checkable
+class BarrierGeometry(Protocol):
+    """Optional: ``barrier_geometry() -> beliefcert.geometry.Node``, the barrier declared as a
+    tree of the library's geometry primitives.  The BCBF filter then uses the tree's compiled
+    kernel (h, grad h, tr(sigma sigma^T hess h) in one pass, `beliefcert.geometry_kernel`)
+    where the problem has no ``barrier_with_trace`` of its own (`GeometricBarrier` derives all
+    barrier methods from it).  Checked: the compiled kernels against the tree's numpy
+    evaluation, and ``barrier`` / ``barrier_grad`` against the tree, to 1e-10 on random states,
+    next to ``h = 0`` and next to every smooth min / max switch (`geometry.critical_points`)."""
+
+    def barrier_geometry(self) -> Any: ...
+
+
 #: the optional fast paths: attribute -> the Protocol that declares it
 FAST_PATHS: dict[str, type] = {
     "fused_step": FusedStep,
     "barrier_all": BarrierAll,
     "barrier_with_trace": BarrierWithTrace,
+    "barrier_geometry": BarrierGeometry,
 }
 
 #: optional tuning attributes the library reads with a default: name -> (default, meaning)
@@ -799,6 +818,45 @@ def _check_fast_paths(problem, fail, X: np.ndarray, rng: np.random.Generator) ->
                      f"> {FAST_TOL:g} at x = {X[i].tolist() if i >= 0 else '?'})")
 
 
+def _check_geometry(problem, fail, X: np.ndarray, rng: np.random.Generator, n_pairs: int) -> None:
+    """A declared ``barrier_geometry()``: its compiled kernels agree with its numpy evaluation
+    (value, gradient, tr(sigma sigma^T hess), Hessian), and the problem's ``barrier`` and
+    ``barrier_grad`` are that tree, on ``X`` plus `geometry.critical_points` (next to h = 0 and
+    to every smooth min / max switch, displaced by 1e-1 .. 1e-9 of the workspace)."""
+    fn = getattr(problem, "barrier_geometry", None)
+    if fn is None:
+        return
+    from . import geometry as geo
+
+    expr = fn()
+    if not isinstance(expr, geo.Node):
+        fail(f"barrier_geometry() must return a beliefcert.geometry.Node, got {type(expr).__name__}")
+    if expr.dim != problem.n:
+        fail(f"barrier_geometry() is a field of {expr.dim} coordinates, the state has n = {problem.n}")
+    lo, hi = problem.bounds[:, 0], problem.bounds[:, 1]
+    scale = float(np.max(hi - lo))
+    pts = np.vstack([X, geo.critical_points(expr, X, rng, n_pairs, 0.1 * scale)])
+    ref = expr.field(pts)
+    sigma = np.asarray(problem.sigma, dtype=float)
+    cf = geo.compile_field(expr, sigma)
+    h, g, T = cf.with_trace(pts)
+    trace = np.einsum("ij,nji->n", sigma @ sigma.T, ref.hess)
+    checks = [("value", cf.value(pts), ref.h), ("h", h, ref.h), ("grad", g, ref.grad),
+              ("tr(sigma sigma^T hess)", T, trace), ("hess", cf.all(pts).hess, ref.hess)]
+    for what, fast, want in checks:
+        ok, worst, i = _agree(fast, want)
+        if not ok:
+            fail(f"the compiled kernel of barrier_geometry() disagrees with its numpy evaluation in "
+                 f"the {what} (relative error {worst:.3g} > {FAST_TOL:g} at x = "
+                 f"{pts[i].tolist() if i >= 0 else '?'}); please report this as a bug")
+    for what, mine, want in (("barrier", problem.barrier(pts), ref.h),
+                             ("barrier_grad", problem.barrier_grad(pts), ref.grad)):
+        ok, worst, i = _agree(mine, want)
+        if not ok:
+            fail(f"{what} is not the declared barrier_geometry() (relative error {worst:.3g} > "
+                 f"{FAST_TOL:g} at x = {pts[i].tolist() if i >= 0 else '?'})")
+
+
 #: depths (fractions of the workspace's largest side) of the fixed shell ladder just inside
 #: the true avoid set, 1e-1 down to 1e-9
 _SHELL_LADDER = 10.0 ** -np.arange(1, 10)
@@ -1021,4 +1079,5 @@ def check_problem(problem: ReachAvoidProblem, *, n_samples: int = 256, seed: int
     if np.any((gm > 1e-9) & ~ig):
         fail("goal_margin > 0 outside the goal set")
     _check_fast_paths(problem, fail, Xc, np.random.default_rng([seed, 3]))
+    _check_geometry(problem, fail, Xc, np.random.default_rng([seed, 4]), n_samples)
     _check_overrides_reflected(problem, fail)

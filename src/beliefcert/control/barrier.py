@@ -254,6 +254,14 @@ class _Dynamics:
         sig_nz = tuple((int(j), int(c), e) for e, (j, c) in enumerate(zip(sj, sc)))
         S_nz = tuple((int(a), int(b), e) for e, (a, b) in enumerate(zip(Sa, Sb)))
         self.has_trace = callable(getattr(problem, "barrier_with_trace", None))
+        #: the compiled kernel of a declared geometry tree (`beliefcert.geometry_kernel`), used
+        #: where the problem has no barrier_with_trace of its own (read once per filter)
+        self.geometry = None
+        if not self.has_trace and callable(getattr(problem, "barrier_geometry", None)):
+            from ..geometry_kernel import compiled_for
+
+            self.geometry = compiled_for(problem)
+            self.has_trace = True
         key = (n, m, G_nz, sig_nz, S_nz, self.var_g, self.linear, self.has_trace)
         self.kernel = _compiled_kernel(key, _kernel_source(n, m, G_nz, sig_nz, S_nz,
                                                            self.var_g, self.linear, self.has_trace))
@@ -263,8 +271,13 @@ class _Dynamics:
         """(h, grad h, hess h) of the problem's barrier, in one pass where it has one.
 
         Where the problem offers ``barrier_with_trace(X) -> (h, grad, tr(sigma sigma^T hess))``
-        the third entry is that trace (N,), which spares building the (N, n, n) Hessian."""
+        the third entry is that trace (N,), which spares building the (N, n, n) Hessian; a
+        problem that only declares ``barrier_geometry()`` gets the same from the tree's
+        compiled kernel.  Order: barrier_with_trace, barrier_geometry, barrier_all, then the
+        generic barrier / barrier_grad / barrier_hess."""
         p = self.problem
+        if self.geometry is not None:
+            return self.geometry.with_trace(X)
         if self.has_trace:
             h, g, T = p.barrier_with_trace(X)
             return (np.ascontiguousarray(h, dtype=float), np.ascontiguousarray(g, dtype=float),
