@@ -136,7 +136,93 @@ def certify_cvxpy_space_N8000() -> dict:
     return rec
 
 
+# ------------------------------------------------------------------ compiled geometry trees
+class _NumpyField:
+    """The problem with its barrier evaluated the generic way: the numpy geometry tree with
+    full Hessians as ``barrier_all`` (what Antenna and Bumper ran before the compiled trees),
+    no ``barrier_with_trace`` or ``barrier_geometry``.  Everything else is the problem's."""
+
+    barrier_with_trace = None
+    barrier_geometry = None
+
+    def __init__(self, inner):
+        self._inner = inner
+        self._expr = inner.barrier_geometry()
+
+    def __getattr__(self, item):
+        return getattr(self._inner, item)
+
+    def barrier_all(self, X):
+        return self._expr.field(X)
+
+
+class _TreeField(_NumpyField):
+    """The problem with its barrier from the compiled geometry tree instead of its own kernels."""
+
+    def __init__(self, inner):
+        super().__init__(inner)
+        from beliefcert.geometry import compile_field
+
+        self._cf = compile_field(self._expr, inner.sigma)
+
+    def barrier_with_trace(self, X):
+        return self._cf.with_trace(X)
+
+
+def _belief_2d(env: str, N: int, seed: int = 0):
+    """(problem, belief, u_nom): N particles of the initial belief, 5 filtered steps in."""
+    P = make(env)
+    rng = np.random.default_rng(seed)
+    b = ParticleBelief(P, P.sample_initial(N, rng), rng)
+    f = BeliefCBF(P)
+    for _ in range(5):
+        b.propagate(f.certify(b, reference_input(P, b.mean)).u)
+    return P, b, reference_input(P, b.mean)
+
+
+def _versus(name, P, b, u_nom, other, other_label, repeat):
+    """certify with the problem as shipped beside ``other`` (a wrapped problem), same belief."""
+    f = BeliefCBF(P)
+    g = BeliefCBF(other)
+    act, act_o = f.certify(b, u_nom), g.certify(b, u_nom)
+    ours = measure(lambda: f.certify(b, u_nom), repeat=repeat, warmup=5)
+    theirs = measure(lambda: g.certify(b, u_nom), repeat=max(5, repeat // 4), warmup=2, max_time=20.0)
+    fast_field = f._dyn.field
+    field_s = measure(lambda: fast_field(b.X), repeat=repeat)["median_s"]
+    ours.update(name=name, N=b.N, p=act.p, status=act.status, active=act.active, field_s=field_s,
+                filter_overhead_s=ours["median_s"] - field_s)
+    ours[f"{other_label}_median_s"] = theirs["median_s"]
+    ours[f"ratio_{other_label}_vs_this"] = theirs["median_s"] / ours["median_s"]
+    ours[f"max_abs_u_diff_vs_{other_label}"] = float(np.max(np.abs(act.u - act_o.u)))
+    ours[f"same_status_as_{other_label}"] = act.status == act_o.status
+    return ours
+
+
+def certify_antenna_N8000() -> dict:
+    """One certify call on Antenna, N = 8000, compiled geometry tree (goal: <= 1 ms), beside
+    the numpy tree with full Hessians in the same run (``numpy_median_s``, ratio)."""
+    P, b, u = _belief_2d("antenna", 8000)
+    return _versus("certify_antenna_N8000", P, b, u, _NumpyField(P), "numpy", 200)
+
+
+def certify_bumper_N8000() -> dict:
+    """One certify call on Bumper, N = 8000, compiled tree beside the numpy tree (ratio)."""
+    P, b, u = _belief_2d("bumper", 8000)
+    return _versus("certify_bumper_N8000", P, b, u, _NumpyField(P), "numpy", 200)
+
+
+def certify_space_tree_N8000() -> dict:
+    """certify on the space platform with the *generated* kernel of its geometry tree, beside
+    its hand-written kernel (``handwritten_median_s``) in the same run."""
+    P, b, f, u = space_belief(8000)
+    rec = _versus("certify_space_tree_N8000", _TreeField(P), b, u, P, "handwritten", 200)
+    return rec
+
+
 BENCHMARKS = {
+    "certify_antenna_N8000": certify_antenna_N8000,
+    "certify_bumper_N8000": certify_bumper_N8000,
+    "certify_space_tree_N8000": certify_space_tree_N8000,
     "certify_space_N8000": certify_space_N8000,
     "certify_space_N100000": certify_space_N100000,
     "certify_cvxpy_space_N8000": certify_cvxpy_space_N8000,

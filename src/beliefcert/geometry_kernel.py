@@ -49,6 +49,9 @@ __all__ = ["CompiledField", "PARALLEL_MIN", "compiled_for", "kernel_source"]
 
 #: particle count from which the kernels run on all the cores numba is allowed
 PARALLEL_MIN = 32768
+#: a two-operand log-sum-exp skips exp and log where the exponents differ by more than this
+#: (the smaller weight is then below exp(-40) = 4e-18, and 1 + it rounds to 1)
+SKIP = 40.0
 
 _LOCK = threading.Lock()
 _MODULES: dict = {}          # (structure, mode, S pattern) -> loaded module (serial, parallel)
@@ -174,21 +177,32 @@ def _emit_lse(node, em, xs, level, need):
     J = len(z)
     e = [em.fresh() for _ in range(J)]
     zm = em.fresh()
-    if J == 2:   # exp(0) = 1 exactly: one exp instead of two, same numbers as the reference
-        em.line(f"if {z[0]} >= {z[1]}:")
-        em.line(f"    {zm} = {z[0]}")
-        em.line(f"    {e[0]} = 1.0")
-        em.line(f"    {e[1]} = exp({z[1]} - {z[0]})")
-        em.line("else:")
-        em.line(f"    {zm} = {z[1]}")
-        em.line(f"    {e[0]} = exp({z[0]} - {z[1]})")
-        em.line(f"    {e[1]} = 1.0")
+    se = em.fresh()
+    lse = em.fresh()
+    if J == 2:
+        # exp(0) = 1 exactly: one exp instead of two, same numbers as the reference.  Where
+        # the smaller exponent is below -SKIP the other weight e < 4e-18 is dropped: 1 + e
+        # rounds to 1 there anyway (log(1) = 0 exactly), so only the weight's contribution
+        # to the gradient (< 4e-18 relative) is lost, and the exp and the log are saved.
+        for first, (j0, j1) in (("if", (0, 1)), ("else", (1, 0))):
+            em.line(f"if {z[0]} >= {z[1]}:" if first == "if" else "else:")
+            em.line(f"    {zm} = {z[j0]}")
+            em.line(f"    {e[j0]} = 1.0")
+            em.line(f"    if {z[j1]} - {z[j0]} < {_f(-SKIP)}:")
+            em.line(f"        {e[j1]} = 0.0")
+            em.line(f"        {se} = 1.0")
+            em.line(f"        {lse} = 0.0")
+            em.line("    else:")
+            em.line(f"        {e[j1]} = exp({z[j1]} - {z[j0]})")
+            em.line(f"        {se} = {e[0]} + {e[1]}")
+            em.line(f"        {lse} = log({se})")
     else:
         em.line(f"{zm} = max({', '.join(z)})")
         for j in range(J):
             em.line(f"{e[j]} = exp({z[j]} - {zm})")
-    se = em.v(" + ".join(e))
-    h = em.v(f"({_f(node.sign)} * (log({se}) + {zm})) / {kk}")
+        em.line(f"{se} = {' + '.join(e)}")
+        em.line(f"{lse} = log({se})")
+    h = em.v(f"({_f(node.sign)} * ({lse} + {zm})) / {kk}")
     if shift is not None:
         h = em.v(f"{h} - {shift}")
     if level == 0:
