@@ -56,3 +56,16 @@ def test_custom_problem_example_runs_from_the_cli_as_module_factory():
     assert res.returncode == 0, res.stderr[-2000:]
     assert res.stdout.startswith("beacon-world / ref+bcbf seed=0:")
     assert "duration=2.00s (timeout)" in res.stdout      # --set horizon=2 applied to the object
+
+
+def test_geometry_problem_example_checks_times_and_runs():
+    """The geometry example: check_problem (compiled tree vs numpy tree), the same filtered
+    input from the compiled and the numpy barrier (asserted in the script), one episode."""
+    import os
+
+    env = dict(os.environ, PYTHONPATH=str(EXAMPLES.parent / "src"), MPLBACKEND="Agg")
+    res = subprocess.run([sys.executable, str(EXAMPLES / "geometry_problem.py"), "--particles", "1000"],
+                         capture_output=True, text=True, timeout=300, env=env)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "certify at N = 1000: compiled tree" in res.stdout
+    assert "one episode: EpisodeMetrics(" in res.stdout
