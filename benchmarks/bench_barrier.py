@@ -1,10 +1,18 @@
-"""Latency of one BCBF filter call (Algorithm 1) on the space platform, and the cvxpy way.
+"""Latency of one BCBF filter call (Algorithm 1): space platform, Antenna, Bumper, cvxpy.
 
 One call of ``BeliefCBF.certify`` is what runs at 50 Hz: conformal scores and top-p
 selection (rho = -xi), the barrier field of the problem, the RCBF rows (Eq. ConformalQP) and
-the QP.  Each record splits the median into ``field_s`` (the problem's ``barrier_all``, not
-this module's code), ``select_s`` and ``qp_s``, so ``filter_overhead_s = median - field_s``
-is the cost of the filter itself.
+the QP.  Each record splits the median into ``field_s`` (the barrier field the filter uses:
+the problem's ``barrier_with_trace``, else its compiled geometry tree, else ``barrier_all``),
+``select_s`` and ``qp_s``, so ``filter_overhead_s = median - field_s`` is the cost of the
+filter itself.
+
+``certify_antenna_N8000`` / ``certify_bumper_N8000``: the initial belief of 8000 particles,
+5 filtered reference steps in; the problem as shipped (its barrier a compiled geometry tree)
+beside the same call with the tree evaluated in numpy with full Hessians (``numpy_median_s``,
+``ratio_numpy_vs_this``; the filtered inputs must agree: ``max_abs_u_diff_vs_numpy``).
+``certify_space_tree_N8000``: the space platform as shipped (trace kernel generated from its
+tree) beside the hand-written trace kernel it replaced (``handwritten_median_s``).
 
 The belief is realistic and hard: the corridor scenario with the particles spread over the
 band 0.2-0.8 m in front of the wall (x in [1.2, 1.8]), moving towards it at 6 cm/s, so the
@@ -24,6 +32,7 @@ parametrised problem could not be reused as is) with ``sum_squares(u - u_nom)``,
 """
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from beliefcert import ParticleBelief, make
@@ -31,6 +40,7 @@ from beliefcert.bench import measure
 from beliefcert.control.barrier import BeliefCBF
 from beliefcert.control.qp import solve_safety_qp
 from beliefcert.control.reference import reference_input
+from beliefcert.problems.space import _position_field, _smin_coefficients
 
 
 def space_belief(N: int, seed: int = 0):
@@ -50,7 +60,7 @@ def _split(P, b, f, u_nom, repeat):
     """Medians of the parts of one call (field, selection, QP)."""
     con = f.constraints(b)
     return {
-        "field_s": measure(lambda: P.barrier_all(b.X), repeat=repeat)["median_s"],
+        "field_s": measure(lambda: f._dyn.field(b.X), repeat=repeat)["median_s"],
         "select_s": measure(lambda: f._threshold(b.xi), repeat=repeat)["median_s"],
         "qp_s": measure(lambda: solve_safety_qp(con.A, con.b, u_nom, P.u_low, P.u_high),
                         repeat=repeat)["median_s"],
@@ -156,17 +166,42 @@ class _NumpyField:
         return self._expr.field(X)
 
 
-class _TreeField(_NumpyField):
-    """The problem with its barrier from the compiled geometry tree instead of its own kernels."""
+@numba.njit(cache=True, inline="always")
+def _trace_one(px, py, vx, vy, boxes, k, tau, sv2):
+    """The hand-written space trace kernel the generated one replaced, one particle:
+    (h, dh/dpx, dh/dpy, dh/dvx, dh/dvy, tr(sigma sigma^T hess h))."""
+    a = _position_field(px, py, boxes, k)
+    b = _position_field(px + tau * vx, py + tau * vy, boxes, k)
+    h, p1, p2 = _smin_coefficients(a[0], b[0], k)
+    # vv block: now-branch 0, ahead-branch tau^2 Hb; gradient difference -tau b_grad
+    t2 = tau * tau
+    h22 = (0.5 + p1) * t2 * b[3] - p2 * t2 * b[1] * b[1]
+    h33 = (0.5 + p1) * t2 * b[5] - p2 * t2 * b[2] * b[2]
+    return (h, 0.5 * (a[1] + b[1]) - p1 * (a[1] - b[1]), 0.5 * (a[2] + b[2]) - p1 * (a[2] - b[2]),
+            (0.5 + p1) * tau * b[1], (0.5 + p1) * tau * b[2], sv2 * (h22 + h33))
+
+
+@numba.njit(cache=True)
+def _handwritten_trace_kernel(X, boxes, k, tau, sv2, H, G, T):
+    for i in range(X.shape[0]):
+        H[i], G[i, 0], G[i, 1], G[i, 2], G[i, 3], T[i] = _trace_one(
+            X[i, 0], X[i, 1], X[i, 2], X[i, 3], boxes, k, tau, sv2)
+
+
+class _HandwrittenSpace(_NumpyField):
+    """The space platform with its former hand-written trace kernel (serial, N < PARALLEL_MIN)."""
 
     def __init__(self, inner):
-        super().__init__(inner)
-        from beliefcert.geometry import compile_field
-
-        self._cf = compile_field(self._expr, inner.sigma)
+        self._inner = inner
 
     def barrier_with_trace(self, X):
-        return self._cf.with_trace(X)
+        p = self._inner
+        X = np.ascontiguousarray(X, dtype=float)
+        N = X.shape[0]
+        h, g, T = np.empty(N), np.empty((N, 4)), np.empty(N)
+        _handwritten_trace_kernel(X, p._boxes, float(p.blend), float(p.lookahead),
+                                  float(p.velocity_noise) ** 2, h, g, T)
+        return h, g, T
 
 
 def _belief_2d(env: str, N: int, seed: int = 0):
@@ -212,11 +247,10 @@ def certify_bumper_N8000() -> dict:
 
 
 def certify_space_tree_N8000() -> dict:
-    """certify on the space platform with the *generated* kernel of its geometry tree, beside
-    its hand-written kernel (``handwritten_median_s``) in the same run."""
+    """certify on the space platform (its trace kernel generated from its geometry tree, as
+    shipped) beside the hand-written trace kernel it replaced (``handwritten_median_s``)."""
     P, b, f, u = space_belief(8000)
-    rec = _versus("certify_space_tree_N8000", _TreeField(P), b, u, P, "handwritten", 200)
-    return rec
+    return _versus("certify_space_tree_N8000", P, b, u, _HandwrittenSpace(P), "handwritten", 200)
 
 
 BENCHMARKS = {

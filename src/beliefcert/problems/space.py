@@ -42,6 +42,7 @@ import numba
 import numpy as np
 
 from .. import geometry as geo
+from .. import geometry_kernel as _geometry_kernel
 from ..problem import (derived, finish_parameters, fixed, identity, init_parameters, int_param,
                        nonnegative, positive, probability, require, text_param)
 from ._common import arr, binary_loglik, const, eight_directions, gaussian_loglik, uniform_box
@@ -184,39 +185,9 @@ def _smin_coefficients(a, b, k):
     return 0.5 * (a + b) - (0.5 * ad + k / 6.0 * hh * hh * hh), sg * 0.5 * (1.0 - hh * hh), hh / k
 
 
-@numba.njit(cache=True, inline="always")
-def _trace_one(px, py, vx, vy, boxes, k, tau, sv2):
-    """One particle: (h, dh/dpx, dh/dpy, dh/dvx, dh/dvy, tr(sigma sigma^T hess h))."""
-    a = _position_field(px, py, boxes, k)
-    b = _position_field(px + tau * vx, py + tau * vy, boxes, k)
-    h, p1, p2 = _smin_coefficients(a[0], b[0], k)
-    # vv block: now-branch 0, ahead-branch tau^2 Hb; gradient difference -tau b_grad
-    t2 = tau * tau
-    h22 = (0.5 + p1) * t2 * b[3] - p2 * t2 * b[1] * b[1]
-    h33 = (0.5 + p1) * t2 * b[5] - p2 * t2 * b[2] * b[2]
-    return (h, 0.5 * (a[1] + b[1]) - p1 * (a[1] - b[1]), 0.5 * (a[2] + b[2]) - p1 * (a[2] - b[2]),
-            (0.5 + p1) * tau * b[1], (0.5 + p1) * tau * b[2], sv2 * (h22 + h33))
-
-
-@numba.njit(cache=True)
-def _barrier_trace_kernel(X, boxes, k, tau, sv2, H, G, T):
-    """h, grad h and tr(sigma sigma^T hess h) = sv^2 (h_vxvx + h_vyvy) without the Hessian."""
-    for i in range(X.shape[0]):
-        H[i], G[i, 0], G[i, 1], G[i, 2], G[i, 3], T[i] = _trace_one(
-            X[i, 0], X[i, 1], X[i, 2], X[i, 3], boxes, k, tau, sv2)
-
-
-@numba.njit(cache=True, parallel=True)
-def _barrier_trace_kernel_parallel(X, boxes, k, tau, sv2, H, G, T):
-    """`_barrier_trace_kernel` over all cores (used from PARALLEL_MIN particles on)."""
-    for i in numba.prange(X.shape[0]):
-        H[i], G[i, 0], G[i, 1], G[i, 2], G[i, 3], T[i] = _trace_one(
-            X[i, 0], X[i, 1], X[i, 2], X[i, 3], boxes, k, tau, sv2)
-
-
 #: particle count from which `barrier_with_trace` runs its kernel on all cores (below it the
-#: thread start-up costs more than it saves)
-PARALLEL_MIN = 32768
+#: thread start-up costs more than it saves; the geometry kernels' threshold)
+PARALLEL_MIN = _geometry_kernel.PARALLEL_MIN
 
 
 @numba.njit(cache=True)
@@ -454,14 +425,15 @@ class SpacePlatform:
 
     def barrier_with_trace(self, X):
         """(h, grad h, tr(sigma sigma^T hess h)) in one compiled pass: all the stochastic RCBF
-        rows need (the noise acts on the velocity only), without the (N, 4, 4) Hessian."""
-        X = np.ascontiguousarray(X, dtype=float)
-        N = X.shape[0]
-        h, g, T = np.empty(N), np.empty((N, 4)), np.empty(N)
-        kernel = _barrier_trace_kernel_parallel if N >= PARALLEL_MIN else _barrier_trace_kernel
-        kernel(X, self._boxes, float(self.blend), float(self.lookahead),
-               float(self.velocity_noise) ** 2, h, g, T)
-        return h, g, T
+        rows need (the noise acts on the velocity only), without the (N, 4, 4) Hessian.
+
+        The kernel is the one generated from `barrier_geometry` (`beliefcert.geometry_kernel`;
+        it computes only the velocity block of the Hessian the trace needs): 1.3-1.6x faster
+        in ``certify`` than the hand-written trace kernel it replaced (kept in
+        ``benchmarks/bench_barrier.py`` as the comparison, ``certify_space_tree_N8000``); the
+        hand-written ``_barrier_kernel`` stays as ``barrier_all``, and `check_problem`
+        compares the two."""
+        return _geometry_kernel.compiled_for(self).with_trace(X)
 
     def in_unsafe(self, X):
         out = np.zeros(X.shape[0], dtype=bool)
