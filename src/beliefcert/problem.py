@@ -967,8 +967,10 @@ def check_problem(problem: ReachAvoidProblem, *, n_samples: int = 256, seed: int
     ``constrain`` is idempotent; the optional attributes (`OPTIONAL_ATTRIBUTES`) are valid
     where present; every optional fast path (`FAST_PATHS`) agrees with the generic path to
     `FAST_TOL` on random workspace states, the initial samples and states on the workspace's
-    faces; every overridable numeric field of a dataclass problem holds the value it is built
-    with (`_check_overrides_reflected`).  Random states come from ``seed``; ``n_samples``
+    faces; a declared ``barrier_geometry()`` compiles to kernels that agree with its numpy
+    evaluation and is the problem's barrier, also next to h = 0 and to every smooth min / max
+    switch (`_check_geometry`); every overridable numeric field of a dataclass problem holds
+    the value it is built with (`_check_overrides_reflected`).  Random states come from ``seed``; ``n_samples``
     sets their number (and the number of boundary segments).
     """
     def fail(msg: str) -> None:
