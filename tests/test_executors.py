@@ -80,12 +80,7 @@ def test_a_ray_stream_resumes_on_the_local_executor(ray_local, pool_result, tmp_
     assert _per(res) == _per(full) == _per(pool_result)
 
 
-def test_the_worker_stack_is_built_once_per_process(monkeypatch):
-    # the worker setup sets the single-thread variables in os.environ; undone after the test,
-    # or numba refuses every later compilation of the session once its threads run
-    for k in X.SINGLE_THREAD_ENV:
-        monkeypatch.setenv(k, "0")          # records the variable's state for the undo ...
-        monkeypatch.delenv(k)               # ... and leaves it unset, as before the test
+def test_the_worker_stack_is_built_once_per_process():
     spec = X.EvalSpec(env="lightdark", env_overrides={}, controller="ref", options={},
                       n_particles=None, seed=0)
     first = X._ray_worker_state(spec)

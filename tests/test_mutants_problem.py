@@ -22,6 +22,12 @@ class _Over:
     """A real problem with some attributes replaced (or removed, when the value is _GONE)."""
 
     def __init__(self, base, **over):
+        # replacing a barrier function removes the fast paths derived from the original barrier
+        # (the compiled geometry tree of the shipped problem), unless given: the wrapper is the
+        # problem with the replaced functions, not a mix of the two barriers
+        if {"barrier", "barrier_grad", "barrier_hess"} & set(over):
+            for fast in ("barrier_all", "barrier_with_trace", "barrier_geometry"):
+                over.setdefault(fast, _GONE)
         self.__dict__["_b"], self.__dict__["_o"] = base, over
 
     def __getattr__(self, key):
