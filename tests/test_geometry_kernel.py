@@ -238,3 +238,20 @@ def test_disk_cache_writes_the_source_once_and_rewrites_a_damaged_file(tmp_path,
     assert files[0].read_text() == gk.kernel_source(expr, "value", cache=True)
     monkeypatch.setenv("BELIEFCERT_KERNEL_CACHE", "off")
     assert gk._cache_dir() is None
+
+
+def test_a_large_tree_is_announced_before_its_slow_compilation(monkeypatch):
+    """No compilation here: the warning comes when the kernel is loaded, before its first call."""
+    monkeypatch.setenv("BELIEFCERT_KERNEL_CACHE", "off")
+    rng = np.random.default_rng(0)
+    boxes = [geo.box_outside([x, y], [x + 0.3, y + 0.3], 0.1) for x, y in rng.uniform(0, 3, (8, 2))]
+    big = geo.lookahead(geo.poly_min_of(boxes, 0.1), 2.0, (0, 1), (2, 3), 4, 0.1)
+    assert kernel_lines(big) > gk.LARGE_KERNEL_LINES
+    with pytest.warns(gk.LargeKernelWarning, match="lines of generated code"):
+        gk._load(big, "value", ())
+    small = problems.make("antenna").barrier_geometry()
+    assert kernel_lines(small) < gk.LARGE_KERNEL_LINES
+
+
+def kernel_lines(expr):
+    return gk.kernel_source(expr, "value").count("\n")

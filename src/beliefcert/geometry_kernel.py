@@ -45,7 +45,8 @@ import numpy as np
 from . import geometry as geo
 from .errors import InvalidParameterError
 
-__all__ = ["CompiledField", "PARALLEL_MIN", "compiled_for", "kernel_source"]
+__all__ = ["CompiledField", "LARGE_KERNEL_LINES", "LargeKernelWarning", "PARALLEL_MIN", "compiled_for",
+           "kernel_source"]
 
 #: particle count from which the kernels run on all the cores numba is allowed
 PARALLEL_MIN = 32768
@@ -426,6 +427,26 @@ def _cache_dir() -> Path | None:
     return d if os.access(d, os.W_OK) else None
 
 
+#: generated kernels longer than this (source lines) are announced with a `LargeKernelWarning`
+#: when first written: their compilation takes tens of seconds or more (docs/barrier.md)
+LARGE_KERNEL_LINES = 2000
+
+
+class LargeKernelWarning(UserWarning):
+    """A geometry tree produced a kernel whose first compilation will be slow."""
+
+
+def _warn_if_large(src: str, mode: str) -> None:
+    n = src.count("\n")
+    if n > LARGE_KERNEL_LINES:
+        import warnings
+
+        warnings.warn(f"the {mode!r} kernel of this barrier tree has {n} lines of generated code; "
+                      f"compiling it takes tens of seconds to minutes (once per machine with the "
+                      f"disk cache). The code grows with the number of nodes, and At / lookahead "
+                      f"repeat their subtree; see docs/barrier.md", LargeKernelWarning, stacklevel=4)
+
+
 def _load(expr, mode: str, S_nz: tuple):
     d = _cache_dir()
     if d is not None:
@@ -433,6 +454,8 @@ def _load(expr, mode: str, S_nz: tuple):
         digest = hashlib.sha256(src.encode()).hexdigest()[:24]
         path = d / f"geo_{digest}.py"
         try:
+            if not path.exists():
+                _warn_if_large(src, mode)
             if not path.exists() or path.read_text() != src:
                 from .io import atomic_write_text
 
@@ -446,6 +469,7 @@ def _load(expr, mode: str, S_nz: tuple):
         except OSError:
             pass
     src = kernel_source(expr, mode, S_nz, cache=False)
+    _warn_if_large(src, mode)
     ns: dict = {}
     exec(compile(src, f"<beliefcert geometry kernel {mode}>", "exec"), ns)
     return ns["serial"], ns["parallel"]
