@@ -166,7 +166,9 @@ class _NumpyField:
         return self._expr.field(X)
 
 
-@numba.njit(cache=True, inline="always")
+# not cache=True: numba's cache records the module's name, which differs between the bench
+# harness (which loads this file under its own name) and a plain import
+@numba.njit(inline="always")
 def _trace_one(px, py, vx, vy, boxes, k, tau, sv2):
     """The hand-written space trace kernel the generated one replaced, one particle:
     (h, dh/dpx, dh/dpy, dh/dvx, dh/dvy, tr(sigma sigma^T hess h))."""
@@ -181,7 +183,7 @@ def _trace_one(px, py, vx, vy, boxes, k, tau, sv2):
             (0.5 + p1) * tau * b[1], (0.5 + p1) * tau * b[2], sv2 * (h22 + h33))
 
 
-@numba.njit(cache=True)
+@numba.njit
 def _handwritten_trace_kernel(X, boxes, k, tau, sv2, H, G, T):
     for i in range(X.shape[0]):
         H[i], G[i, 0], G[i, 1], G[i, 2], G[i, 3], T[i] = _trace_one(

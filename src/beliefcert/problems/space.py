@@ -428,8 +428,9 @@ class SpacePlatform:
         rows need (the noise acts on the velocity only), without the (N, 4, 4) Hessian.
 
         The kernel is the one generated from `barrier_geometry` (`beliefcert.geometry_kernel`;
-        it computes only the velocity block of the Hessian the trace needs): 1.3-1.6x faster
-        in ``certify`` than the hand-written trace kernel it replaced (kept in
+        it computes only the velocity block of the Hessian the trace needs): ``certify`` was
+        1.33x faster with it than with the hand-written trace kernel it replaced, interleaved
+        in one process (faster in 38 of 40 rounds; that kernel is kept in
         ``benchmarks/bench_barrier.py`` as the comparison, ``certify_space_tree_N8000``); the
         hand-written ``_barrier_kernel`` stays as ``barrier_all``, and `check_problem`
         compares the two."""
