@@ -125,3 +125,16 @@ def test_reuse_circle_tracking_beats_the_goal_seeking_reference():
     default = bc.simulate(p, "ours", seed=7, initial_state=x0, initial_particles=parts)
     e_own, e_def = rc.score(p, own)["track_error"], rc.score(p, default)["track_error"]
     assert e_own < 0.5 * e_def, (e_own, e_def)
+
+
+def test_geometry_problem_example_checks_times_and_runs():
+    """The geometry example: check_problem (compiled tree vs numpy tree), the same filtered
+    input from the compiled and the numpy barrier (asserted in the script), one episode."""
+    import os
+
+    env = dict(os.environ, PYTHONPATH=str(EXAMPLES.parent / "src"), MPLBACKEND="Agg")
+    res = subprocess.run([sys.executable, str(EXAMPLES / "geometry_problem.py"), "--particles", "1000"],
+                         capture_output=True, text=True, timeout=300, env=env)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "certify at N = 1000: compiled tree" in res.stdout
+    assert "one episode: EpisodeMetrics(" in res.stdout
