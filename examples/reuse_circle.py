@@ -10,8 +10,9 @@ from the uniform belief of Fig. envs).  Written with the public API only, as a u
   bump sensor, eps, periods and input set, so the shipped checkpoint `models/bumper.pt` fits
   it: ``bclf_model = "bumper"``) with *new avoid regions* -- a pillar at the circle's centre
   and a post touching the circle on its right -- and therefore a new barrier and a new BCBF.
-  The barrier is the smooth minimum of the two disc distances (`beliefcert.geometry`), which is
-  below the exact minimum, so the smoothed unsafe set contains the true one (the safe side).
+  The barrier is the smooth minimum of the two disc distances, declared as a geometry tree
+  (`beliefcert.geometry`, compiled into one kernel for the filter); it is below the exact
+  minimum, so the smoothed unsafe set contains the true one (the safe side).
   There is no goal set (the task is to track, not to arrive), so an episode runs its horizon;
 * the new reference law tracks the moving point ``p*(t)`` on the circle with feed-forward:
   ``u = v*(t) + k (p*(t) - mean)``, handed to the stack as ``ControlStack.reference``;
@@ -70,17 +71,11 @@ class CircleBumper(Bumper):
         return [(np.array([self.circle_x, self.circle_y]), self.pillar_r),
                 (np.array([self.post_x, self.post_y]), self.post_r)]
 
-    def barrier_all(self, X):
-        return geo.smooth_min([geo.disc_distance(X, c, r) for c, r in self._discs()], self.barrier_k)
-
-    def barrier(self, X):
-        return self.barrier_all(X).h
-
-    def barrier_grad(self, X):
-        return self.barrier_all(X).grad
-
-    def barrier_hess(self, X):
-        return self.barrier_all(X).hess
+    def barrier_geometry(self):
+        """The barrier as a geometry tree: Bumper is a `GeometricBarrier`, so declaring the tree
+        replaces its disc everywhere (compiled ``barrier``, the BCBF's ``barrier_with_trace``,
+        the numpy gradient and Hessian that `check_problem` compares them with)."""
+        return geo.SmoothMin([geo.Disc(c, r) for c, r in self._discs()], self.barrier_k)
 
     def in_unsafe(self, X):
         return np.any([np.hypot(X[:, 0] - c[0], X[:, 1] - c[1]) < r for c, r in self._discs()], axis=0)
