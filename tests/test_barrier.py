@@ -375,7 +375,7 @@ def test_registered_controller():
     assert isinstance(stack, ControlStack) and stack.name == "ref+bcbf"
     assert isinstance(stack.filter, BeliefCBF) and stack.filter.delta_a_bar == 0.2
     assert stack.filter.alpha.gamma == 5.0
-    assert set(make_ref_bcbf.options) == {"delta_a_bar", "delta_a", "horizon_intervals", "gamma"}
+    assert set(registry.spec("ref+bcbf").options) == {"delta_a_bar", "delta_a", "horizon_intervals", "gamma"}
     with pytest.raises(InvalidParameterError):
         registry.make("ref+bcbf", P, alpha=1.0)
 

@@ -211,7 +211,7 @@ def test_bench_flags(scratch, flag, data):
 NOT_INTEGERS = [h for h in HOSTILE if not h.lstrip("-").isdigit()]
 PLANNER_FLAGS = {"--queries": st.one_of(st.sampled_from(NOT_INTEGERS), st.integers(-3, 12).map(str)),
                  "--depth": st.one_of(st.sampled_from(NOT_INTEGERS), st.integers(-3, 12).map(str)),
-                 "--dt": hostile, "--c": hostile}
+                 "--dt": hostile, "--ucb-c": hostile}
 
 
 @settings(max_examples=examples(8), **SETTINGS)

@@ -71,11 +71,11 @@ def test_depth_cost_and_options():
 def test_constrained_optimum_as_queries_grow(name):
     plan = PLANNERS[name]
     model = two_path_model(budget=0.0)            # the greedy path costs, the budget is 0
-    few = plan(model, START, np.random.default_rng(0), SearchConfig(queries=2, depth=5, c=1.0))
+    few = plan(model, START, np.random.default_rng(0), SearchConfig(queries=2, depth=5, ucb_c=1.0))
     assert few.action == 1                         # too few queries: the cost is not seen yet
     for seed in range(5):
         info = plan(model, START, np.random.default_rng(seed),
-                    SearchConfig(queries=2000, depth=5, c=1.0))
+                    SearchConfig(queries=2000, depth=5, ucb_c=1.0))
         assert info.action == 0                    # the constrained optimum
         assert info.Qc[1] > info.tau and info.Q[1] > info.Q[0] - 1.0
         assert info.lam > 0.0                      # lambda rose: Qc(greedy) > tau
@@ -85,14 +85,14 @@ def test_constrained_optimum_as_queries_grow(name):
 @pytest.mark.parametrize("name", list(PLANNERS))
 def test_unconstrained_when_budget_is_large(name):
     info = PLANNERS[name](two_path_model(budget=100.0), START, np.random.default_rng(1),
-                          SearchConfig(queries=2000, depth=5, c=1.0))
+                          SearchConfig(queries=2000, depth=5, ucb_c=1.0))
     assert info.action == 1 and info.lam == 0.0
 
 
 @pytest.mark.parametrize("name", list(PLANNERS))
 def test_lambda_rises_while_the_cost_estimate_exceeds_the_budget(name):
     # chunks of 256 simulations (time_limit > 0) record lambda after each chunk
-    cfg = SearchConfig(queries=2048, depth=5, c=1.0, time_limit=60.0)
+    cfg = SearchConfig(queries=2048, depth=5, ucb_c=1.0, time_limit=60.0)
     info = PLANNERS[name](two_path_model(budget=0.0), START, np.random.default_rng(2), cfg)
     assert np.all(np.diff(info.lam_trace) >= 0) and info.lam_trace[-1] > 0
     # one step of dual ascent: up by step (Qc - tau) when the estimate exceeds tau, clipped
@@ -140,7 +140,7 @@ def test_paper_defaults_and_options():
     lightdark, antenna = make("lightdark"), make("antenna")
     s = registry.make("cpomcpow", lightdark)
     cfg = s.ig.config
-    assert (cfg.queries, cfg.depth, cfg.c, cfg.k_obs, cfg.dual_step, cfg.leaf) == \
+    assert (cfg.queries, cfg.depth, cfg.ucb_c, cfg.k_obs, cfg.dual_step, cfg.leaf) == \
         (10_000, 10, 90.0, 5.0, 0.5, "true-cost")
     assert s.ig_period == 0.1 and s.ig.model.budget == 0.5 and s.ig.model.gamma == 0.95
     s = registry.make("cpft-dpw", antenna, dt=0.1)

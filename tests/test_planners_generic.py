@@ -218,7 +218,7 @@ def test_generic_search_is_reproducible_and_finds_the_constrained_move(name):
     model = generative_model(p, 0.2)
     X = np.array([0.62, -0.2]) + 0.01 * np.random.default_rng(0).standard_normal((100, 2))
     plan = plan_cpomcpow if name == "cpomcpow" else plan_cpft_dpw
-    cfg = SearchConfig(queries=300, depth=3, c=10.0)
+    cfg = SearchConfig(queries=300, depth=3, ucb_c=10.0)
     i1 = plan(model, X, np.random.default_rng(1), cfg)
     i2 = plan(model, X, np.random.default_rng(1), cfg)
     assert i1.action == i2.action and np.array_equal(i1.Q, i2.Q) and i1.lam == i2.lam

@@ -160,7 +160,7 @@ def test_cheap_controller_runs_with_random_options(key, value, env):
 
 
 @settings(max_examples=15, **SETTINGS)
-@given(key=st.sampled_from(["c", "k_obs", "alpha_obs", "dual_step", "budget", "budget_eps", "gamma",
+@given(key=st.sampled_from(["ucb_c", "k_obs", "alpha_obs", "dual_step", "budget", "budget_eps", "gamma",
                             "cost", "leaf", "stop", "time_limit", "final_tol"]),
        value=st.one_of(st.sampled_from(HOSTILE), st.floats(min_value=0.0, max_value=0.99)))
 def test_planner_options_build_a_stack_or_raise_a_documented_error(key, value):

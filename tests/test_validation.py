@@ -342,7 +342,7 @@ def test_planner_factories_called_directly_check_their_options(factory):
     make = {"cpomcpow": make_cpomcpow, "cpft-dpw": make_cpft_dpw}[factory]
     p = problems.make("lightdark")
     for bad, rule in ((dict(queries=float("nan")), r"integer in \[1, 1000000\]"),
-                      (dict(depth=0), r"integer in \[1, 100\]"), (dict(c=-1.0), r">= 0")):
+                      (dict(depth=0), r"integer in \[1, 100\]"), (dict(ucb_c=-1.0), r">= 0")):
         with pytest.raises(InvalidParameterError, match=rf"option '{next(iter(bad))}' of '{factory}' must be an {rule}|option '{next(iter(bad))}' of '{factory}' must be a finite number {rule}"):
             make(p, **bad)
     assert make(p, queries=50, depth=4).options["queries"] == 50

@@ -87,12 +87,27 @@ def _check_args(args) -> None:
         validate.count("--record-particles", args.record_particles, lo=0)
 
 
+def _controller_flags() -> dict:
+    """``{option: (Option, [controllers])}``: the controller options that have their own flag
+    (declared with ``cli=True`` in `beliefcert.control.options`; one declaration per flag)."""
+    from .control import registry
+    from .control.options import cli_flags
+
+    classes = {}
+    for name in registry.names():
+        try:
+            classes[name] = registry.spec(name).options_class
+        except ImportError:        # a controller whose optional dependency is missing
+            continue
+    return cli_flags(classes)
+
+
 def _controller_options(args) -> dict:
     opts = _kv(args.opt, "--opt")
-    for flag in ("bclf", "eta", "c", "dt", "queries", "depth", "delta_a_bar", "model"):
-        value = getattr(args, flag, None)
+    for key in _controller_flags():
+        value = getattr(args, key, None)
         if value is not None:
-            opts[flag] = value
+            opts[key] = value
     return opts
 
 
@@ -104,19 +119,19 @@ def _add_env_ctrl(p: argparse.ArgumentParser) -> None:
                    help="number of particles (default: the environment's)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override an environment parameter, e.g. --set horizon=5 (repeatable)")
-    g = p.add_argument_group("controller options (each controller accepts a subset; "
-                             "`beliefcert list` shows which)")
-    g.add_argument("--bclf", choices=("finite", "asymptotic"), help="BCLF decrease condition")
-    g.add_argument("--eta", type=_finite_float, help="finite-time BCLF coefficient eta (Def. FTBCLF)")
-    g.add_argument("--c", type=_finite_float, help="asymptotic BCLF coefficient c in (0, 1) (Def. BCLF) for the BCLF "
-                   "controllers; UCB exploration constant for the MCTS planners")
-    g.add_argument("--delta-a-bar", dest="delta_a_bar", type=_finite_float,
-                   help="per-interval avoid risk of the BCBF (default: the environment's)")
-    g.add_argument("--model", help="BCLF checkpoint (default: the shipped models/<env>.pt)")
-    g.add_argument("--dt", type=_finite_float, help="planning time step of the MCTS baselines [s]")
-    g.add_argument("--queries", type=int, help="tree queries / iterations per planning call")
-    g.add_argument("--depth", type=int, help="maximum tree depth")
-    g.add_argument("--opt", action="append", metavar="KEY=VALUE", help="any other controller option")
+    g = p.add_argument_group("controller options (each flag names the controllers that accept "
+                             "it; `beliefcert list NAME` shows all of a controller's options)")
+    for key, (opt, controllers) in _controller_flags().items():
+        kw: dict = {"dest": key, "default": None,
+                    "help": f"{opt.help} [{', '.join(controllers)}]".replace("%", "%%")}
+        if opt.choices is not None:
+            kw["choices"] = opt.choices
+        elif opt.type is float:
+            kw["type"] = _finite_float
+        elif opt.type is int:
+            kw["type"] = int
+        g.add_argument("--" + key.replace("_", "-"), **kw)
+    g.add_argument("--opt", action="append", metavar="KEY=VALUE", help="any controller option")
 
 
 def _add_executor(p: argparse.ArgumentParser, what: str = "episodes") -> None:
@@ -261,9 +276,14 @@ def _list_one(name: str) -> int:
         return 0
     if name in registry.names():
         s = registry.spec(name)
-        print(f"{name}: {s.summary}\noptions (--opt KEY=VALUE):")
+        cls = s.options_class
+        print(f"{name}: {s.summary}\noptions ({cls.__name__}; --opt KEY=VALUE, or the flag shown):")
         for key, opt in sorted(s.options.items()):
-            print(f"  {key:<18} default {opt.default!r:<10} {opt.describe()}\n  {'':<18} {opt.help}")
+            flag = f"  [--{key.replace('_', '-')}]" if opt.cli else ""
+            print(f"  {key:<18} default {opt.default!r:<10} {opt.describe()}{flag}\n"
+                  f"  {'':<18} {opt.help}")
+        for old, new in sorted(cls.renamed.items()):
+            print(f"  {old:<18} renamed: now {new}")
         if not s.options:
             print("  (none)")
         return 0

@@ -69,7 +69,7 @@ import numpy as np
 from ..conformal import conformal_rank
 from ..errors import InvalidParameterError, NonFiniteError
 from .qp import solve_safety_qp
-from .registry import Option
+from .options import MAX_GAMMA, MAX_INTERVALS, RefBCBFOptions
 from .types import ControlStack, SafeAction
 
 __all__ = ["BeliefCBF", "FilterConstraints", "linear_alpha", "make_ref_bcbf", "mission_risk",
@@ -77,10 +77,8 @@ __all__ = ["BeliefCBF", "FilterConstraints", "linear_alpha", "make_ref_bcbf", "m
 
 #: default slope of the class-kappa function alpha_3(h) = gamma h of Def. RCBF
 DEFAULT_GAMMA = 10.0
-#: largest accepted gamma (h^2 alpha_3(h) stays far from float overflow)
-MAX_GAMMA = 1e12
-#: largest accepted number M of measurement intervals of a mission risk
-MAX_INTERVALS = 10**9
+# MAX_GAMMA (largest accepted gamma) and MAX_INTERVALS (largest M of a mission risk) are
+# declared with the options in `beliefcert.control.options`
 
 
 # ------------------------------------------------------------------ risk allocation
@@ -498,32 +496,13 @@ class BeliefCBF:
 
 
 # ------------------------------------------------------------------ controller stack
-def make_ref_bcbf(problem, *, delta_a_bar: float | None = None, delta_a: float | None = None,
-                  horizon_intervals: int | None = None, gamma: float | None = None) -> ControlStack:
+def make_ref_bcbf(problem, options: RefBCBFOptions | dict | None = None, /,
+                  **values) -> ControlStack:
     """``ref+bcbf``: the reference controller on the belief mean behind the BCBF filter.
 
+    ``options``: a `RefBCBFOptions` (or a dict), and/or its fields as keywords (validated).
     The simulator runs the filter at every fine step and holds the nominal (reference) input
     between information-gathering updates (Table comparison_detailed, column u_ref + BCBF).
     """
-    from .registry import check_options
-
-    delta_a_bar, delta_a, horizon_intervals, gamma = check_options(
-        make_ref_bcbf.options, "ref+bcbf", delta_a_bar=delta_a_bar, delta_a=delta_a,
-        horizon_intervals=horizon_intervals, gamma=gamma).values()
-    filt = BeliefCBF(problem, delta_a_bar=delta_a_bar, delta_a=delta_a,
-                     horizon_intervals=horizon_intervals, alpha=gamma)
-    return ControlStack(name="ref+bcbf", filter=filt)
-
-
-make_ref_bcbf.options = {
-    "delta_a_bar": Option(float, None, "per-interval avoid risk in (0, 1) (default: the problem's, "
-                          "0.01 or 0.1 on bumper)", lo=0.0, hi=1.0, lo_open=True, hi_open=True),
-    "delta_a": Option(float, None, "mission avoid risk in (0, 1); converted per interval by "
-                      "Proposition 1 (exclusive with delta_a_bar)",
-                      lo=0.0, hi=1.0, lo_open=True, hi_open=True),
-    "horizon_intervals": Option(int, None, "number M >= 1 of measurement intervals for delta_a "
-                                "(default: horizon / meas_period)", lo=1, hi=MAX_INTERVALS),
-    "gamma": Option(float, None, "slope gamma > 0 of the class-kappa alpha_3(h) = gamma h of the "
-                    "RCBF (default: the problem's cbf_gamma, else 10)", lo=0.0, hi=MAX_GAMMA,
-                    lo_open=True),
-}
+    o = RefBCBFOptions.build(options, **values)
+    return ControlStack(name="ref+bcbf", filter=BeliefCBF(problem, **o.filter_kwargs()))

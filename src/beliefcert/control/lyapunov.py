@@ -44,12 +44,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CheckpointError, InvalidParameterError
-from .registry import Option
+from .options import CONDITIONS, SUBSETS, OursOptions, RefBCLFOptions, SCOptions
 from .types import ControlStack, Decision
-
-CONDITIONS = ("finite", "asymptotic")
-#: default number of particle-subset views of the BCLF (option ``subsets``; 0: all particles)
-SUBSETS = 0
 
 
 # --------------------------------------------------------------------------- the conditions
@@ -402,105 +398,47 @@ def _load_cached(problem, model: str | None):
     return ck
 
 
-_BCLF_OPTIONS = {
-    "bclf": Option(str, "finite", "decrease condition: finite-time (Def. FTBCLF, uses eta) or "
-                   "asymptotic (Def. BCLF, uses c)", choices=CONDITIONS),
-    "eta": Option(float, 1.5, "finite-time coefficient eta > 0 (larger: more information gathering)",
-                  lo=0.0, lo_open=True),
-    "c": Option(float, 0.95, "asymptotic coefficient c in (0, 1) (smaller: more information gathering)",
-                lo=0.0, hi=1.0, lo_open=True, hi_open=True),
-    "model": Option(str, None, "checkpoint path (default: shipped models/<env>.pt)"),
-    "conflict_time": Option(float, 1.0, "seconds >= 0 without a W_b decrease before switching to "
-                            "the max-decrease input (Section conflict; 0: off)", lo=0.0),
-    "conflict_tol": Option(float, 0.02, "relative W_b drop in [0, 1] that counts as progress for "
-                           "the monitor", lo=0.0, hi=1.0),
-    "act_particles": Option(int, 0, "particles >= 0 fed to the BCLF per view (0: all; with "
-                            "subsets > 0: the training size)", lo=0),
-    "subsets": Option(int, SUBSETS, "views >= 0 the BCLF averages per decision: K random particle "
-                      "subsets of the training size in one forward pass (0: one pass on "
-                      "act_particles / all particles)", lo=0),
-    "relocalize": Option(float, None, "hysteresis in metres, >= 0 or inf: once localised, gather "
-                         "information again only when R_eps > relocalize (0: the per-step rule of "
-                         "Eq. LyapControl; inf: never; default: the problem's ig_hysteresis)",
-                         lo=0.0, inf_ok=True),
-}
-_FILTER_OPTIONS = {
-    "delta_a_bar": Option(float, None, "per-interval avoid risk of the BCBF in (0, 1) (default: "
-                          "the problem's)", lo=0.0, hi=1.0, lo_open=True, hi_open=True),
-    "gamma": Option(float, None, "slope gamma > 0 of the BCBF's class-kappa alpha_3(h) = gamma h "
-                    "(default: the problem's cbf_gamma, else 10)", lo=0.0, hi=1e12, lo_open=True),
-}
-
-
-def _checked(table: dict, controller: str, **values) -> dict:
-    """The factory's keyword arguments checked against its option table (the registry does
-    this for the CLI and `simulate`; a direct Python call gets the same checks)."""
-    from .registry import check_options
-
-    return check_options(table, controller, **values)
-
-
 def _hysteresis(problem, relocalize) -> float:
     """The relocalisation margin: the option, else the problem's ``ig_hysteresis`` (else 0)."""
     return float(getattr(problem, "ig_hysteresis", 0.0) if relocalize is None else relocalize)
 
 
-def _controller(problem, bclf, eta, c, model, conflict_time, conflict_tol, act_particles,
-                relocalize, subsets):
-    f = LearnedBCLF.for_problem(problem, model, act_particles=act_particles,
-                                subsets=SUBSETS if subsets is None else subsets)
-    return BCLFController(f, condition=bclf, eta=eta, c=c, conflict_time=conflict_time,
-                          conflict_tol=conflict_tol, relocalize=_hysteresis(problem, relocalize))
+def _bclf(problem, o) -> LearnedBCLF:
+    return LearnedBCLF.for_problem(problem, o.model, **o.bclf_kwargs())
 
 
-def make_ref_bclf(problem, *, bclf="finite", eta=1.5, c=0.95, model=None, conflict_time=1.0,
-                  conflict_tol=0.02, act_particles=0, relocalize=None,
-                  subsets=SUBSETS) -> ControlStack:
-    """ref+bclf: reference + minimum-deviation BCLF information gathering, no safety filter."""
-    bclf, eta, c, model, conflict_time, conflict_tol, act_particles, relocalize, subsets = _checked(
-        make_ref_bclf.options, "ref+bclf", bclf=bclf, eta=eta, c=c, model=model,
-        conflict_time=conflict_time, conflict_tol=conflict_tol, act_particles=act_particles,
-        relocalize=relocalize, subsets=subsets).values()
-    ig = _controller(problem, bclf, eta, c, model, conflict_time, conflict_tol, act_particles,
-                     relocalize, subsets)
-    return ControlStack(name="ref+bclf", ig=ig, filter=None, ig_period=None)
+def _controller(problem, o: RefBCLFOptions) -> BCLFController:
+    return BCLFController(_bclf(problem, o), **o.controller_kwargs(),
+                          relocalize=_hysteresis(problem, o.relocalize))
 
 
-def make_ours(problem, *, bclf="finite", eta=1.5, c=0.95, model=None, conflict_time=1.0,
-              conflict_tol=0.02, act_particles=0, relocalize=None, delta_a_bar=None,
-              gamma=None, subsets=SUBSETS) -> ControlStack:
-    """ours: reference + BCLF (IG period) + BCBF safety filter (every fine step)."""
+def make_ref_bclf(problem, options: RefBCLFOptions | dict | None = None, /, **values) -> ControlStack:
+    """ref+bclf: reference + minimum-deviation BCLF information gathering, no safety filter.
+
+    ``options``: a `RefBCLFOptions` (or a dict), and/or its fields as keywords (validated)."""
+    o = RefBCLFOptions.build(options, **values)
+    return ControlStack(name="ref+bclf", ig=_controller(problem, o), filter=None, ig_period=None)
+
+
+def make_ours(problem, options: OursOptions | dict | None = None, /, **values) -> ControlStack:
+    """ours: reference + BCLF (IG period) + BCBF safety filter (every fine step).
+
+    ``options``: an `OursOptions` (or a dict), and/or its fields as keywords (validated)."""
     from .barrier import BeliefCBF
 
-    (bclf, eta, c, model, conflict_time, conflict_tol, act_particles, relocalize, delta_a_bar,
-     gamma, subsets) = _checked(make_ours.options, "ours", bclf=bclf, eta=eta, c=c, model=model,
-                                conflict_time=conflict_time, conflict_tol=conflict_tol,
-                                act_particles=act_particles, relocalize=relocalize,
-                                delta_a_bar=delta_a_bar, gamma=gamma, subsets=subsets).values()
-
-    ig = _controller(problem, bclf, eta, c, model, conflict_time, conflict_tol, act_particles,
-                     relocalize, subsets)
-    ig.safety = BeliefCBF(problem, delta_a_bar=delta_a_bar, alpha=gamma)   # previewed by the monitor
+    o = OursOptions.build(options, **values)
+    ig = _controller(problem, o)
+    ig.safety = BeliefCBF(problem, **o.filter_kwargs())   # previewed by the monitor
     return ControlStack(name="ours", ig=ig, filter=ig.safety, ig_period=None)
 
 
-def make_sc(problem, *, model=None, act_particles=0, relocalize=None,
-            delta_a_bar=None, gamma=None, subsets=SUBSETS) -> ControlStack:
-    """sc: max-information policy until R_eps <= 0, then the reference; behind the BCBF."""
+def make_sc(problem, options: SCOptions | dict | None = None, /, **values) -> ControlStack:
+    """sc: max-information policy until R_eps <= 0, then the reference; behind the BCBF.
+
+    ``options``: an `SCOptions` (or a dict), and/or its fields as keywords (validated)."""
     from .barrier import BeliefCBF
 
-    model, act_particles, relocalize, delta_a_bar, gamma, subsets = _checked(
-        make_sc.options, "sc", model=model, act_particles=act_particles, relocalize=relocalize,
-        delta_a_bar=delta_a_bar, gamma=gamma, subsets=subsets).values()
-
-    ig = SwitchingController(LearnedBCLF.for_problem(problem, model, act_particles=act_particles,
-                                                     subsets=SUBSETS if subsets is None else subsets),
-                             relocalize=_hysteresis(problem, relocalize))
-    return ControlStack(name="sc", ig=ig, filter=BeliefCBF(problem, delta_a_bar=delta_a_bar, alpha=gamma),
+    o = SCOptions.build(options, **values)
+    ig = SwitchingController(_bclf(problem, o), relocalize=_hysteresis(problem, o.relocalize))
+    return ControlStack(name="sc", ig=ig, filter=BeliefCBF(problem, **o.filter_kwargs()),
                         ig_period=None)
-
-
-make_ref_bclf.options = dict(_BCLF_OPTIONS)
-make_ours.options = {**_BCLF_OPTIONS, **_FILTER_OPTIONS}
-make_sc.options = {"model": _BCLF_OPTIONS["model"], "act_particles": _BCLF_OPTIONS["act_particles"],
-                   "subsets": _BCLF_OPTIONS["subsets"], "relocalize": _BCLF_OPTIONS["relocalize"], **_FILTER_OPTIONS}

@@ -1,120 +1,92 @@
 """Registry of controller stacks (the names the CLI and `evaluate` accept).
 
-Each entry names a factory ``factory(problem, **options) -> ControlStack`` by module path, so
-heavy dependencies (torch for the BCLF, the planners) load only when that controller is used.
-Options are declared with type, default and help; unknown or ill-typed options raise
-`InvalidParameterError` listing the valid ones.  New controllers add one `register` call.
+Each entry names a factory ``factory(problem, options) -> ControlStack`` by module path, so
+heavy dependencies (torch for the BCLF, the planners) load only when that controller is used,
+and the controller's options dataclass (`beliefcert.control.options`): its fields are the
+options, declared once with type, default, valid range and help.  The option table,
+`resolve_options`, the validation in `make` and `beliefcert list` all derive from it; unknown
+or ill-typed options raise `InvalidParameterError` listing the valid ones.  New controllers
+add one `register` call (with an options dataclass, or a plain ``{name: Option}`` dict for a
+factory that takes keyword arguments).
 """
 from __future__ import annotations
 
 import importlib
-import math
-import os
-from dataclasses import dataclass, field
-from typing import Any, Callable
+from dataclasses import dataclass
+from typing import Callable
 
-from .. import validate
 from ..errors import InvalidParameterError, UnknownNameError
+from .options import (ControllerOptions, CPFTDPWOptions, CPOMCPOWOptions, Option, OursOptions,
+                      RefBCBFOptions, RefBCLFOptions, RefOptions, SCOptions, options_class)
 from .reference import reference_input  # noqa: F401  (re-exported for convenience)
 from .types import ControlStack
 
-
-@dataclass(frozen=True)
-class Option:
-    """One controller option: converter, default, help and its documented valid values.
-
-    ``type`` float: a finite number in [lo, hi] (open ends as flagged; ``inf_ok`` also admits
-    +inf); ``type`` int: an integer in [lo, hi] (a float only when integral: 2.0, not 1.5);
-    ``type`` str: a string (one of ``choices`` if given); any other ``type`` is a converter
-    (e.g. a boolean flag).  ``None`` always means "the default" (which may be resolved from
-    the problem by the factory).  `check` raises `InvalidParameterError` naming the option,
-    the value and the range.
-    """
-
-    type: Callable[[Any], Any]
-    default: Any
-    help: str
-    choices: tuple | None = None
-    lo: float | None = None
-    hi: float | None = None
-    lo_open: bool = False
-    hi_open: bool = False
-    inf_ok: bool = False
-
-    def describe(self) -> str:
-        """The valid values in words."""
-        if self.choices is not None:
-            return "one of " + ", ".join(map(str, self.choices))
-        if self.type is float:
-            text = validate._range_text(self.lo, self.hi, self.lo_open, self.hi_open, "a finite number")
-            return text + (" or inf" if self.inf_ok else "")
-        if self.type is int:
-            return validate._range_text(self.lo, self.hi, False, False, "an integer")
-        if self.type is str:
-            return "a string"
-        return f"a value for {getattr(self.type, '__name__', self.type)}"
-
-    def check(self, label: str, value):
-        """``value`` converted and checked (`InvalidParameterError` otherwise)."""
-        if self.type is float:
-            if self.inf_ok and not isinstance(value, bool):
-                try:
-                    if float(value) == math.inf:
-                        return math.inf
-                except (TypeError, ValueError):
-                    pass
-            value = validate.real(label, value, lo=self.lo, hi=self.hi, lo_open=self.lo_open,
-                                  hi_open=self.hi_open)
-        elif self.type is int:
-            value = validate.integer(label, value, lo=self.lo, hi=self.hi)
-        elif self.type is str:
-            if isinstance(value, os.PathLike):
-                value = os.fspath(value)
-            if not isinstance(value, str):
-                raise InvalidParameterError(f"{label} must be {self.describe()}, got {value!r}")
-        else:
-            try:
-                value = self.type(value)
-            except (TypeError, ValueError) as exc:
-                raise InvalidParameterError(f"{label}: invalid value {value!r}") from exc
-        if self.choices is not None and value not in self.choices:
-            raise InvalidParameterError(f"{label} must be {self.describe()}, got {value!r}")
-        return value
-
-
-def check_options(table: dict, controller: str, **values) -> dict:
-    """Keyword arguments of a controller factory checked against its option table (for
-    factories called directly from Python; None passes through as 'the default')."""
-    return {k: v if v is None or k not in table else table[k].check(f"option {k!r} of {controller!r}", v)
-            for k, v in values.items()}
+__all__ = ["Option", "ControllerSpec", "register", "names", "spec", "resolve_options", "make",
+           "make_ref"]
 
 
 @dataclass(frozen=True)
 class ControllerSpec:
-    """A registered controller.  ``options=None`` means: read the factory's ``options``
-    attribute (a dict of `Option`) when first needed, so option tables live beside the code."""
+    """A registered controller.
+
+    ``declared``: its options dataclass (the factory is called as ``factory(problem,
+    options)``), a ``{name: Option}`` dict (the factory is called with keyword arguments;
+    the dict becomes an options dataclass for validation and listing), or None: read the
+    factory's ``options`` attribute (either of those) when first needed."""
 
     name: str
     target: str                      #: "module:function" of the factory
     summary: str
-    declared: dict | None = None
+    declared: type | dict | None = None
 
     def factory(self) -> Callable[..., ControlStack]:
         module, func = self.target.split(":")
         return getattr(importlib.import_module(module), func)
 
-    @property
-    def options(self) -> dict:
+    def _declared(self):
         if self.declared is not None:
             return self.declared
-        return dict(getattr(self.factory(), "options", {}))
+        return getattr(self.factory(), "options", {})
+
+    @property
+    def options_class(self) -> type[ControllerOptions]:
+        """The options dataclass (made from the dict for a dict-declared controller)."""
+        d = self._declared()
+        if isinstance(d, type) and issubclass(d, ControllerOptions):
+            return d
+        key = (self.name, tuple(d.items()))
+        if key not in _MADE:
+            _MADE[key] = options_class(self.name, dict(d))
+        return _MADE[key]
+
+    @property
+    def takes_options(self) -> bool:
+        """True when the factory receives the options dataclass (else keyword arguments)."""
+        d = self._declared()
+        return isinstance(d, type) and issubclass(d, ControllerOptions)
+
+    @property
+    def options(self) -> dict[str, Option]:
+        """The option table ``{name: Option}`` (derived from the dataclass)."""
+        return self.options_class.table()
 
 
 _REGISTRY: dict[str, ControllerSpec] = {}
+_MADE: dict = {}
 
 
-def register(name: str, target: str, summary: str, options: dict | None = None) -> None:
-    _REGISTRY[name] = ControllerSpec(name, target, summary, None if options is None else dict(options))
+def register(name: str, target: str, summary: str, options: type | dict | None = None) -> None:
+    """Register controller ``name`` built by ``target`` ("module:function").
+
+    ``options``: a `ControllerOptions` dataclass (the factory receives an instance), a dict
+    of `Option` (the factory receives keyword arguments), or None (the factory's ``options``
+    attribute, either of those; no attribute: no options)."""
+    if isinstance(options, dict):
+        options = dict(options)
+    elif options is not None and not (isinstance(options, type) and issubclass(options, ControllerOptions)):
+        raise InvalidParameterError(f"options of controller {name!r} must be a ControllerOptions "
+                                    f"dataclass or a dict of Option, got {options!r}")
+    _REGISTRY[name] = ControllerSpec(name, target, summary, options)
 
 
 def names() -> list[str]:
@@ -127,50 +99,49 @@ def spec(name: str) -> ControllerSpec:
     return _REGISTRY[name]
 
 
-def resolve_options(name: str, /, **options) -> dict:
-    """Defaults merged with validated user options (None values mean 'use the default').
+def build_options(name: str, /, **options) -> ControllerOptions:
+    """The validated options dataclass of controller ``name`` (None values mean 'use the
+    default'; an unknown name, NaN, inf, a wrong type or a value out of range raises
+    `InvalidParameterError`)."""
+    return spec(name).options_class.build(options, controller=name)
 
-    Every value is checked against its `Option` (type and documented range); an unknown name,
-    NaN, inf, a wrong type or a value out of range raises `InvalidParameterError`."""
-    table = spec(name).options
-    out = {k: o.default for k, o in table.items()}
-    for key, value in options.items():
-        if value is None:
-            continue
-        if key not in table:
-            valid = ", ".join(sorted(table)) or "(none)"
-            raise InvalidParameterError(f"controller {name!r} has no option {key!r}; valid: {valid}")
-        value = table[key].check(f"option {key!r} of {name!r}", value)
-        out[key] = value
-    return out
+
+def resolve_options(name: str, /, **options) -> dict:
+    """Defaults merged with validated user options, as a plain dict (`build_options`)."""
+    return build_options(name, **options).as_dict()
 
 
 def make(name: str, problem, /, **options) -> ControlStack:
-    """Build the named controller stack for a problem."""
+    """Build the named controller stack for a problem (``options``: plain keyword values)."""
     s = spec(name)
-    opts = resolve_options(name, **options)
-    stack = s.factory()(problem, **opts)
-    stack.options = opts
+    opts = build_options(name, **options)
+    factory = s.factory()
+    stack = factory(problem, opts) if s.takes_options else factory(problem, **opts.as_dict())
+    stack.options = opts.as_dict()
     return stack
 
 
 # ---------------------------------------------------------------------------- built-ins
-def make_ref(problem) -> ControlStack:
+def make_ref(problem, options=None, /, **values) -> ControlStack:
     """u_ref only: the state-based reference on the mean, no IG layer, no safety filter."""
+    RefOptions.build(options, **values)
     return ControlStack(name="ref")
 
 
 register("ref", "beliefcert.control.registry:make_ref",
-         "reference controller on the belief mean only (no information gathering, no filter)", {})
+         "reference controller on the belief mean only (no information gathering, no filter)", RefOptions)
 register("ref+bcbf", "beliefcert.control.barrier:make_ref_bcbf",
-         "reference controller behind the BCBF horizon safety filter (Algorithm 1)")
+         "reference controller behind the BCBF horizon safety filter (Algorithm 1)", RefBCBFOptions)
 register("ref+bclf", "beliefcert.control.lyapunov:make_ref_bclf",
-         "reference + minimum-deviation BCLF information gathering (Eq. LyapControl), no filter")
+         "reference + minimum-deviation BCLF information gathering (Eq. LyapControl), no filter",
+         RefBCLFOptions)
 register("ours", "beliefcert.control.lyapunov:make_ours",
-         "the full architecture: reference + BCLF + BCBF at their own rates")
+         "the full architecture: reference + BCLF + BCBF at their own rates", OursOptions)
 register("sc", "beliefcert.control.lyapunov:make_sc",
-         "switching controller: max-information policy until R_eps <= 0, then reference (+BCBF)")
+         "switching controller: max-information policy until R_eps <= 0, then reference (+BCBF)",
+         SCOptions)
 register("cpomcpow", "beliefcert.planners.cpomcpow:make_cpomcpow",
-         "constrained POMCPOW with dual ascent (Jamgochian et al. 2023)")
+         "constrained POMCPOW with dual ascent (Jamgochian et al. 2023)", CPOMCPOWOptions)
 register("cpft-dpw", "beliefcert.planners.cpft_dpw:make_cpft_dpw",
-         "constrained particle filter tree with double progressive widening (Jamgochian et al. 2023)")
+         "constrained particle filter tree with double progressive widening (Jamgochian et al. 2023)",
+         CPFTDPWOptions)

@@ -25,10 +25,10 @@ import math
 import numba
 import numpy as np
 
-from ..control.registry import Option
+from ..control.options import CPFTDPWOptions
 from ..resampling import _systematic_kernel
 from .generative import GenerativeModel, loglik, observe, propagate, transition
-from .policy import COMMON_OPTIONS, make_stack
+from .policy import make_stack
 from .tree import (LEAF_CODES, PlanInfo, SearchConfig, action_arrays, backup, begin_search,
                    dual_update, leaf_value, path_arrays, plan_info, run_chunks,
                    root_best, ucb_select)
@@ -206,7 +206,7 @@ def plan_cpft_dpw(model: GenerativeModel, particles: np.ndarray, rng: np.random.
 
     def step(nq, lam):
         return _run(model.kernel_kind, P, model.actions, model.stop, X, rng, nq, depth,
-                    float(config.c), float(config.k_obs), float(config.alpha_obs),
+                    float(config.ucb_c), float(config.k_obs), float(config.alpha_obs),
                     float(config.dual_step), tau, lam_max, model.gamma, leaf, lam, cnt,
                     node_N, node_r, node_c, node_next, node_term, b_X, b_T,
                     an_N, an_Q, an_Qc, an_C, an_nchild, an_head, path_a, path_r, path_c,
@@ -222,13 +222,8 @@ def plan_cpft_dpw(model: GenerativeModel, particles: np.ndarray, rng: np.random.
     return plan_info(max(best, 0), lam, lam_max, tau, cnt, depth, t0, an, A, trace, tree)
 
 
-def make_cpft_dpw(problem, **options):
-    """ControlStack running CPFT-DPW every ``dt`` seconds on the outer particle filter."""
-    return make_stack("cpft-dpw", plan_cpft_dpw, problem, options, make_cpft_dpw.options)
+def make_cpft_dpw(problem, options: CPFTDPWOptions | dict | None = None, /, **values):
+    """ControlStack running CPFT-DPW every ``dt`` seconds on the outer particle filter.
 
-
-make_cpft_dpw.options = {
-    **COMMON_OPTIONS,
-    "n_belief": Option(int, 10, "particles per belief node (bootstrap filter size), in [1, 1e5]",
-                       lo=1, hi=100_000),
-}
+    ``options``: a `CPFTDPWOptions` (or a dict), and/or its fields as keywords (validated)."""
+    return make_stack("cpft-dpw", plan_cpft_dpw, problem, CPFTDPWOptions.build(options, **values))

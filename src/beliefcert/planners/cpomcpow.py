@@ -25,9 +25,9 @@ import math
 import numba
 import numpy as np
 
-from ..control.registry import Option
+from ..control.options import CPOMCPOWOptions
 from .generative import GenerativeModel, loglik, observe, propagate, transition
-from .policy import COMMON_OPTIONS, make_stack
+from .policy import make_stack
 from .tree import (LEAF_CODES, PlanInfo, SearchConfig, action_arrays, backup, begin_search,
                    dual_update, leaf_value, path_arrays, plan_info, root_best, run_chunks,
                    tolerant_choice, ucb_select)
@@ -173,7 +173,7 @@ def plan_cpomcpow(model: GenerativeModel, particles: np.ndarray, rng: np.random.
 
     def step(nq, lam):
         return _run(model.kernel_kind, P, model.actions, model.stop, X, rng, nq, depth,
-                    float(config.c), float(config.k_obs), float(config.alpha_obs),
+                    float(config.ucb_c), float(config.k_obs), float(config.alpha_obs),
                     float(config.dual_step), tau, lam_max, model.gamma, leaf, lam, cnt,
                     node_N, node_z, node_phead, node_wsum, node_next,
                     an_N, an_Q, an_Qc, an_C, an_nchild, an_head, p_X, p_w, p_next,
@@ -188,13 +188,8 @@ def plan_cpomcpow(model: GenerativeModel, particles: np.ndarray, rng: np.random.
     return plan_info(action, lam, lam_max, tau, cnt, depth, t0, an, A, trace, tree)
 
 
-def make_cpomcpow(problem, **options):
-    """ControlStack running CPOMCPOW every ``dt`` seconds on the outer particle filter."""
-    return make_stack("cpomcpow", plan_cpomcpow, problem, options, make_cpomcpow.options)
+def make_cpomcpow(problem, options: CPOMCPOWOptions | dict | None = None, /, **values):
+    """ControlStack running CPOMCPOW every ``dt`` seconds on the outer particle filter.
 
-
-make_cpomcpow.options = {
-    **COMMON_OPTIONS,
-    "final_tol": Option(float, 0.1, "final action: uniform among root scores within this (>= 0) of "
-                        "the best", lo=0.0),
-}
+    ``options``: a `CPOMCPOWOptions` (or a dict), and/or its fields as keywords (validated)."""
+    return make_stack("cpomcpow", plan_cpomcpow, problem, CPOMCPOWOptions.build(options, **values))

@@ -47,6 +47,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from ..control.options import KERNELS  # noqa: F401  (the choices of the option kernel)
 from ..errors import InvalidParameterError
 from ..problem import rate_steps
 from .generic import (GenericDynamics, cb_goal_dist, cb_in_goal, cb_loglik, cb_mean_next,
@@ -370,9 +371,6 @@ def _batch_loglik(kind, P, z, X, out):
 def _common(dt, noise, r_goal, r_fail, step_penalty, w_dist, cost, stop, goal_terminal):
     return [dt, noise, r_goal, r_fail, step_penalty, w_dist, float(COST_MODES.index(cost)),
             float(stop), 1.0 if goal_terminal else 0.0]
-
-
-KERNELS = ("auto", "generic", "compiled")
 
 
 def _measurement_width(problem) -> int:

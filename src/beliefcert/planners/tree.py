@@ -39,7 +39,7 @@ class SearchConfig:
 
     queries: int = 10_000        #: simulations (CPOMCPOW tree queries / CPFT-DPW iterations)
     depth: int = 10              #: max depth (capped by the effective depth of gamma)
-    c: float = 90.0              #: UCB exploration constant
+    ucb_c: float = 90.0          #: UCB exploration constant (option ``ucb_c``)
     k_obs: float = 5.0           #: observation (CPOMCPOW) / belief-state (CPFT-DPW) widening k
     alpha_obs: float = 1.0 / 15  #: ... and alpha: a new child while #children <= k n^alpha
     dual_step: float = 0.5       #: constant dual-ascent step size
@@ -57,8 +57,8 @@ class SearchConfig:
             raise InvalidParameterError(f"leaf must be one of {', '.join(LEAF_CODES)}, got {self.leaf!r}")
         if not (self.k_obs > 0 and 0 <= self.alpha_obs < 1):
             raise InvalidParameterError("widening needs k_obs > 0 and 0 <= alpha_obs < 1")
-        if self.c < 0 or self.dual_step < 0 or self.final_tol < 0 or self.time_limit < 0:
-            raise InvalidParameterError("c, dual_step, final_tol and time_limit must be >= 0")
+        if self.ucb_c < 0 or self.dual_step < 0 or self.final_tol < 0 or self.time_limit < 0:
+            raise InvalidParameterError("ucb_c, dual_step, final_tol and time_limit must be >= 0")
         if int(self.n_belief) < 1:
             raise InvalidParameterError(f"n_belief must be >= 1, got {self.n_belief!r}")
 
