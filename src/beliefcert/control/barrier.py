@@ -69,7 +69,7 @@ import numpy as np
 from ..conformal import conformal_rank
 from ..errors import InvalidParameterError, NonFiniteError
 from .qp import solve_safety_qp
-from .options import MAX_GAMMA, MAX_INTERVALS, RefBCBFOptions
+from .options import MAX_GAMMA, MAX_INTERVALS, RefBCBFOptions  # noqa: F401  (re-exported)
 from .types import ControlStack, SafeAction
 
 __all__ = ["BeliefCBF", "FilterConstraints", "linear_alpha", "make_ref_bcbf", "mission_risk",

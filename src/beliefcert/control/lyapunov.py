@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CheckpointError, InvalidParameterError
-from .options import CONDITIONS, SUBSETS, OursOptions, RefBCLFOptions, SCOptions
+from .options import CONDITIONS, SUBSETS, OursOptions, RefBCLFOptions, SCOptions  # noqa: F401
 from .types import ControlStack, Decision
 
 

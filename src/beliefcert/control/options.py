@@ -450,7 +450,8 @@ def options_class(name: str, table: dict[str, Option]) -> type[ControllerOptions
         if not isinstance(opt, Option):
             raise InvalidParameterError(f"option {key!r} of {name!r} must be an Option, got {opt!r}")
         fields.append((key, Any, field(default=opt.default, metadata={"option": opt})))
-    cls = dataclasses.make_dataclass(f"Options_{abs(hash(name))}", fields,
+    ident = "".join(ch if ch.isalnum() else "_" for ch in name)
+    cls = dataclasses.make_dataclass(f"Options_{ident}", fields,
                                      bases=(ControllerOptions,), frozen=True)
     cls.controller = name
     return cls

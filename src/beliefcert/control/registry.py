@@ -54,10 +54,10 @@ class ControllerSpec:
         d = self._declared()
         if isinstance(d, type) and issubclass(d, ControllerOptions):
             return d
-        key = (self.name, tuple(d.items()))
-        if key not in _MADE:
-            _MADE[key] = options_class(self.name, dict(d))
-        return _MADE[key]
+        key = (self.name, id(d))
+        if key not in _MADE or _MADE[key][0] is not d:
+            _MADE[key] = (d, options_class(self.name, dict(d)))
+        return _MADE[key][1]
 
     @property
     def takes_options(self) -> bool:
