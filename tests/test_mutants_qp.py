@@ -361,3 +361,22 @@ def test_fallback_threshold_between_rounding_and_infeasible():
         assert sol.status == status, t_star
         np.testing.assert_allclose(sol.u, [t_star, t_star], atol=2e-9)
         assert worst_violation(A, b, sol.u) <= t_star + 1e-9 * (1 + t_star)
+
+
+def test_fallback_when_only_zero_rows_remain():
+    """A row of norm 1e-160 right at the zero-row threshold: the compiled kernel (exact norm by
+    hypot) keeps it and certifies infeasibility, the numpy rule of the fallback (the square
+    1e-320 is subnormal, the norm comes out 6e-6 smaller) calls it a zero row with b < 0, so the
+    fallback sees no rows at all and returns the box projection of u_nom.  Either reading gives
+    (lo_0, hi_1) for this u_nom (the row pushes u_0 down).  Kills `_fallback` 10 (the empty case
+    missed: max of an empty array), 13-18 (``np.clip`` with an argument dropped)."""
+    A = np.array([[1e-160, 0.0]])
+    lo, hi = -np.ones(2), np.ones(2)
+    n_numpy = float(np.sqrt(np.einsum("ij,ij->i", A, A))[0])
+    radius = float(np.linalg.norm(hi))
+    b = np.array([-0.5 * (n_numpy + 1e-160) * radius / qp.ZERO_ROW_TOL])
+    assert qp._qp2_kernel(A, b, np.zeros(2), lo, hi, qp.MAX_ITER_2D)[2] == qp._INFEASIBLE
+    assert qp._normalised_rows(A, b, lo, hi)[0].shape[0] == 0
+    sol = solve_safety_qp(A, b, np.array([-2.0, 2.0]), lo, hi)
+    assert sol.status == "infeasible"
+    np.testing.assert_array_equal(sol.u, [-1.0, 1.0])
