@@ -129,7 +129,8 @@ def test_bad_box_error_lists_only_the_bad_components(m):
 # ------------------------------------------------------------------- m >= 3 (daqp)
 def test_m3_degenerate_box_is_solved():
     """A box with lo == hi in one component is valid for m = 3 too.  Kills `_solve_general`
-    24 (``lo >= hi`` rejects it)."""
+    24 (``lo >= hi`` rejects it) and `_solution` 16, 30 (``modified`` None or False for a
+    changed input)."""
     A = np.array([[1.0, 1.0, 1.0], [1.0, -1.0, 0.0]])
     b = np.array([0.5, 0.2])
     u_nom = np.array([2.0, 0.0, 1.0])
@@ -139,6 +140,7 @@ def test_m3_degenerate_box_is_solved():
     assert sol.status == "optimal" and ref is not None
     np.testing.assert_allclose(sol.u, ref, atol=1e-9)
     assert abs(sol.u[1] - 0.3) <= 1e-15
+    assert sol.modified is True        # `_solution` 16, 30 (modified None / np.any(None))
 
 
 def test_m3_zero_row_with_negative_b_is_infeasible():
@@ -267,6 +269,7 @@ def test_m3_fallback_is_the_closest_minimiser():
     sol = solve_safety_qp(A, b, u_nom, -5.0 * np.ones(3), 5.0 * np.ones(3))
     assert sol.status == "infeasible"
     np.testing.assert_allclose(sol.u, u_nom + (2.0 - u_nom.sum()) / 3.0, atol=1e-7)
+    assert sol.modified is True
     np.testing.assert_allclose(sol.max_violation, 1.0, atol=1e-7)
 
 
