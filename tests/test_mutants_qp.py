@@ -383,3 +383,15 @@ def test_fallback_when_only_zero_rows_remain():
     sol = solve_safety_qp(A, b, np.array([-2.0, 2.0]), lo, hi)
     assert sol.status == "infeasible"
     np.testing.assert_array_equal(sol.u, [-1.0, 1.0])
+
+
+@pytest.mark.xfail(strict=True, reason="known bug, not fixed here: for m >= 3 the numpy row "
+                   "norms (`_zero_rows`) square the entries, so a row of norm > ~1e154 gets "
+                   "norm inf and `_normalised_rows` turns it into 0 <= 0 (the row is dropped); "
+                   "the 2-D kernel rescues such rows with hypot")
+def test_m3_row_of_huge_norm_is_kept():
+    A = np.array([[1e200, 0.0, 0.0]])
+    b = np.array([-1e199])                         # u_0 <= -0.1
+    sol = solve_safety_qp(A, b, np.zeros(3), -np.ones(3), np.ones(3))
+    np.testing.assert_allclose(sol.u, [-0.1, 0.0, 0.0], atol=1e-12)
+    assert sol.max_violation == 0.0
