@@ -395,3 +395,34 @@ def test_m3_row_of_huge_norm_is_kept():
     sol = solve_safety_qp(A, b, np.zeros(3), -np.ones(3), np.ones(3))
     np.testing.assert_allclose(sol.u, [-0.1, 0.0, 0.0], atol=1e-12)
     assert sol.max_violation == 0.0
+
+
+# ------------------------------------------------------------------ `_prepare` (slow path)
+@pytest.mark.parametrize("args, message", [
+    ((np.ones((3, 2)), np.ones(3), np.zeros((1, 2)), -1.0, 1.0),
+     "u_nom must be a non-empty vector, got shape (1, 2)"),
+    ((np.ones((3, 3)), np.ones(3), np.zeros(2), -1.0, 1.0),
+     "A must have shape (p, 2) to match u_nom, got (3, 3)"),
+    ((np.ones((3, 2)), np.ones(4), np.zeros(2), -1.0, 1.0),
+     "b must have shape (3,) to match A, got (4,)"),
+    ((np.ones((3, 2)), np.ones((3, 1)), np.zeros(2), -1.0, 1.0),
+     "b must have shape (3,) to match A, got (3, 1)"),
+])
+def test_shape_errors_name_the_input_and_both_shapes(args, message):
+    """The whole message of each shape error (`_prepare`: the messages replaced by None, and
+    ``A.shape[1]`` for ``A.shape[0]`` in the b message)."""
+    with pytest.raises(InvalidParameterError, match="^" + re.escape(message) + "$"):
+        solve_safety_qp(*args)
+
+
+def test_scalar_u_nom_and_empty_list_of_rows():
+    """A scalar u_nom is a 1-vector; ``A = []`` is "no rows" for any m.  Kills `_prepare`
+    mutants of the reshapes (``u_nom.reshape(2)``, ``A.reshape(m)`` / ``(1, m)`` for the empty
+    A, ``A.size == 1``)."""
+    sol = solve_safety_qp([[2.0]], [1.0], 0.7, -1.0, 1.0)          # 2 u <= 1
+    assert sol.status == "optimal" and sol.u.shape == (1,) and sol.u[0] == 0.5
+    for m in (1, 2, 3):
+        u_nom = np.r_[3.0, -0.5, 0.2][:m]
+        sol = solve_safety_qp([], [], u_nom, -np.ones(m), np.ones(m))
+        assert sol.status == "optimal" and sol.active == 0 and sol.max_violation == 0.0
+        np.testing.assert_array_equal(sol.u, np.clip(u_nom, -1.0, 1.0))
