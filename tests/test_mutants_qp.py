@@ -157,6 +157,11 @@ def test_m3_zero_row_with_negative_b_is_infeasible():
     ok = solve_safety_qp(A, np.array([0.5, 1.0]), u_nom, lo, hi)     # b >= 0: ignored
     assert ok.status == "optimal"
     np.testing.assert_array_equal(ok.u, sol.u)
+    # the zero row alone (p = 1): still infeasible, u the box projection of u_nom
+    # (`_normalised_rows` 3: a single row returned as it is, unchecked)
+    one = solve_safety_qp(A[1:], np.array([-1.0]), u_nom, lo, hi)
+    assert one.status == "infeasible"
+    np.testing.assert_allclose(one.u, np.clip(u_nom, lo, hi), atol=1e-12)
 
 
 def test_m3_false_infeasible_report_of_daqp_is_recovered(monkeypatch):
