@@ -431,3 +431,17 @@ def test_scalar_u_nom_and_empty_list_of_rows():
         sol = solve_safety_qp([], [], u_nom, -np.ones(m), np.ones(m))
         assert sol.status == "optimal" and sol.active == 0 and sol.max_violation == 0.0
         np.testing.assert_array_equal(sol.u, np.clip(u_nom, -1.0, 1.0))
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+@pytest.mark.parametrize("which", range(5))
+def test_any_one_input_given_as_a_list(m, which):
+    """One input a list, the other four float64 arrays: the same answer as all arrays.  Kills
+    the `_prepare` fast-path mutants ``type(X) is not np.ndarray`` (23, 25, 27, 29 and the one
+    for hi), which send a list to the fast path (``list.dtype``: AttributeError)."""
+    args = list(_problem(m))
+    ref = solve_safety_qp(*args)
+    args[which] = args[which].tolist()
+    sol = solve_safety_qp(*args)
+    np.testing.assert_array_equal(sol.u, ref.u)
+    assert sol.status == ref.status
