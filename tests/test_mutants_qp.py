@@ -372,29 +372,40 @@ def test_fallback_threshold_between_rounding_and_infeasible():
 
 
 def test_fallback_when_only_zero_rows_remain():
-    """A row of norm 1e-160 right at the zero-row threshold: the compiled kernel (exact norm by
-    hypot) keeps it and certifies infeasibility, the numpy rule of the fallback (the square
-    1e-320 is subnormal, the norm comes out 6e-6 smaller) calls it a zero row with b < 0, so the
-    fallback sees no rows at all and returns the box projection of u_nom.  Either reading gives
-    (lo_0, hi_1) for this u_nom (the row pushes u_0 down).  Kills `_fallback` 10 (the empty case
-    missed: max of an empty array), 13-18 (``np.clip`` with an argument dropped)."""
-    A = np.array([[1e-160, 0.0]])
+    """A true zero row with b < 0 (0 <= b fails for every u): the fallback, which drops zero
+    rows, sees no rows at all and returns the box projection of u_nom.  Kills `_fallback` 10 (the empty case missed: max of an empty
+    array), 13-18 (``np.clip`` with an argument dropped).  (The first version of this test used
+    a row of norm 1e-160 that the numpy norms, squaring it, called zero while the kernel did
+    not; the norms are now scaled and agree, see the next test.)"""
+    A = np.array([[0.0, 0.0]])
+    b = np.array([-0.5])
     lo, hi = -np.ones(2), np.ones(2)
-    n_numpy = float(np.sqrt(np.einsum("ij,ij->i", A, A))[0])
-    radius = float(np.linalg.norm(hi))
-    b = np.array([-0.5 * (n_numpy + 1e-160) * radius / qp.ZERO_ROW_TOL])
-    assert qp._qp2_kernel(A, b, np.zeros(2), lo, hi, qp.MAX_ITER_2D)[2] == qp._INFEASIBLE
     assert qp._normalised_rows(A, b, lo, hi)[0].shape[0] == 0
+    # the solvers handle a zero row before any fallback (status infeasible, u in the box) ...
     sol = solve_safety_qp(A, b, np.array([-2.0, 2.0]), lo, hi)
-    assert sol.status == "infeasible"
-    np.testing.assert_array_equal(sol.u, [-1.0, 1.0])
+    assert sol.status == "infeasible" and np.all(np.abs(sol.u) <= 1.0)
+    # ... so the fallback's empty case is a guard (reached only when the kernel's hypot norms and
+    # the numpy norms round differently at the threshold); checked directly
+    u, really = qp._fallback(A, b, np.array([-2.0, 0.5]), lo, hi)
+    np.testing.assert_array_equal(u, [-1.0, 0.5])
+    assert really is True
+    u, really = qp._fallback(A, np.array([0.5]), np.array([3.0, -3.0]), lo, hi)
+    np.testing.assert_array_equal(u, [1.0, -1.0])
+    assert really is False
 
 
-@pytest.mark.xfail(strict=True, reason="known bug, not fixed here: for m >= 3 the numpy row "
-                   "norms (`_zero_rows`) square the entries, so a row of norm > ~1e154 gets "
-                   "norm inf and `_normalised_rows` turns it into 0 <= 0 (the row is dropped); "
-                   "the 2-D kernel rescues such rows with hypot")
+def test_a_tiny_row_is_not_a_zero_row_for_either_side():
+    """Row norms of 1e-160: the kernel (hypot) and the numpy rule (scaled norms) agree that the
+    row is a real constraint (squaring it gave a subnormal 1e-320 and a norm 6e-6 too small)."""
+    A = np.array([[1e-160, 0.0]])
+    norms, zero = qp._zero_rows(A, np.array([-1e-200]), -np.ones(2), np.ones(2))
+    assert norms[0] == 1e-160 and not zero[0]
+
+
 def test_m3_row_of_huge_norm_is_kept():
+    """Found by the mutation work: the numpy row norms of `_zero_rows` squared the entries, so
+    for m >= 3 a row of norm > ~1e154 got norm inf and was dropped as 0 <= 0 (status optimal,
+    max_violation 1e199).  The norms are now scaled by the row's largest entry."""
     A = np.array([[1e200, 0.0, 0.0]])
     b = np.array([-1e199])                         # u_0 <= -0.1
     sol = solve_safety_qp(A, b, np.zeros(3), -np.ones(3), np.ones(3))

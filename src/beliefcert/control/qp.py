@@ -501,6 +501,16 @@ def _raise_input_error(code, A, b, u_nom, lo, hi):
 def _zero_rows(A, b, lo, hi):
     """(row norms, zero-row mask) by the ZERO_ROW_TOL rule (numpy version of the kernels)."""
     norms = np.sqrt(np.einsum("ij,ij->i", A, A))
+    # squaring the raw entries overflows above ~1e154 (a huge row would get norm inf and be
+    # dropped as 0 <= 0) and loses precision below ~1e-150; such rows (rare) get the norm
+    # scaled by their largest entry (the 2-D kernel uses hypot for the same reason)
+    odd = ~((norms > 1e-150) & (norms < 1e150))
+    if odd.any():
+        S = A[odd]
+        scale = np.abs(S).max(axis=1)
+        safe = np.where(scale > 0.0, scale, 1.0)
+        S = S / safe[:, None]
+        norms[odd] = scale * np.sqrt(np.einsum("ij,ij->i", S, S))
     radius = float(np.linalg.norm(np.maximum(np.abs(lo), np.abs(hi))))
     with np.errstate(over="ignore"):
         zero = norms * radius <= ZERO_ROW_TOL * np.abs(b)
