@@ -22,15 +22,7 @@ quadprog = pytest.importorskip("quadprog")
 
 
 # ----------------------------------------------------------------------------- helpers
-def ref_qp(A, b, u_nom, lo, hi):
-    """quadprog on the same QP; None if it reports the constraints inconsistent."""
-    m = len(u_nom)
-    C = np.vstack([-A, np.eye(m), -np.eye(m)]).T
-    bb = np.concatenate([-b, lo, -hi])
-    try:
-        return quadprog.solve_qp(np.eye(m), np.array(u_nom, dtype=float), C, bb, 0)[0]
-    except ValueError:
-        return None
+from test_qp import ref_qp  # noqa: E402  (quadprog on the same QP; None if infeasible)
 
 
 def lp_least_violation(A, b, lo, hi):
