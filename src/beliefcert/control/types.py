@@ -14,6 +14,8 @@ from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
 
+from ..errors import InvalidParameterError
+
 
 @dataclass(frozen=True)
 class Decision:
@@ -70,8 +72,6 @@ class ControlStack:
         if self.reference is None:
             from .reference import reference_input
             return reference_input(problem, mean)
-        from ..errors import InvalidParameterError
-
         out = self.reference(problem, mean, t)
         try:
             u = np.asarray(out, dtype=float)
