@@ -433,6 +433,14 @@ class _Poly(Node):
     def __repr__(self):
         return f"{type(self).__name__}({self.children[0]!r}, {self.children[1]!r}, k={self.k!r})"
 
+    def _eval(self, X, level, tape):
+        a, b = (c._eval(X, level, tape) for c in self.children)
+        if tape is not None:
+            tape.append(np.stack([a.h, b.h], axis=1))
+        if level == 0:
+            return _h_only(self._h(a.h, b.h))
+        return self._field(a, b)
+
 
 def _poly_min_h(a, b, k):
     d = a - b
@@ -446,12 +454,10 @@ class PolySmoothMin(_Poly):
 
     kind = "poly_min"
 
-    def _eval(self, X, level, tape):
-        a, b = (c._eval(X, level, tape) for c in self.children)
-        if tape is not None:
-            tape.append(np.stack([a.h, b.h], axis=1))
-        if level == 0:
-            return _h_only(_poly_min_h(a.h, b.h, self.k))
+    def _h(self, a, b):
+        return _poly_min_h(a, b, self.k)
+
+    def _field(self, a, b):
         return poly_smooth_min(a, b, self.k)
 
 
@@ -460,12 +466,10 @@ class PolySmoothMax(_Poly):
 
     kind = "poly_max"
 
-    def _eval(self, X, level, tape):
-        a, b = (c._eval(X, level, tape) for c in self.children)
-        if tape is not None:
-            tape.append(np.stack([a.h, b.h], axis=1))
-        if level == 0:
-            return _h_only(-_poly_min_h(-a.h, -b.h, self.k) - self.k / 6.0)
+    def _h(self, a, b):
+        return -_poly_min_h(-a, -b, self.k) - self.k / 6.0
+
+    def _field(self, a, b):
         return poly_smooth_max(a, b, self.k)
 
 
