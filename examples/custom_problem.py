@@ -135,7 +135,7 @@ def main(episodes: int = 10, train_steps: int = 3000, out: str | None = None) ->
           f"{mcts.reach:.2f} avoid {mcts.avoid:.2f} success {mcts.success:.2f}")
     out_dict["cpomcpow"] = mcts
     # the name-based alternative (for `beliefcert reproduce`-style configs that name problems):
-    # beliefcert.problems.register(world.name, BeaconWorld, "2-D robot, range beacon, disc obstacle")
+    # bc.register(bc.EnvSpec("beacon", BeaconWorld, "2-D robot, range beacon, disc obstacle"))
     # bc.evaluate(world.name, "ref+bcbf", ...)
     return out_dict
 

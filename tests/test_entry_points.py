@@ -227,6 +227,19 @@ def test_train_an_object_gives_a_loadable_checkpoint_whose_ours_stack_runs(tmp_p
     assert ck.env == "rail"
     traj = bc.simulate(Rail(), "ours", seed=0, controller_options={"model": str(out)})
     assert traj.metrics.duration > 0
+    # every registered controller runs on this problem defined only here, the BCLF ones with
+    # the checkpoint just trained, the planners on the generic generative model
+    from beliefcert.control import registry
+
+    tiny = {"dt": 0.2, "queries": 30, "depth": 3}
+    ran = set()
+    for name in registry.names():
+        opts = registry.spec(name).options
+        kw = {"model": str(out)} if "model" in opts else tiny if "queries" in opts else {}
+        t = bc.simulate(Rail(), name, seed=1, controller_options=kw)
+        assert t.metrics.duration > 0 and len(t.u) >= 2 and np.isfinite(t.u).all(), name
+        ran.add(name)
+    assert {"ref", "ref+bcbf", "ref+bclf", "ours", "sc", "cpomcpow", "cpft-dpw"} <= ran
     run = json.loads((work / "state.json").read_text())["run"]
     assert run["env"] == "rail" and run["problem"]["class"].endswith(":Rail")
     # the resume state refuses another problem with the same name
@@ -238,8 +251,8 @@ def test_train_an_object_gives_a_loadable_checkpoint_whose_ours_stack_runs(tmp_p
 
 
 def test_train_config_for_an_object_default_or_its_names_config(monkeypatch, tmp_path):
-    """An object trains with TrainConfig() unless its name has a config in CONFIGS (or
-    config= is given); default paths use its name."""
+    """An object trains with TrainConfig() unless it declares train_config() (or config= is
+    given); default paths use its name."""
     import importlib
 
     T = importlib.import_module("beliefcert.learning.train")
@@ -254,7 +267,8 @@ def test_train_config_for_an_object_default_or_its_names_config(monkeypatch, tmp
     T.train(Rail(), progress=False, out=tmp_path / "r.pt")
     assert seen["cfg"] == T.TrainConfig() and seen["work"].name == "train-rail-s0"
     T.train(bc.make("lightdark"), progress=False, out=tmp_path / "l.pt")
-    assert seen["cfg"] == T.CONFIGS["lightdark"]
+    assert seen["cfg"] == bc.make("lightdark").train_config() != T.TrainConfig()
+    assert seen["cfg"].head_hidden == (128, 128, 128)           # the paper's Lightdark head
     T.train(Rail(), progress=False, out=tmp_path / "r.pt", config=T.TrainConfig(steps=7))
     assert seen["cfg"].steps == 7
     T.train(Rail(), progress=False, work_dir=tmp_path / "w")

@@ -24,7 +24,8 @@ from .errors import (BeliefCertError, CheckpointError, InvalidParameterError, No
                      ProblemDefinitionError, UnknownNameError)
 from .evaluate import EvaluationResult, episode_seeds, evaluate
 from .problem import ReachAvoidProblem, check_problem, em_step
-from .problems import make, names as env_names
+from .problems import make, names as env_names, register
+from .spec import EnvSpec
 from .sim import EpisodeMetrics, Trajectory, simulate
 
 R_eps = uncertainty  #: the paper's name for the uncertainty measure R_eps(b) = eps_hat - eps
@@ -34,5 +35,5 @@ __all__ = [
     "localization_scores", "top_p", "uncertainty", "R_eps", "BeliefCertError", "CheckpointError",
     "InvalidParameterError", "NonFiniteError", "ProblemDefinitionError", "UnknownNameError",
     "EvaluationResult", "episode_seeds", "evaluate", "ReachAvoidProblem", "check_problem",
-    "em_step", "make", "env_names", "EpisodeMetrics", "Trajectory", "simulate", "__version__",
+    "em_step", "make", "env_names", "register", "EnvSpec", "EpisodeMetrics", "Trajectory", "simulate", "__version__",
 ]

@@ -27,6 +27,7 @@ from . import resampling, validate
 from .conformal import localization_radius, min_samples
 from .errors import InvalidParameterError, NonFiniteError, require_finite
 from .problem import ReachAvoidProblem, em_step
+from .spec import declared_dz
 
 
 _DZ_CACHE: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
@@ -43,7 +44,7 @@ def measurement_dim(problem: ReachAvoidProblem) -> int:
         return _DZ_CACHE[problem]
     except (KeyError, TypeError, ValueError):
         pass
-    dz = getattr(problem, "dz", None)
+    dz = declared_dz(problem)
     if dz is None:
         x = problem.sample_initial(1, np.random.default_rng(0))
         dz = np.asarray(problem.measure(x, np.random.default_rng(0))).reshape(1, -1).shape[1]

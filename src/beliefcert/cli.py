@@ -266,6 +266,7 @@ def _list_one(name: str) -> int:
     from .control import registry
     from .errors import UnknownNameError
     from .problem import describe_parameters
+    from .spec import describe_declarations
 
     if name in problems.names():
         print(f"{name}: {problems.summaries()[name]}\nparameters (--set KEY=VALUE):")
@@ -273,6 +274,9 @@ def _list_one(name: str) -> int:
             shown = np.array2string(np.asarray(value), threshold=8, precision=4) \
                 if isinstance(value, np.ndarray) else repr(value)
             print(f"  {key:<16} = {shown:<24} {rule}")
+        print("declares (beliefcert.spec):")
+        for key, text in describe_declarations(problems.make(name)):
+            print(f"  {key:<16} {text}")
         return 0
     if name in registry.names():
         s = registry.spec(name)
@@ -623,7 +627,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--env", required=True, metavar="NAME|MODULE:FACTORY",
                    help="environment name, two-particle, or MODULE:FACTORY (a problem of your "
                         "own, as for simulate: importing MODULE runs its code; trains with the "
-                        "default TrainConfig unless its name has a config); not with --seeds")
+                        "config its train_config() declares, else the default TrainConfig); "
+                        "not with --seeds")
     p.add_argument("--steps", type=int, default=None, help="environment steps (default: the shipped model's)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--out", default=None, help="checkpoint path (default models/<env>.pt)")

@@ -266,13 +266,13 @@ def problem_class(problem) -> str:
 
 def check_problem_object(env) -> None:
     """Refuse what is neither a name nor an object of the `ReachAvoidProblem` protocol."""
-    from .problem import ReachAvoidProblem, protocol_members
+    from .problem import ReachAvoidProblem, missing_members
 
     if isinstance(env, str):
         return
     if env is None or isinstance(env, (bytes, int, float, dict, list, tuple)) \
             or not isinstance(env, ReachAvoidProblem):
-        missing = [m for m in protocol_members() if not hasattr(env, m)]
+        missing = missing_members(env)
         raise InvalidParameterError(
             f"env must be an environment name (a string; see `beliefcert list`) or a problem "
             f"object (beliefcert.problem.ReachAvoidProblem), got {env!r}"

@@ -13,6 +13,7 @@ import numpy as np
 
 from .errors import InvalidParameterError
 from .io import ANIMATION_FORMATS, atomic_path, check_output_path, plot_formats
+from .spec import Block, Curve1D, Marker, map_decorations
 
 
 def _plt():
@@ -43,13 +44,28 @@ def draw_map(ax, problem) -> None:
                 colors=["#2ca02c"], alpha=0.45)
     ax.contour(XX, YY, problem.barrier(P).reshape(XX.shape), levels=[0.0], colors="#dc214d",
                linestyles="--", linewidths=0.8)
-    if hasattr(problem, "notch_x"):
-        ax.add_patch(_rect(problem.notch_x, 0.0, problem.width - problem.notch_x, problem.notch_y))
-    if hasattr(problem, "antenna_x"):
-        ax.plot(problem.antenna_x, problem.antenna_y, "x", color="#dc214d", ms=10, mew=2)
+    for d in map_decorations(problem):
+        if isinstance(d, Block):
+            ax.add_patch(_rect(d.x, d.y, d.w, d.h))
+        elif isinstance(d, Marker):
+            ax.plot(d.x, d.y, "x", color=d.color, ms=10, mew=2)
     ax.set_xlim(*problem.bounds[0])
     ax.set_ylim(*problem.bounds[1])
     ax.set_aspect("equal")
+
+
+def _decoration_handles(problem) -> list:
+    """Legend entries of the problem's 2-D map decorations (`beliefcert.spec`)."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    out = []
+    for d in map_decorations(problem):
+        if isinstance(d, Block):
+            out.append(Patch(color="0.3", label=d.label))
+        elif isinstance(d, Marker):
+            out.append(Line2D([], [], color=d.color, marker="x", ls="", mew=2, label=d.label))
+    return out
 
 
 def _rect(x, y, w, h):
@@ -307,8 +323,7 @@ def plot_panels(problem, records: list, path: str, *, title: str = "", ncols: in
         ax.axis("off")
     handles, _ = axes.ravel()[0].get_legend_handles_labels()
     from matplotlib.lines import Line2D
-    handles += _map_legend_handles() + [
-        Line2D([], [], color="#dc214d", marker="x", ls="", label="antenna" if hasattr(problem, "antenna_x") else ""),
+    handles += _map_legend_handles() + _decoration_handles(problem) + [
         Line2D([], [], color=_OUTCOME_COLOURS["success"], label="true path: success"),
         Line2D([], [], color=_OUTCOME_COLOURS["unsafe"], label="true path: entered S_a"),
         Line2D([], [], color=_OUTCOME_COLOURS["timeout"], label="true path: safe, not reached")]
@@ -341,25 +356,19 @@ def plot_envs(items: list, path: str, *, title: str = "") -> None:
             ax.set_xlabel("x [m]")
             ax.set_ylabel("particle density [1/m]")
             handles, _ = ax.get_legend_handles_labels()
-            if hasattr(p, "obs_std"):           # Lightdark: where the light is
-                a2 = ax.twinx()
-                (line,) = a2.plot(xs[:, 0], p.obs_std(xs), color="#ff7f0e", lw=1.2,
-                                  label="measurement noise std sigma(x)")
-                a2.set_ylabel("sigma(x) [m]", color="#ff7f0e")
-                handles.append(line)
+            for d in map_decorations(p):        # e.g. Lightdark: where the light is
+                if isinstance(d, Curve1D):
+                    a2 = ax.twinx()
+                    (line,) = a2.plot(xs[:, 0], d.fn(xs), color=d.color, lw=1.2, label=d.label)
+                    a2.set_ylabel(d.ylabel, color=d.color)
+                    handles.append(line)
             ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.17), ncol=2, fontsize=7)
         else:
             draw_map(ax, p)
             _particles(ax, P, "#0064de", "initial belief (particles)", s=2)
             ax.plot(*x[:2], "ko", ms=5, label="true initial state")
             handles, _ = ax.get_legend_handles_labels()
-            from matplotlib.lines import Line2D
-            extra = _map_legend_handles()
-            if hasattr(p, "antenna_x"):
-                extra.append(Line2D([], [], color="#dc214d", marker="x", ls="", mew=2, label="antenna"))
-            if hasattr(p, "notch_x"):
-                from matplotlib.patches import Patch
-                extra.append(Patch(color="0.3", label="solid notch (wall)"))
+            extra = _map_legend_handles() + _decoration_handles(p)
             ax.legend(handles=handles + extra, loc="upper center", bbox_to_anchor=(0.5, -0.17), ncol=2,
                       fontsize=7)
             ax.set_xlabel("x [m]")

@@ -50,9 +50,10 @@ on the workspace's faces, at four inputs and two step sizes):
   problem's ``barrier`` / ``barrier_grad`` against the tree, also next to ``h = 0`` and next
   to every smooth min / max switch of the tree (`beliefcert.geometry.critical_points`).
 
-Environment-specific fields (`ENVIRONMENT_SPECIFIC`) are read only by tools written for the
-shipped environments (the planners' compiled Lightdark / Antenna models, plot decorations drawn
-where present); they are not part of the contract.
+Everything else per environment (training config, planner settings and compiled planner
+kernels, plot decorations) is declared by the problem too, through the optional members of
+`beliefcert.spec`, the one module that resolves them; no tool reads an environment's own
+fields (``light``, ``antenna_x``, ...) or branches on its name.
 
 `check_problem` also tests the barrier's over-approximation densely next to the boundary of
 the true avoid set (bisection on ``in_unsafe`` along safe-unsafe segments, then probe points
@@ -198,6 +199,23 @@ FAST_PATHS: dict[str, type] = {
     "barrier_geometry": BarrierGeometry,
 }
 
+def fast_path(problem, name: str):
+    """The problem's optional fast path ``name`` (a key of `FAST_PATHS`) as a bound callable,
+    or None where it declares none; the one place the library looks for one.  A declared
+    member that is not callable raises `ProblemDefinitionError` (``barrier_all = None``
+    counts as not declared)."""
+    if name not in FAST_PATHS:
+        raise InvalidParameterError(f"unknown fast path {name!r}; the fast paths are {list(FAST_PATHS)}")
+    fn = getattr(problem, name, None)
+    if fn is None:
+        return None
+    if not callable(fn):
+        raise ProblemDefinitionError(
+            f"{getattr(problem, 'name', type(problem).__name__)}: {name} must be a method "
+            f"({FAST_PATHS[name].__name__}), got {fn!r}")
+    return fn
+
+
 #: optional tuning attributes the library reads with a default: name -> (default, meaning)
 OPTIONAL_ATTRIBUTES: dict[str, tuple[Any, str]] = {
     "cbf_gamma": (10.0, "BCBF class-K function alpha_3(h) = cbf_gamma h: a number > 0 (at most "
@@ -211,14 +229,10 @@ OPTIONAL_ATTRIBUTES: dict[str, tuple[Any, str]] = {
                  "sample (the check requires the two to agree)"),
 }
 
-#: environment-specific fields some tools read only on the environments they were written for
-#: (not part of the contract): the planners' compiled Lightdark / Antenna models
-#: (process_noise, light, noise_floor, goal_radius, speed, antenna_x, antenna_y, wall_x,
-#: corridor_half, goal_x, goal_y, selected by name) and the plot decorations drawn where
-#: present (notch_x, notch_y, width; antenna_x, antenna_y)
-ENVIRONMENT_SPECIFIC = ("process_noise", "light", "noise_floor", "goal_radius", "speed",
-                        "antenna_x", "antenna_y", "wall_x", "corridor_half", "goal_x", "goal_y",
-                        "notch_x", "notch_y", "width")
+def missing_members(obj, proto: type | None = None) -> list[str]:
+    """The members of `protocol_members` (of ``proto``, default `ReachAvoidProblem`) that
+    ``obj`` lacks, in declaration order."""
+    return [m for m in protocol_members(proto or ReachAvoidProblem) if not hasattr(obj, m)]
 
 
 def protocol_members(proto: type = ReachAvoidProblem) -> list[str]:
@@ -258,7 +272,7 @@ def em_step(problem: ReachAvoidProblem, X: np.ndarray, u: np.ndarray, dt: float,
     space platform does, since 8000 particles at 50 Hz is its operating point.
     """
     sig = problem.sigma
-    fused = getattr(problem, "fused_step", None)
+    fused = fast_path(problem, "fused_step")
     if fused is not None:
         return fused(X, u, dt, rng.standard_normal((X.shape[0], sig.shape[1])))
     return generic_step(problem, X, u, dt, rng.standard_normal((X.shape[0], sig.shape[1])))
@@ -736,25 +750,18 @@ def _check_reference(problem, fail) -> None:
 
 
 def _check_optional_attributes(problem, fail, dz_measured: int) -> None:
-    """The optional tuning attributes of `OPTIONAL_ATTRIBUTES`, where present, are valid."""
-    if hasattr(problem, "cbf_gamma"):
-        gamma = problem.cbf_gamma
-        if not callable(gamma):
-            ok = isinstance(gamma, (int, float, np.integer, np.floating)) and not isinstance(gamma, bool)
-            if not ok or not (0.0 < float(gamma) <= 1e12):
-                fail(f"cbf_gamma must be a number in (0, 1e12] or a callable alpha_3(h), got {gamma!r}")
-    if hasattr(problem, "ig_hysteresis"):
-        v = problem.ig_hysteresis
+    """The optional declarations (`OPTIONAL_ATTRIBUTES`, `beliefcert.spec`: tuning fields,
+    training config, plot decorations, planner settings), where present, are valid: each is
+    resolved the way the library resolves it, so the check and the use cannot disagree."""
+    from . import spec
+    from .planners.settings import planner_settings
+
+    for what in (spec.cbf_gamma, spec.relocalization_margin, spec.bclf_model, spec.train_config,
+                 spec.map_decorations, planner_settings):
         try:
-            f = float(v)
-        except (TypeError, ValueError):
-            f = math.nan
-        if isinstance(v, bool) or not (f >= 0.0):
-            fail(f"ig_hysteresis must be a number >= 0 (inf: never relocalise), got {v!r}")
-    if getattr(problem, "bclf_model", None) is not None:
-        v = problem.bclf_model
-        if not isinstance(v, str) or not _NAME_RE.fullmatch(v):
-            fail(f"bclf_model must be a checkpoint name [A-Za-z0-9_.+-] or None, got {v!r}")
+            what(problem)
+        except (ProblemDefinitionError, InvalidParameterError) as e:
+            fail(str(e).split(": ", 1)[-1] if str(e).startswith(f"{problem.name}: ") else str(e))
     if getattr(problem, "dz", None) is not None:
         v = problem.dz
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or int(v) != dz_measured:
@@ -763,13 +770,15 @@ def _check_optional_attributes(problem, fail, dz_measured: int) -> None:
 
 def _check_fast_paths(problem, fail, X: np.ndarray, rng: np.random.Generator) -> None:
     """Every optional fast path the problem has agrees with the generic path on ``X``."""
+    declared = {}
     for attr in FAST_PATHS:
-        if hasattr(problem, attr) and getattr(problem, attr) is not None \
-                and not callable(getattr(problem, attr)):
-            fail(f"{attr} must be a method ({FAST_PATHS[attr].__name__}), got {getattr(problem, attr)!r}")
+        try:
+            declared[attr] = fast_path(problem, attr) is not None
+        except ProblemDefinitionError as e:
+            fail(str(e).split(": ", 1)[-1])
     n = problem.n
     N = X.shape[0]
-    if callable(getattr(problem, "fused_step", None)):
+    if declared["fused_step"]:
         lo, hi = problem.bounds[:, 0], problem.bounds[:, 1]
         # the states plus copies pushed onto a face of the workspace box, where walls act
         F = X.copy()
@@ -790,9 +799,9 @@ def _check_fast_paths(problem, fail, X: np.ndarray, rng: np.random.Generator) ->
                          f"u = {u.tolist()}, dt = {dt:g})")
     h = problem.barrier(X)
     dh = problem.barrier_grad(X)
-    needs_hess = any(callable(getattr(problem, a, None)) for a in ("barrier_all", "barrier_with_trace"))
+    needs_hess = declared["barrier_all"] or declared["barrier_with_trace"]
     d2h = problem.barrier_hess(X) if needs_hess else None
-    if callable(getattr(problem, "barrier_all", None)):
+    if declared["barrier_all"]:
         out = problem.barrier_all(X)
         if not isinstance(out, tuple) and not hasattr(out, "__iter__"):
             fail("barrier_all must return (h, grad, hess)")
@@ -804,7 +813,7 @@ def _check_fast_paths(problem, fail, X: np.ndarray, rng: np.random.Generator) ->
             if not ok:
                 fail(f"barrier_all's {what} disagrees with barrier / barrier_grad / barrier_hess "
                      f"(relative error {worst:.3g} > {FAST_TOL:g} at x = {X[i].tolist() if i >= 0 else '?'})")
-    if callable(getattr(problem, "barrier_with_trace", None)):
+    if declared["barrier_with_trace"]:
         out = tuple(problem.barrier_with_trace(X))
         if len(out) != 3:
             fail(f"barrier_with_trace must return (h, grad, trace), got {len(out)} entries")
@@ -823,7 +832,7 @@ def _check_geometry(problem, fail, X: np.ndarray, rng: np.random.Generator, n_pa
     (value, gradient, tr(sigma sigma^T hess), Hessian), and the problem's ``barrier`` and
     ``barrier_grad`` are that tree, on ``X`` plus `geometry.critical_points` (next to h = 0 and
     to every smooth min / max switch, displaced by 1e-1 .. 1e-9 of the workspace)."""
-    fn = getattr(problem, "barrier_geometry", None)
+    fn = fast_path(problem, "barrier_geometry")
     if fn is None:
         return
     from . import geometry as geo

@@ -67,7 +67,9 @@ import numba
 import numpy as np
 
 from ..conformal import conformal_rank
+from .. import spec
 from ..errors import InvalidParameterError, NonFiniteError
+from ..problem import fast_path
 from .qp import solve_safety_qp
 from .options import MAX_GAMMA, MAX_INTERVALS, RefBCBFOptions  # noqa: F401  (re-exported)
 from .types import ControlStack, SafeAction
@@ -76,7 +78,7 @@ __all__ = ["BeliefCBF", "FilterConstraints", "linear_alpha", "make_ref_bcbf", "m
            "rcbf_rows"]
 
 #: default slope of the class-kappa function alpha_3(h) = gamma h of Def. RCBF
-DEFAULT_GAMMA = 10.0
+DEFAULT_GAMMA = spec.DEFAULT_GAMMA
 # MAX_GAMMA (largest accepted gamma) and MAX_INTERVALS (largest M of a mission risk) are
 # declared with the options in `beliefcert.control.options`
 
@@ -133,8 +135,9 @@ class linear_alpha:
 
 
 def _problem_alpha(problem, alpha):
-    """``alpha`` as given, or the problem's ``cbf_gamma`` (else `DEFAULT_GAMMA`) when None."""
-    return getattr(problem, "cbf_gamma", DEFAULT_GAMMA) if alpha is None else alpha
+    """``alpha`` as given, or the problem's ``cbf_gamma`` (else `DEFAULT_GAMMA`) when None
+    (`beliefcert.spec.cbf_gamma`)."""
+    return spec.cbf_gamma(problem, alpha)
 
 
 def _as_alpha(alpha) -> Callable[[np.ndarray], np.ndarray]:
@@ -251,11 +254,11 @@ class _Dynamics:
         G_nz = tuple((int(j), int(c), e) for e, (j, c) in enumerate(zip(Gj, Gc)))
         sig_nz = tuple((int(j), int(c), e) for e, (j, c) in enumerate(zip(sj, sc)))
         S_nz = tuple((int(a), int(b), e) for e, (a, b) in enumerate(zip(Sa, Sb)))
-        self.has_trace = callable(getattr(problem, "barrier_with_trace", None))
+        self.has_trace = fast_path(problem, "barrier_with_trace") is not None
         #: the compiled kernel of a declared geometry tree (`beliefcert.geometry_kernel`), used
         #: where the problem has no barrier_with_trace of its own (read once per filter)
         self.geometry = None
-        if not self.has_trace and callable(getattr(problem, "barrier_geometry", None)):
+        if not self.has_trace and fast_path(problem, "barrier_geometry") is not None:
             from ..geometry_kernel import compiled_for
 
             self.geometry = compiled_for(problem)
@@ -263,7 +266,7 @@ class _Dynamics:
         key = (n, m, G_nz, sig_nz, S_nz, self.var_g, self.linear, self.has_trace)
         self.kernel = _compiled_kernel(key, _kernel_source(n, m, G_nz, sig_nz, S_nz,
                                                            self.var_g, self.linear, self.has_trace))
-        self.has_field = callable(getattr(problem, "barrier_all", None))
+        self.has_field = fast_path(problem, "barrier_all") is not None
 
     def field(self, X):
         """(h, grad h, hess h) of the problem's barrier, in one pass where it has one.

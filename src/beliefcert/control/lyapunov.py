@@ -43,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import spec
 from ..errors import CheckpointError, InvalidParameterError
 from .options import CONDITIONS, SUBSETS, OursOptions, RefBCLFOptions, SCOptions  # noqa: F401
 from .types import ControlStack, Decision
@@ -399,8 +400,9 @@ def _load_cached(problem, model: str | None):
 
 
 def _hysteresis(problem, relocalize) -> float:
-    """The relocalisation margin: the option, else the problem's ``ig_hysteresis`` (else 0)."""
-    return float(getattr(problem, "ig_hysteresis", 0.0) if relocalize is None else relocalize)
+    """The relocalisation margin: the option, else the problem's ``ig_hysteresis`` (else 0;
+    `beliefcert.spec.relocalization_margin`)."""
+    return spec.relocalization_margin(problem, relocalize)
 
 
 def _bclf(problem, o) -> LearnedBCLF:

@@ -27,6 +27,7 @@ import numpy as np
 
 from ..errors import CheckpointError
 from ..io import atomic_path
+from ..spec import bclf_model
 
 FORMAT = "beliefcert-bclf"
 FORMAT_VERSION = 1
@@ -62,7 +63,7 @@ def default_model_dir() -> Path:
 def default_model_path(problem) -> Path:
     """``models/<stem>.pt`` with ``stem = problem.bclf_model`` if the problem names the BCLF it
     shares with another environment (e.g. a second task on the same dynamics), else its name."""
-    stem = getattr(problem, "bclf_model", None) or problem.name
+    stem = bclf_model(problem)
     return default_model_dir() / f"{stem}.pt"
 
 
@@ -270,7 +271,7 @@ def _meta_array(meta: dict, key: str, where: str) -> np.ndarray:
 
 def check_compatible(ck: BCLFCheckpoint, problem) -> None:
     """Raise `CheckpointError` unless the checkpoint was trained for this problem's BCLF."""
-    expected = getattr(problem, "bclf_model", None) or problem.name
+    expected = bclf_model(problem)
     where = f"checkpoint {ck.path!r}" if ck.path else "checkpoint"
     if ck.env != expected:
         raise CheckpointError(f"{where} was trained on {ck.env!r}, not {expected!r}")
@@ -281,13 +282,15 @@ def check_compatible(ck: BCLFCheckpoint, problem) -> None:
             f"uses {np.round(acts, 4).tolist()} (retrain after changing ig_actions)")
     # eps / delta_l define the BCLF's target set {R_eps <= 0}; the two periods define the belief
     # dynamics F(b, u) the Q-values are expectations over (older files lack them: not checked)
-    for key in ("eps", "delta_l", "meas_period", "ig_period"):
+    have = {"eps": problem.eps, "delta_l": problem.delta_l, "meas_period": problem.meas_period,
+            "ig_period": problem.ig_period}
+    for key, value in have.items():
         trained = ck.meta.get(key)
-        if trained is not None and not math.isclose(float(trained), float(getattr(problem, key)),
+        if trained is not None and not math.isclose(float(trained), float(value),
                                                      rel_tol=1e-9, abs_tol=1e-12):
             raise CheckpointError(
                 f"{where} was trained for {key} = {trained:g} but {problem.name} has {key} = "
-                f"{getattr(problem, key):g}; its BCLF "
+                f"{float(value):g}; its BCLF "
                 + ("targets a different localisation set" if key in ("eps", "delta_l")
                    else "values a different belief dynamics")
                 + f" (retrain, or set the problem parameter {key}={trained:g})")

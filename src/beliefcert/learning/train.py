@@ -9,7 +9,8 @@ and on Ctrl-C), and exports the learned Q-network to a safe, versioned checkpoin
 (`checkpoint.py`).  The two-particle analysis trains through the same loop
 (``env="two-particle"``, an MLP without encoder).
 
-The per-environment settings are the named configs in `CONFIGS` (data, not branches).
+Each environment declares its own settings (``train_config()`` on the problem class,
+`beliefcert.spec`); nothing here looks an environment up by name.
 """
 from __future__ import annotations
 
@@ -60,25 +61,23 @@ class TrainConfig:
     guide_prob: float = 0.5             #: fraction of exploratory actions the guide takes
 
 
-#: Named training configs (Section "Simulation Setup": Q head 3x256, 3x128 for Lightdark).
-CONFIGS: dict[str, TrainConfig] = {
-    "lightdark": TrainConfig(head_hidden=(128, 128, 128), steps=120_000),
-    # long-horizon problems (episodes rarely terminate early): 3-step returns and more frequent
-    # target syncs propagate values ~5x faster per step (1-step targets with a 1000-step sync
-    # contract the value error by only gamma = 0.99 per sync; antenna v1 did not learn in 60k)
-    # Antenna: random exploration localises in ~10 % of the episodes and three unguided runs
-    # (5 Hz) learnt nothing; half of the exploratory actions follow the range-descent guide
-    "antenna": TrainConfig(steps=120_000, n_steps=3, target_update_interval=500,
-                           exploration_fraction=0.15, guide="range-descent"),
-    "bumper": TrainConfig(steps=120_000, n_steps=3, target_update_interval=500,
-                          exploration_fraction=0.15),
-    "space": TrainConfig(steps=100_000, buffer_size=50_000, eval_every=20_000, eval_episodes=4,
-                         n_steps=3, target_update_interval=500, exploration_fraction=0.15,
-                         max_episode_steps=300),
-    "two-particle": TrainConfig(steps=150_000, buffer_size=100_000, learning_starts=1_000,
-                                eval_every=10_000, eval_episodes=50, exploration_fraction=0.2,
-                                learning_rate=5e-4, checkpoint_every=0),   # replay: 1.6 MB
-}
+#: the two-particle system's training config (it is not a problem, so it declares none);
+#: every environment declares its own (``train_config()``, `beliefcert.spec.train_config`)
+TWO_PARTICLE_CONFIG = TrainConfig(steps=150_000, buffer_size=100_000, learning_starts=1_000,
+                                  eval_every=10_000, eval_episodes=50, exploration_fraction=0.2,
+                                  learning_rate=5e-4, checkpoint_every=0)   # replay: 1.6 MB
+
+
+def default_config(env, env_overrides: dict | None = None) -> TrainConfig:
+    """The training config of ``env`` (a name or a problem object): what the problem declares
+    (``train_config()``, `beliefcert.spec.train_config`; else ``TrainConfig()``), or
+    `TWO_PARTICLE_CONFIG` for ``"two-particle"``."""
+    if isinstance(env, str) and env == "two-particle":
+        return TWO_PARTICLE_CONFIG
+    from ..evaluate import make_problem
+    from ..spec import train_config
+
+    return train_config(make_problem(env, env_overrides))
 
 
 @dataclass
@@ -221,8 +220,9 @@ def train(env, steps: int | None = None, seed: int = 0, out: str | os.PathLike |
 
     ``env``: a registered name, ``"two-particle"``, or a problem object (any
     `ReachAvoidProblem`, e.g. a user's own dataclass; the checkpoint and the default paths use
-    its ``name``).  ``config`` defaults to ``CONFIGS[name]`` where the problem's name has one
-    (so ``bc.make("antenna")`` trains with the antenna config), else `TrainConfig()`; keyword ``overrides`` replace
+    its ``name``).  ``config`` defaults to what the problem declares (``train_config()``,
+    `default_config`; so ``bc.make("antenna")`` trains with the antenna config), else
+    `TrainConfig()`; keyword ``overrides`` replace
     its fields (e.g. ``eval_every=0``); ``env_overrides`` are problem parameters (as
     ``beliefcert.make(env, **env_overrides)``; eps and delta_l are recorded in the checkpoint
     and checked when it is loaded).  Progress lines go to ``log`` (default print) when
@@ -252,7 +252,15 @@ def train(env, steps: int | None = None, seed: int = 0, out: str | os.PathLike |
     if not isinstance(env, str):
         make_problem(env, env_overrides)           # a bad override fails here, before the work
     name = problem_name(env)
-    base = config or CONFIGS.get(name, TrainConfig())
+    try:
+        base = config or default_config(env, env_overrides)
+    except InvalidParameterError:
+        if not resume:
+            raise
+        # a resumed run uses its recorded config, and its checks (another environment, other
+        # overrides) say more than this problem's; a fresh run builds the problem again in
+        # _train and raises the same error there
+        base = TrainConfig()
     if steps is not None:
         overrides["steps"] = V.count("steps", steps)
     bad = set(overrides) - set(TrainConfig.__dataclass_fields__)

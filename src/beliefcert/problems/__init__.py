@@ -1,22 +1,41 @@
-"""Registry of the paper's environments: `make(name, **overrides)` and `names()`."""
+"""Registry of the environments: `make(name, **overrides)`, `names()`, `register(spec)`.
+
+Each shipped environment is one module here holding its problem class (physics, sensor, sets,
+tuning fields, reference gains and its declarations: training config, planner settings and
+kernel, plot decorations, fast paths) and its registry entry ``SPEC``
+(`beliefcert.spec.EnvSpec`).  Registering a spec is the one step that adds an environment's
+name; see `beliefcert.spec` for where each per-environment setting is declared.
+"""
 from __future__ import annotations
 
 from typing import Callable
 
-from ..errors import UnknownNameError
-from ..problem import ReachAvoidProblem, with_overrides
+from ..errors import InvalidParameterError, UnknownNameError
+from ..problem import ReachAvoidProblem
+from ..spec import EnvSpec
+from . import antenna, bumper, lightdark, space, toy1d
 from .antenna import Antenna
 from .bumper import Bumper
 from .lightdark import Lightdark
 from .space import SpacePlatform
 from .toy1d import Toy1D
 
-_REGISTRY: dict[str, tuple[Callable[[], ReachAvoidProblem], str]] = {}
+_REGISTRY: dict[str, EnvSpec] = {}
 
 
-def register(name: str, factory: Callable[[], ReachAvoidProblem], summary: str) -> None:
-    """Register an environment factory under a name (later registrations replace earlier)."""
-    _REGISTRY[name] = (factory, summary)
+def register(spec: EnvSpec | str, factory: Callable[[], ReachAvoidProblem] | None = None,
+             summary: str = "") -> EnvSpec:
+    """Register an environment: ``register(SPEC)`` with an `EnvSpec`, or the short form
+    ``register(name, factory, summary)``.  A later registration of a name replaces the
+    earlier one.  Returns the spec."""
+    if isinstance(spec, str):
+        spec = EnvSpec(spec, factory, summary)
+    elif factory is not None:
+        raise InvalidParameterError("register(spec) takes an EnvSpec alone, or (name, factory, summary)")
+    if not isinstance(spec, EnvSpec):
+        raise InvalidParameterError(f"register needs an EnvSpec or a name, got {spec!r}")
+    _REGISTRY[spec.name] = spec
+    return spec
 
 
 def names() -> list[str]:
@@ -24,7 +43,14 @@ def names() -> list[str]:
 
 
 def summaries() -> dict[str, str]:
-    return {k: v[1] for k, v in sorted(_REGISTRY.items())}
+    return {k: v.summary for k, v in sorted(_REGISTRY.items())}
+
+
+def spec(name: str) -> EnvSpec:
+    """The registered `EnvSpec` of ``name`` (`UnknownNameError` listing the names otherwise)."""
+    if name not in _REGISTRY:
+        raise UnknownNameError("environment", name, names())
+    return _REGISTRY[name]
 
 
 def make(name: str, /, **overrides) -> ReachAvoidProblem:
@@ -34,18 +60,12 @@ def make(name: str, /, **overrides) -> ReachAvoidProblem:
     (which refuses it with `InvalidParameterError`) instead of a ``TypeError``.  The valid
     values of every field are declared with it (`beliefcert.problem.Param`; see
     `parameter_table`)."""
-    if name not in _REGISTRY:
-        raise UnknownNameError("environment", name, names())
-    return with_overrides(_REGISTRY[name][0](), **overrides)
+    return spec(name).make(**overrides)
 
 
-register("toy1d", Toy1D, "Example 1: 1-D robot, binary sensing region |x| <= 0.1 (Fig. UQ)")
-register("lightdark", Lightdark, "Constrained Lightdark: 1-D, noise grows away from x = 10, unsafe x >= 10")
-register("antenna", Antenna, "Constrained Antenna: 2-D, range to an antenna, wall with a corridor")
-register("bumper", Bumper, "Constrained Bumper: 2-D room, binary bump sensor (1% wrong), avoid disc")
-register("space", SpacePlatform, "Space platform, narrow-corridor repair station (Fig. SpaceExperiment)")
-register("space-goal", lambda: SpacePlatform(name="space-goal", scenario="goal_avoid"),
-         "Space platform, goal and avoid region (Fig. FirstPage)")
+for _module in (toy1d, lightdark, antenna, bumper, space):
+    register(_module.SPEC)
+register(space.GOAL_SPEC)
 
-__all__ = ["make", "names", "register", "summaries", "Antenna", "Bumper", "Lightdark",
-           "SpacePlatform", "Toy1D"]
+__all__ = ["make", "names", "register", "spec", "summaries", "EnvSpec", "Antenna", "Bumper",
+           "Lightdark", "SpacePlatform", "Toy1D"]

@@ -47,6 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import geometry as geo
+from ..spec import EnvSpec
 from ..problem import (array_param, derived, finish_parameters, fixed, identity, init_parameters,
                        int_param, nonnegative, positive, probability, real_param, require)
 from ._common import arr, const, eight_directions, gaussian_loglik, uniform_box
@@ -162,6 +163,24 @@ class Antenna(geo.GeometricBarrier):
     def initial_state(self, rng):
         return self.sample_initial(1, rng)[0]
 
+    # ------------------------------------------------------------------ declarations (beliefcert.spec)
+    def train_config(self):
+        """BCLF training: a long-horizon problem (episodes rarely terminate early), so 3-step
+        returns and more frequent target syncs propagate values ~5x faster per step (1-step
+        targets with a 1000-step sync contract the value error by only gamma = 0.99 per sync;
+        antenna v1 did not learn in 60k steps); random exploration localises in ~10 % of the
+        episodes and three unguided runs (5 Hz) learnt nothing, so half of the exploratory
+        actions follow the range-descent guide (`beliefcert.learning.guides`)."""
+        from ..learning.train import TrainConfig
+
+        return TrainConfig(steps=120_000, n_steps=3, target_update_interval=500,
+                           exploration_fraction=0.15, guide="range-descent")
+
+    def map_decorations(self):
+        from ..spec import Marker
+
+        return (Marker(float(self.antenna_x), float(self.antenna_y), "antenna"),)
+
     # ------------------------------------------------------------------ MCTS baselines
     def planner_settings(self):
         """The paper's MCTS comparison (Jamgochian et al.'s Antenna; `beliefcert.planners`):
@@ -190,3 +209,8 @@ class Antenna(geo.GeometricBarrier):
             float(self.antenna_x), float(self.antenna_y), float(self.noise_floor),
             float(self.wall_x), float(self.corridor_half), float(self.goal_x),
             float(self.goal_y), float(self.goal_radius)))
+
+
+#: the registry entry (`beliefcert.spec.EnvSpec`; registered in `beliefcert.problems`)
+SPEC = EnvSpec("antenna", Antenna,
+               "Constrained Antenna: 2-D, range to an antenna, wall with a corridor")

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import geometry as geo
+from ..spec import EnvSpec
 from ..problem import (derived, finish_parameters, fixed, identity, init_parameters,
                        int_param, nonnegative, positive, probability, real_param, require)
 from ._common import arr, binary_loglik, const, eight_directions, uniform_box
@@ -178,5 +179,24 @@ class Bumper(geo.GeometricBarrier):
     def sample_initial(self, N, rng):
         return uniform_box(N, [self.init_x0, self.init_y0], [self.init_x1, self.init_y1], rng)
 
+    # ------------------------------------------------------------------ declarations (beliefcert.spec)
+    def train_config(self):
+        """BCLF training: long horizon, so 3-step returns and 500-step target syncs (as Antenna)."""
+        from ..learning.train import TrainConfig
+
+        return TrainConfig(steps=120_000, n_steps=3, target_update_interval=500,
+                           exploration_fraction=0.15)
+
+    def map_decorations(self):
+        from ..spec import Block
+
+        return (Block(float(self.notch_x), 0.0, float(self.width - self.notch_x),
+                      float(self.notch_y), "solid notch (wall)"),)
+
     def initial_state(self, rng):
         return self.sample_initial(1, rng)[0]
+
+
+#: the registry entry (`beliefcert.spec.EnvSpec`; registered in `beliefcert.problems`)
+SPEC = EnvSpec("bumper", Bumper,
+               "Constrained Bumper: 2-D room, binary bump sensor (1% wrong), avoid disc")

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import geometry as geo
+from ..spec import EnvSpec
 from ..problem import (array_param, derived, finish_parameters, fixed, identity, init_parameters,
                        int_param, nonnegative, positive, probability, real_param, require)
 from ._common import arr, const, gaussian_loglik, uniform_box
@@ -120,6 +121,19 @@ class Lightdark(geo.GeometricBarrier):
     def initial_state(self, rng):
         return self.sample_initial(1, rng)[0]
 
+    # ------------------------------------------------------------------ declarations (beliefcert.spec)
+    def train_config(self):
+        """BCLF training (Section "Simulation Setup": a 3 x 128 Q head for Lightdark)."""
+        from ..learning.train import TrainConfig
+
+        return TrainConfig(head_hidden=(128, 128, 128), steps=120_000)
+
+    def map_decorations(self):
+        """The measurement noise std sigma(x) over the line (where the light is)."""
+        from ..spec import Curve1D
+
+        return (Curve1D(self.obs_std, "measurement noise std sigma(x)", "sigma(x) [m]"),)
+
     # ------------------------------------------------------------------ MCTS baselines
     def planner_settings(self):
         """The paper's MCTS comparison (Jamgochian et al.'s Lightdark; `beliefcert.planners`):
@@ -140,3 +154,8 @@ class Lightdark(geo.GeometricBarrier):
 
         return PlannerKernel(KIND_LIGHTDARK, float(self.process_noise),
                              (float(self.light), float(self.noise_floor), float(self.goal_radius)))
+
+
+#: the registry entry (`beliefcert.spec.EnvSpec`; registered in `beliefcert.problems`)
+SPEC = EnvSpec("lightdark", Lightdark,
+               "Constrained Lightdark: 1-D, noise grows away from x = 10, unsafe x >= 10")

@@ -43,6 +43,7 @@ import numpy as np
 
 from .. import geometry as geo
 from .. import geometry_kernel as _geometry_kernel
+from ..spec import EnvSpec
 from ..problem import (derived, finish_parameters, fixed, identity, init_parameters, int_param,
                        nonnegative, positive, probability, require, text_param)
 from ._common import arr, binary_loglik, const, eight_directions, gaussian_loglik, uniform_box
@@ -450,6 +451,16 @@ class SpacePlatform:
         return self.goal_margin(X) > 0
 
     # -------------------------------------------------------------- initial belief
+    def train_config(self):
+        """BCLF training (`beliefcert.spec`): both scenarios share one BCLF (``bclf_model``),
+        so both train with these settings; a smaller replay memory (8000-dimensional
+        observations), 300-step episodes, sparse evaluations."""
+        from ..learning.train import TrainConfig
+
+        return TrainConfig(steps=100_000, buffer_size=50_000, eval_every=20_000, eval_episodes=4,
+                           n_steps=3, target_update_interval=500, exploration_fraction=0.15,
+                           max_episode_steps=300)
+
     def sample_initial(self, N, rng):
         x0, x1, y0, y1 = _SCENARIOS[self.scenario]["init"]
         P = uniform_box(N, [x0, y0], [x1, y1], rng)
@@ -458,3 +469,10 @@ class SpacePlatform:
 
     def initial_state(self, rng):
         return self.sample_initial(1, rng)[0]
+
+
+#: the registry entries (`beliefcert.spec.EnvSpec`; registered in `beliefcert.problems`)
+SPEC = EnvSpec("space", SpacePlatform,
+               "Space platform, narrow-corridor repair station (Fig. SpaceExperiment)")
+GOAL_SPEC = EnvSpec("space-goal", lambda: SpacePlatform(name="space-goal", scenario="goal_avoid"),
+                    "Space platform, goal and avoid region (Fig. FirstPage)")

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import geometry as geo
+from ..spec import EnvSpec
 from ..problem import (array_param, derived, finish_parameters, fixed, identity, init_parameters,
                        int_param, nonnegative, positive, probability, real_param, require)
 from ._common import arr, const, uniform_box
@@ -122,3 +123,7 @@ class Toy1D(geo.GeometricBarrier):
         if math.isnan(self.x0_true):
             return self.sample_initial(1, rng)[0]
         return np.array([self.x0_true])
+
+
+#: the registry entry (`beliefcert.spec.EnvSpec`; registered in `beliefcert.problems`)
+SPEC = EnvSpec("toy1d", Toy1D, "Example 1: 1-D robot, binary sensing region |x| <= 0.1 (Fig. UQ)")
