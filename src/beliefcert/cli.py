@@ -44,6 +44,7 @@ EPILOG = """examples:
   beliefcert simulate --env mypkg.world:make_world --controller ref+bcbf   (your own problem)
   beliefcert analyze two-particle --plot bclf.png
   beliefcert analyze decrease-test --env lightdark --json dec.json
+  beliefcert analyze admissibility --env bumper --bclf asymptotic --c 0.9999 --episodes 20
   beliefcert bench --only pf_step
 """
 
@@ -454,6 +455,10 @@ def _cmd_train_sweep(args, ex: dict) -> int:
 def cmd_analyze(args) -> int:
     if args.json is not None:
         check_output_path(args.json, what="--json")
+    if args.what == "admissibility":
+        return _analyze_admissibility(args)
+    if args.episodes is not None or args.controller is not None:
+        raise InvalidParameterError("--episodes and --controller are for 'analyze admissibility'")
     if args.what == "decrease-test":
         return _analyze_decrease(args)
     for flag in ("env", "beliefs", "mc", "subsets", "z", "bclf", "terminal"):
@@ -499,6 +504,36 @@ def _analyze_decrease(args) -> int:
                         z=DEFAULT_Z if args.z is None else args.z, progress=not args.quiet,
                         terminal_zero=args.terminal != "network",
                         json_path=args.json)
+    print(res.markdown())
+    if args.json:
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _analyze_admissibility(args) -> int:
+    """``analyze admissibility``: the Q gap of u_ref against the decrease condition's slack."""
+    from .learning.admissibility import admissibility_trace
+
+    if args.env is None:
+        raise InvalidParameterError("analyze admissibility needs --env NAME (e.g. bumper)")
+    for flag in ("plot", "samples", "beliefs", "mc", "subsets", "z", "terminal"):
+        if getattr(args, flag) is not None:
+            raise InvalidParameterError(f"--{flag} is not an option of 'analyze admissibility'")
+    controller = args.controller or "ours"
+    opts = {}
+    if controller != "sc":
+        opts["bclf"] = args.bclf or "finite"
+        if args.c is not None:
+            opts["c"] = args.c
+        if args.eta is not None:
+            opts["eta"] = args.eta
+    elif args.bclf or args.c is not None or args.eta is not None:
+        raise InvalidParameterError("sc has no decrease condition: --bclf, --c and --eta do not apply")
+    if args.model is not None:
+        opts["model"] = args.model
+    res = admissibility_trace(_env(args), controller, episodes=20 if args.episodes is None else args.episodes,
+                              seed=args.seed, options=opts, progress=not args.quiet,
+                              json_path=args.json)
     print(res.markdown())
     if args.json:
         print(f"wrote {args.json}")
@@ -655,13 +690,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("analyze", help="BCLF analyses: two-particle (Fig. BCLF, Table "
-                       "BCLFConditions) or decrease-test (prediction vs Monte Carlo)",
+                       "BCLFConditions), decrease-test (prediction vs Monte Carlo) or "
+                       "admissibility (room the decrease condition leaves u_ref)",
                        description="two-particle: the two-particle BCLF analysis (Section "
                                    "'Analysis of Theoretical Properties'). decrease-test: the "
                                    "BCLF's admissibility verdicts E W_b(F(b,u)) = (r - Q)/gamma "
-                                   "against a Monte Carlo estimate over closed-loop beliefs "
-                                   "(docs/bclf.md).")
-    p.add_argument("what", choices=("two-particle", "decrease-test"), help="the analysis to run")
+                                   "against a Monte Carlo estimate over closed-loop beliefs. "
+                                   "admissibility: at every IG decision of closed-loop episodes, "
+                                   "the Q gap of u_ref's nearest input against the largest gap "
+                                   "the decrease condition admits (docs/bclf.md).")
+    p.add_argument("what", choices=("two-particle", "decrease-test", "admissibility"),
+                   help="the analysis to run")
+    p.add_argument("--controller", default=None, choices=("ours", "ref+bclf", "sc"),
+                   help="admissibility: the BCLF controller (default ours)")
+    p.add_argument("--episodes", type=int, default=None,
+                   help="admissibility: closed-loop episodes (default 20)")
     p.add_argument("--env", default=None, metavar="NAME|MODULE:FACTORY",
                    help="decrease-test: the environment (its shipped BCLF unless --model)")
     p.add_argument("--model", default=None, help="checkpoint (default models/two-particle.pt, "
@@ -680,7 +723,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--z", type=_finite_float, default=None,
                    help="decrease-test: a pair is clear-cut when |MC - threshold| > z SE (default 3)")
     p.add_argument("--bclf", choices=("finite", "asymptotic"), default=None,
-                   help="decrease-test: the decrease condition (default finite)")
+                   help="decrease-test, admissibility: the decrease condition (default finite)")
     p.add_argument("--terminal", choices=("zero", "network"), default=None,
                    help="decrease-test: W_b of a next belief with R_eps <= 0 - zero (the "
                         "terminal target of training, default) or the network's value")
