@@ -68,6 +68,20 @@ def evaluate_lightdark_ref_100() -> dict:
             "workers": 2, "estimated_1_worker_s": t1, "reach": res.reach, "avoid": res.avoid}
 
 
+def evaluate_antenna_ours_100() -> dict:
+    """100 episodes of `ours` on Antenna with 2 workers (issue 11's table: goal 20 s), beside
+    20 episodes on 1 worker scaled to 100 (the ratio shows what the pool buys)."""
+    t0 = time.perf_counter()
+    res = evaluate("antenna", "ours", episodes=100, seed=0, workers=2)
+    t2 = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    evaluate("antenna", "ours", episodes=20, seed=0, workers=1)
+    t1 = (time.perf_counter() - t0) * 5
+    return {"name": "evaluate_antenna_ours_100", "median_s": t2, "repeats": 1, "goal_s": 20.0,
+            "workers": 2, "estimated_1_worker_s": t1, "ratio_1_vs_2_workers": t1 / t2,
+            "success": res.success, "avoid": res.avoid}
+
+
 def evaluate_lightdark_ref_100_ray() -> dict:
     """The same 100 episodes on the Ray executor (a local instance of 2 CPUs), as a ratio to
     the 2-worker process pool timed in the same run.  ``median_s`` excludes starting Ray
@@ -103,5 +117,6 @@ def evaluate_lightdark_ref_100_ray() -> dict:
 BENCHMARKS = {
     "pf_step_space_N8000": pf_step_space_N8000,
     "evaluate_lightdark_ref_100": evaluate_lightdark_ref_100,
+    "evaluate_antenna_ours_100": evaluate_antenna_ours_100,
     "evaluate_lightdark_ref_100_ray": evaluate_lightdark_ref_100_ray,
 }
