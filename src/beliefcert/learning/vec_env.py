@@ -1,0 +1,343 @@
+"""B belief MDPs stepped together: the batched BCLF training environment (a SB3 `VecEnv`).
+
+`BatchedBeliefEnv(problem, B)` holds B independent episodes of the belief MDP of `BeliefEnv`
+(Eq. discretebeliefdyn, reward ``-1 - R_eps(b)``, Eq. reward) and steps them together:
+
+* the B true states and the B x N particles are stacked into one array, so the problem's
+  vectorised motion (``drift`` / ``input_matrix`` / ``constrain``, or its compiled
+  ``fused_step``) is called **once per fine step for all beliefs** (``fused_step`` takes one
+  input: once per distinct input among the B beliefs);
+* at a measurement instant every measuring episode draws its own measurement of its own true
+  state and its likelihood over its own particles (``measure`` and ``log_likelihood`` take one
+  measurement each, so these are B calls; they are O(N) numpy), then the weights of all
+  beliefs are exponentiated together and **resampled in one compiled kernel** (systematic,
+  per belief, one uniform offset each) that also gathers the particles;
+* ``R_eps(b)`` (the conformal localisation radius minus eps, Lemma 1) is evaluated once per
+  IG decision per belief, with the library's own `conformal.localization_radius`.
+
+It works for any problem of the contract (`beliefcert.problem.ReachAvoidProblem`): nothing
+here reads a problem's name or a shipped class.
+
+**Same transitions as B single environments.**  Each sub-environment ``i`` keeps its own
+numpy Generator (``seed + i`` after ``seed(seed)``, SB3's convention, seeded as gymnasium
+seeds ``BeliefEnv``) and draws, in the order a single `BeliefEnv` does, its true state's and
+its particles' normals, its measurement noise, its resampling offset and its observation
+subset.  The stacked computation is row-wise, so the batched environment gives exactly (bit
+for bit) the observations, rewards, dones and infos of ``DummyVecEnv`` over B `BeliefEnv`
+with the same seeds, auto-resets included (``tests/test_vec_env.py`` checks this on shipped
+problems and on a problem defined in the test).
+
+VecEnv semantics (as SB3's ``DummyVecEnv``): ``step`` returns ``(obs, rewards, dones,
+infos)`` with float32 rewards; a finished episode (terminated in ``{R_eps <= 0}`` or truncated
+at the horizon) is reset at once, its last observation is in ``infos[i]["terminal_observation"]``
+and ``infos[i]["TimeLimit.truncated"]`` says whether it was cut by the time limit.
+"""
+from __future__ import annotations
+
+import math
+from copy import deepcopy
+
+import numba
+import numpy as np
+from gymnasium.utils import seeding
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+from ..conformal import localization_radius
+from ..errors import InvalidParameterError, NonFiniteError, require_finite
+from .. import validate
+from .belief_env import DEFAULT_OBS_PARTICLES, BeliefEnv, bclf_reward
+
+
+@numba.njit(cache=True, nogil=True)
+def _resample_batch(X, W, u0, active, out):
+    """Systematic resampling of every active belief ``b`` (rows of W (B, N), offset u0[b])
+    and the gather of its particles X[b] (N, n) into out[b]; the same arithmetic, per row, as
+    `beliefcert.resampling.systematic` (so the indices are identical)."""
+    B, N = W.shape
+    M = N
+    n = X.shape[2]
+    for b in range(B):
+        if not active[b]:
+            continue
+        total = 0.0
+        for i in range(N):
+            total += W[b, i]
+        step = total / M
+        pos = u0[b] * step
+        c = W[b, 0]
+        j = 0
+        for i in range(M):
+            while pos > c and j < N - 1:
+                j += 1
+                c += W[b, j]
+            for d in range(n):
+                out[b, i, d] = X[b, j, d]
+            pos += step
+
+
+class _ParticleView:
+    __slots__ = ("X",)
+
+    def __init__(self, X):
+        self.X = X
+
+
+class SubEnvView:
+    """What a guide (`learning.guides`) sees of sub-environment ``i``: the problem, the
+    belief's particles (``belief.X``), the action set and the decision period (never the true
+    state), as on a `BeliefEnv`."""
+
+    def __init__(self, venv: "BatchedBeliefEnv", i: int):
+        self.problem = venv.problem
+        self.actions = venv.actions
+        self.k_step = venv.k_step
+        self.n_particles = venv.n_particles
+        self.belief = _ParticleView(venv.X[i]) if venv.started else None
+
+
+class BatchedBeliefEnv(VecEnv):
+    """B episodes of the belief MDP of ``problem`` stepped together (see the module doc).
+
+    The arguments are those of `BeliefEnv` plus ``n_envs`` (B >= 1)."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, problem, n_envs: int, *, n_particles: int | None = None,
+                 obs_particles: int = DEFAULT_OBS_PARTICLES, max_steps: int | None = None):
+        B = validate.count("n_envs", n_envs, hi=4096)
+        probe = BeliefEnv(problem, n_particles=n_particles, obs_particles=obs_particles,
+                          max_steps=max_steps)          # checks the sizes, derives the rates
+        self.problem = problem
+        self.n_particles = N = probe.n_particles
+        self.obs_particles = probe.obs_particles
+        self.actions = probe.actions
+        self.k_step, self.k_meas, self.max_steps = probe.k_step, probe.k_meas, probe.max_steps
+        self.normalise = probe.normalise
+        self.render_mode = None
+        n = int(problem.n)
+        self.n, self.q = n, int(np.asarray(problem.sigma).shape[1])
+        self.dt = float(problem.dt)
+        super().__init__(B, probe.observation_space, probe.action_space)
+        self.rngs: list[np.random.Generator | None] = [None] * B
+        # the stacked state: rows [0, B) are the true states, rows B + i N ... the particles of i
+        self.S = np.zeros((B + B * N, n))
+        self.Z = np.empty((B + B * N, self.q))
+        self.k = np.zeros(B, dtype=np.int64)
+        self.fine = np.zeros(B, dtype=np.int64)
+        self.R = np.full(B, math.inf)
+        self.n_updates = np.zeros(B, dtype=np.int64)
+        self.n_recoveries = np.zeros(B, dtype=np.int64)
+        self.started = False
+        self._actions = np.zeros(B, dtype=np.int64)
+        self._fused = getattr(problem, "fused_step", None)
+        G = problem.G
+        self._effects = None if G is None else np.stack(
+            [np.asarray(G @ u, dtype=float) for u in self.actions])     # g u per action
+        self.buf_obs = np.zeros((B, *self.observation_space.shape), dtype=np.float32)
+        self.reset_infos = [{} for _ in range(B)]
+
+    # ------------------------------------------------------------------ views
+    @property
+    def x(self) -> np.ndarray:
+        """The B true states, (B, n) (a view)."""
+        return self.S[:self.num_envs]
+
+    @property
+    def X(self) -> np.ndarray:
+        """The B beliefs' particles, (B, N, n) (a view)."""
+        B, N = self.num_envs, self.n_particles
+        return self.S[B:].reshape(B, N, self.n)
+
+    def view(self, i: int) -> SubEnvView:
+        return SubEnvView(self, int(i))
+
+    # ------------------------------------------------------------------ VecEnv API
+    def reset(self):
+        for i in range(self.num_envs):
+            seed = self._seeds[i]
+            if seed is not None or self.rngs[i] is None:
+                self.rngs[i], _ = seeding.np_random(seed)
+            self._reset_one(i)
+        self.started = True
+        self._reset_seeds()
+        self._reset_options()
+        return self.buf_obs.copy()
+
+    def step_async(self, actions) -> None:
+        a = np.asarray(actions).reshape(-1)
+        if a.shape[0] != self.num_envs:
+            raise InvalidParameterError(f"expected {self.num_envs} actions, got {a.shape[0]}")
+        self._actions = a.astype(np.int64)
+
+    def step_wait(self):
+        if not self.started:
+            raise RuntimeError("call reset() before step()")
+        B = self.num_envs
+        acts = self._actions
+        if acts.min() < 0 or acts.max() >= len(self.actions):
+            raise InvalidParameterError(f"actions must lie in [0, {len(self.actions)}), got {acts}")
+        rewards = np.array([bclf_reward(r) for r in self.R], dtype=np.float32)
+        for _ in range(self.k_step):
+            self._fine_step(acts)
+        self.k += 1
+        for i in range(B):
+            self.R[i] = self._uncertainty(i)
+        terminated = self.R <= 0.0
+        truncated = ~terminated & (self.k >= self.max_steps)
+        dones = terminated | truncated
+        infos = []
+        for i in range(B):
+            obs = self._observe(i)
+            info = {"R_eps": float(self.R[i]), "localized": bool(self.R[i] <= 0.0),
+                    "TimeLimit.truncated": bool(truncated[i])}
+            if dones[i]:
+                info["terminal_observation"] = obs
+                self._reset_one(i)
+            else:
+                self.buf_obs[i] = obs
+            infos.append(info)
+        return self.buf_obs.copy(), rewards, dones.copy(), deepcopy(infos)
+
+    def close(self) -> None:
+        pass
+
+    def get_attr(self, attr_name, indices=None):
+        return [getattr(self, attr_name) for _ in self._indices(indices)]
+
+    def set_attr(self, attr_name, value, indices=None):
+        raise AttributeError(f"{type(self).__name__} shares its attributes between its "
+                             f"sub-environments; set {attr_name!r} on the object itself")
+
+    def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
+        raise AttributeError(f"{type(self).__name__} has no per-environment methods "
+                             f"({method_name!r})")
+
+    def env_is_wrapped(self, wrapper_class, indices=None):
+        return [False for _ in self._indices(indices)]
+
+    def _indices(self, indices):
+        if indices is None:
+            return range(self.num_envs)
+        if isinstance(indices, int):
+            return [indices]
+        return list(indices)
+
+    # ------------------------------------------------------------------ the dynamics
+    def _reset_one(self, i: int) -> None:
+        """A new episode in sub-environment i, drawn from its generator as `BeliefEnv.reset`."""
+        p, N, n = self.problem, self.n_particles, self.n
+        rng = self.rngs[i]
+        x = np.asarray(p.initial_state(rng), dtype=float)
+        X = np.array(p.sample_initial(N, rng), dtype=float, order="C")
+        if x.shape != (n,) or X.shape != (N, n):
+            raise InvalidParameterError(
+                f"{p.name}: initial_state / sample_initial gave shapes {x.shape} / {X.shape}, "
+                f"expected ({n},) / ({N}, {n})")
+        require_finite("particles", X)
+        self.S[i] = x
+        self.X[i] = X
+        self.k[i] = 0
+        self.fine[i] = 0
+        self.n_updates[i] = 0
+        self.n_recoveries[i] = 0
+        self.R[i] = self._uncertainty(i)
+        self.buf_obs[i] = self._observe(i)
+        self.reset_infos[i] = {"R_eps": float(self.R[i]), "localized": bool(self.R[i] <= 0.0)}
+
+    def _uncertainty(self, i: int) -> float:
+        p = self.problem
+        return localization_radius(self.X[i], p.delta_l, p.loc_dims, strict=False) - p.eps
+
+    def _observe(self, i: int) -> np.ndarray:
+        X = self.X[i]
+        if self.obs_particles < X.shape[0]:
+            X = X[self.rngs[i].choice(X.shape[0], self.obs_particles, replace=False)]
+        return self.normalise(X)
+
+    def _fine_step(self, acts: np.ndarray) -> None:
+        """One fine step of every episode: the noise of each from its own generator (true
+        state first, then its particles, as `ClosedLoop.step`), one stacked Euler-Maruyama
+        step, then the measurement updates that fall due."""
+        p, B, N = self.problem, self.num_envs, self.n_particles
+        Z, q = self.Z, self.q
+        for i, rng in enumerate(self.rngs):
+            rng.standard_normal((1, q), out=Z[i:i + 1])
+            rng.standard_normal((N, q), out=Z[B + i * N:B + (i + 1) * N])
+        dt = self.dt
+        if self._fused is not None:
+            self.S = self._fused_groups(acts, dt)
+        else:
+            S = self.S
+            if self._effects is not None:
+                row_act = np.concatenate([acts, np.repeat(acts, N)])
+                effect = self._effects[row_act]
+            else:
+                Gm = p.input_matrix(S)
+                effect = np.empty_like(S)
+                row_act = np.concatenate([acts, np.repeat(acts, N)])
+                for a in np.unique(acts):
+                    rows = np.flatnonzero(row_act == a)
+                    effect[rows] = np.einsum("nij,j->ni", Gm[rows], self.actions[a])
+            noise = self._noise(Z, dt)
+            self.S = np.ascontiguousarray(p.constrain(S + (p.drift(S) + effect) * dt + noise),
+                                          dtype=float)
+        self.fine += 1
+        due = (self.fine % self.k_meas) == 0
+        if due.any():
+            self._measure(due)
+
+    def _noise(self, Z: np.ndarray, dt: float) -> np.ndarray:
+        """``Z (sqrt(dt) sigma)^T`` as `problem.generic_step` computes it: the true state's row
+        alone (a (1, q) product, as for ``x[None]``), each belief's N rows as one product."""
+        B, N = self.num_envs, self.n_particles
+        M = self.problem.sigma.T * math.sqrt(dt)
+        out = np.empty((Z.shape[0], self.n))
+        for i in range(B):
+            out[i:i + 1] = Z[i:i + 1] @ M
+            out[B + i * N:B + (i + 1) * N] = Z[B + i * N:B + (i + 1) * N] @ M
+        return out
+
+    def _fused_groups(self, acts: np.ndarray, dt: float) -> np.ndarray:
+        """The problem's ``fused_step`` (one input per call) on the stacked rows of all the
+        episodes that hold the same input: one call per distinct input."""
+        B, N = self.num_envs, self.n_particles
+        S, Z = self.S, self.Z
+        out = np.empty_like(S)
+        for a in np.unique(acts):
+            envs = np.flatnonzero(acts == a)
+            rows = np.concatenate([envs, (B + envs[:, None] * N + np.arange(N)).ravel()])
+            res = self._fused(np.ascontiguousarray(S[rows]), self.actions[a].copy(), dt,
+                              np.ascontiguousarray(Z[rows]))
+            out[rows] = res
+        return out
+
+    def _measure(self, due: np.ndarray) -> None:
+        """Measurement updates of the episodes in ``due``: each measures its true state and
+        weighs its particles (its own generator, as `ParticleBelief.update`), then one
+        compiled systematic resampling of all of them."""
+        p, B, N = self.problem, self.num_envs, self.n_particles
+        X = self.X
+        LL = np.full((B, N), -math.inf)
+        active = np.zeros(B, dtype=np.bool_)
+        u0 = np.zeros(B)
+        x = self.x
+        for i in np.flatnonzero(due):
+            rng = self.rngs[i]
+            z = np.asarray(p.measure(x[i][None], rng)[0], dtype=float).ravel()
+            require_finite("measurement z", z)
+            ll = p.log_likelihood(z, X[i])
+            if np.isnan(ll).any():
+                raise NonFiniteError(f"{p.name}.log_likelihood returned NaN")
+            self.n_updates[i] += 1
+            lmax = float(ll.max())
+            if lmax == -math.inf:            # an impossible measurement: skipped (belief.py)
+                self.n_recoveries[i] += 1
+                continue
+            LL[i] = ll - lmax
+            active[i] = True
+            u0[i] = rng.random()
+        if active.any():
+            W = np.exp(LL)
+            out = X.copy()
+            _resample_batch(X, W, u0, active, out)
+            self.S[B:] = out.reshape(B * N, self.n)

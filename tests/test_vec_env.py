@@ -1,0 +1,205 @@
+"""The batched belief environment (`learning.vec_env.BatchedBeliefEnv`): the same transitions,
+bit for bit, as B single `BeliefEnv`s in SB3's DummyVecEnv with the same seeds."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+import beliefcert as bc
+from beliefcert.errors import InvalidParameterError
+from beliefcert.learning.belief_env import BeliefEnv
+from beliefcert.learning.vec_env import BatchedBeliefEnv
+
+
+def _a(*v):
+    return np.array(v, dtype=float)
+
+
+@dataclass(frozen=True, eq=False)
+class Skid:
+    """A problem only this test knows: 3 states (x, y, heading) with 2 noise channels, a
+    state-dependent input matrix (no constant G), a drift, walls (clipping), a 2-entry
+    measurement (noisy range + a switch that the likelihood takes for perfect but that flips
+    w.p. 0.05, so impossible measurements happen and the update is skipped), measurements every 2 fine steps and decisions every 3."""
+
+    name: str = "skid-test"
+    n: int = 3
+    m: int = 2
+    dt: float = 0.05
+    meas_period: float = 0.1
+    ig_period: float = 0.15
+    horizon: float = 1.5
+    n_particles: int = 120
+    eps: float = 0.35
+    delta_l: float = 0.05
+    delta_a_bar: float = 0.05
+    ref_gain: float = 1.0
+    u_low: np.ndarray = field(default_factory=lambda: _a(-1.0, -1.0))
+    u_high: np.ndarray = field(default_factory=lambda: _a(1.0, 1.0))
+    sigma: np.ndarray = field(default_factory=lambda: np.array([[0.05, 0.0], [0.0, 0.05], [0.02, 0.02]]))
+    G: None = None
+    bounds: np.ndarray = field(default_factory=lambda: np.array([[-2.0, 2.0], [-2.0, 2.0], [-4.0, 4.0]]))
+    loc_dims: tuple = (0, 1)
+    goal_center: np.ndarray = field(default_factory=lambda: _a(1.0, 0.0, 0.0))
+    ig_actions: np.ndarray = field(default_factory=lambda: np.array(
+        [[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1], [1, 1]], dtype=float))
+
+    def drift(self, X):
+        return np.column_stack([-0.1 * X[:, 0], 0.2 * np.sin(X[:, 2]), -0.3 * X[:, 2]])
+
+    def input_matrix(self, X):
+        g = np.zeros((X.shape[0], 3, 2))
+        g[:, 0, 0] = np.cos(0.3 * X[:, 2])
+        g[:, 1, 0] = np.sin(0.3 * X[:, 2])
+        g[:, 1, 1] = 1.0
+        g[:, 2, 1] = 0.5 + 0.1 * X[:, 0] ** 2
+        return g
+
+    def _range(self, X):
+        return np.hypot(X[:, 0] - 0.5, X[:, 1] + 0.5)
+
+    def measure(self, X, rng):
+        r = self._range(X)
+        flip = rng.random(X.shape[0]) < 0.05      # the likelihood below ignores the flips
+        return np.column_stack([r + (0.05 + 0.3 * r) * rng.standard_normal(X.shape[0]),
+                                ((X[:, 0] > 0.0) ^ flip).astype(float)])
+
+    def log_likelihood(self, z, X):
+        r = self._range(X)
+        s = 0.05 + 0.3 * r
+        ok = (X[:, 0] > 0.0) == (z[1] > 0.5)
+        return np.where(ok, -0.5 * ((z[0] - r) / s) ** 2 - np.log(s), -np.inf)
+
+    def barrier(self, X):
+        return 1.5 - np.abs(X[:, 1])
+
+    def barrier_grad(self, X):
+        g = np.zeros_like(X)
+        g[:, 1] = -np.sign(X[:, 1])
+        return g
+
+    def barrier_hess(self, X):
+        return np.zeros((X.shape[0], 3, 3))
+
+    def in_unsafe(self, X):
+        return np.abs(X[:, 1]) > 1.5
+
+    def goal_margin(self, X):
+        return 0.5 - np.linalg.norm(X[:, :2] - self.goal_center[:2], axis=1)
+
+    def in_goal(self, X):
+        return self.goal_margin(X) > 0
+
+    def constrain(self, X):
+        return np.clip(X, [-2.0, -2.0, -4.0], [2.0, 2.0, 4.0])
+
+    def sample_initial(self, N, rng):
+        return np.column_stack([rng.uniform(-1.0, 1.0, N), rng.uniform(-1.0, 1.0, N),
+                                rng.normal(0.0, 0.5, N)])
+
+    def initial_state(self, rng):
+        return self.sample_initial(1, rng)[0]
+
+
+def _pair(problem, B, seed, **kw):
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    ref = DummyVecEnv([lambda: BeliefEnv(problem, **kw) for _ in range(B)])
+    vec = BatchedBeliefEnv(problem, B, **kw)
+    ref.seed(seed)
+    vec.seed(seed)
+    return ref, vec
+
+
+def _same_infos(a: list, b: list) -> bool:
+    if len(a) != len(b):
+        return False
+    for x, y in zip(a, b):
+        if set(x) != set(y):
+            return False
+        for k in x:
+            if isinstance(x[k], np.ndarray):
+                if not (x[k].dtype == y[k].dtype and np.array_equal(x[k], y[k])):
+                    return False
+            elif not (x[k] == y[k] or (isinstance(x[k], float) and math.isnan(x[k]) and math.isnan(y[k]))):
+                return False
+    return True
+
+
+def _compare(problem, B, seed, steps, **kw):
+    """Step both with the same random actions; every output bit-identical. Returns counts of
+    episode ends (terminations, truncations) and skipped (impossible) measurements."""
+    ref, vec = _pair(problem, B, seed, **kw)
+    o1, o2 = ref.reset(), vec.reset()
+    assert o1.dtype == o2.dtype == np.float32 and np.array_equal(o1, o2)
+    assert _same_infos(ref.reset_infos, vec.reset_infos)
+    rng = np.random.default_rng(seed + 99)
+    terms = truncs = recov = 0
+    for t in range(steps):
+        a = rng.integers(0, len(problem.ig_actions), B)
+        o1, r1, d1, i1 = ref.step(a)
+        o2, r2, d2, i2 = vec.step(a)
+        assert np.array_equal(o1, o2), f"observations differ at step {t}"
+        assert r1.dtype == r2.dtype and np.array_equal(r1, r2), f"rewards differ at step {t}"
+        assert np.array_equal(d1, d2), f"dones differ at step {t}"
+        assert _same_infos(i1, i2), f"infos differ at step {t}: {i1} vs {i2}"
+        for j in range(B):       # the hidden state too: true state and particles
+            e = ref.envs[j]
+            assert np.array_equal(e.x, vec.x[j]) and np.array_equal(e.belief.X, vec.X[j])
+            assert e.k == vec.k[j] and e.fine == vec.fine[j]
+            assert e.belief.n_updates == vec.n_updates[j]
+            assert e.belief.n_recoveries == vec.n_recoveries[j]
+            recov += e.belief.n_recoveries > 0
+        terms += sum(bool(d) and not i["TimeLimit.truncated"] for d, i in zip(d1, i1))
+        truncs += sum(bool(i["TimeLimit.truncated"]) for i in i1)
+    return terms, truncs, recov
+
+
+def test_same_transitions_as_single_envs_on_a_problem_of_the_test():
+    # state-dependent input matrix, drift, walls, dz = 2 with impossible measurements,
+    # measurement instants that differ between the episodes (k_step = 3, k_meas = 2)
+    terms, truncs, recov = _compare(Skid(), 5, 7, 300, obs_particles=40)
+    assert terms > 0 and truncs > 0 and recov > 0     # resets of both kinds, skipped updates
+
+
+@pytest.mark.parametrize("name,B,kw", [("bumper", 4, {}), ("antenna", 3, {"n_particles": 300})])
+def test_same_transitions_as_single_envs_on_shipped_problems(name, B, kw):
+    terms, truncs, _ = _compare(bc.make(name), B, 3, 120, **kw)
+    assert terms + truncs > 0                           # auto-resets were compared
+
+
+def test_same_transitions_with_a_fused_step():
+    # the space platform declares a compiled fused_step (one input per call: grouped by input)
+    p = bc.make("space", horizon=3.0)
+    _compare(p, 3, 1, 40, n_particles=200)
+
+
+def test_sub_environments_are_independent_streams():
+    p = Skid()
+    vec = BatchedBeliefEnv(p, 3, obs_particles=40)
+    vec.seed(0)
+    vec.reset()
+    # sub-env i is seeded seed + i (SB3's convention): distinct beliefs
+    assert not np.array_equal(vec.X[0], vec.X[1])
+    single = BeliefEnv(p, obs_particles=40)
+    single.reset(seed=2)
+    assert np.array_equal(single.belief.X, vec.X[2])
+
+
+def test_bad_arguments():
+    p = Skid()
+    with pytest.raises(InvalidParameterError):
+        BatchedBeliefEnv(p, 0, obs_particles=40)
+    with pytest.raises(InvalidParameterError):
+        BatchedBeliefEnv(p, 2, obs_particles=10_000)
+    vec = BatchedBeliefEnv(p, 2, obs_particles=40)
+    with pytest.raises(RuntimeError):
+        vec.step(np.zeros(2, dtype=int))
+    vec.reset()
+    with pytest.raises(InvalidParameterError):
+        vec.step(np.array([0, 99]))
+    with pytest.raises(InvalidParameterError):
+        vec.step(np.array([0, 0, 0]))
