@@ -68,8 +68,8 @@ def _assert_same_state(dir_a, dir_b):
         assert a == b, f"state.json {part!r} differs after resume"
     assert [e["r"] for e in sa.meta["sb3"]["ep_info_buffer"]] == \
         [e["r"] for e in sb.meta["sb3"]["ep_info_buffer"]]
-    for key in ("rewards", "episode_returns", "episode_lengths", "total_steps"):
-        assert sa.meta["monitor"][key] == sb.meta["monitor"][key]
+    for key in ("rewards", "episode_returns", "episode_lengths", "total_steps", "episode_count"):
+        assert sa.meta["monitor"].get(key) == sb.meta["monitor"].get(key)
     strip = lambda evs: [{k: v for k, v in e.items() if k != "wall_time_s"} for e in evs]
     assert strip(sa.run["record"]["evaluations"]) == strip(sb.run["record"]["evaluations"])
     assert sa.run["progress"] == sb.run["progress"]
@@ -175,9 +175,14 @@ def test_sigint_saves_at_the_next_step_and_resume_gives_identical_weights(tmp_pa
 
 
 def _interrupt_at(step: int):
-    """A log function that sends this process SIGINT when the run logs ``step``."""
+    """A log function that sends this process SIGINT when the run first logs a step >= ``step``
+    (a batched run logs multiples of its n_envs)."""
+    sent = []
+
     def log(line: str) -> None:
-        if f" step {step:7d}/" in line:
+        words = line.split()
+        if not sent and len(words) > 3 and words[2] == "step" and int(words[3].split("/")[0]) >= step:
+            sent.append(True)
             os.kill(os.getpid(), signal.SIGINT)
     return log
 
@@ -192,6 +197,12 @@ def _interrupt_at(step: int):
     pytest.param(dict(env="two-particle", steps=200, env_overrides=None,
                       eval_every=50, eval_episodes=2, exploration_fraction=1.0,
                       exploration_final_eps=0.5), id="two-particle-exploring"),
+    # batched environments (BatchedBeliefEnv in VecMonitor): mid-episode beliefs of every
+    # sub-environment, 4 envs -> 1 update per vector step (train_freq 4), n-step returns
+    pytest.param(dict(n_envs=4, n_steps=3, steps=200, eval_every=0), id="vec-lightdark"),
+    # the guide's cycle over 3 sub-environments (3 updates every 4 vector steps)
+    pytest.param(dict(env="antenna", guide="range-descent", n_envs=3, n_steps=3, steps=120,
+                      eval_every=0, checkpoint_every=40, env_overrides={}), id="vec-antenna-guide"),
 ])
 def test_interrupted_variants_resume_exactly(tmp_path, variant):
     """n-step returns, the guided Antenna run and the two-particle system, interrupted in
@@ -206,6 +217,10 @@ def test_interrupted_variants_resume_exactly(tmp_path, variant):
     assert state.meta["sb3"]["num_timesteps"] > state.meta["sb3"]["n_updates"] > 0
     if changes.get("guide"):
         assert state.meta["rng"]["guide"] is not None
+    if changes.get("n_envs", 1) > 1:
+        assert state.meta["env"]["kind"] == "batched-belief"
+        assert state.meta["env"]["n_envs"] == changes["n_envs"]
+        assert any(k > 0 for k in state.meta["env"]["k"])          # mid-episode beliefs
     if changes.get("buffer_size") == 64:
         assert state.meta["replay"]["full"] and state.meta["replay"]["pos"] > 0
     res = _run(tmp_path / "b", tmp_path / "b.pt", resume=True, log=lambda s: None, **changes)

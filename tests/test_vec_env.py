@@ -203,3 +203,42 @@ def test_bad_arguments():
         vec.step(np.array([0, 99]))
     with pytest.raises(InvalidParameterError):
         vec.step(np.array([0, 0, 0]))
+
+
+@pytest.mark.parametrize("train_freq,gradient_steps", [(4, 1), (1, 1), (4, 3), (6, 1), (3, 2)])
+@pytest.mark.parametrize("B", [1, 2, 3, 4, 16, 7])
+def test_vec_schedule_keeps_the_updates_per_transition(train_freq, gradient_steps, B):
+    from fractions import Fraction
+
+    from beliefcert.learning.train import vec_schedule
+
+    tf, gs = vec_schedule(train_freq, gradient_steps, B)
+    assert tf >= 1 and gs >= 1
+    assert Fraction(gs, tf * B) == Fraction(gradient_steps, train_freq)
+    # the shortest such rollout: one vector step fewer cannot hold a whole number of updates
+    assert all((t * B * gradient_steps) % train_freq for t in range(1, tf))
+
+
+def test_batched_training_does_the_single_env_number_of_updates(tmp_path):
+    """antenna/bumper's 1 update per 4 transitions: 16 envs do 4 updates per vector step, so
+    a batched run of T transitions does the updates of a single-env run of T transitions."""
+    from beliefcert.learning import resume_state
+    from beliefcert.learning.train import train
+
+    kw = dict(steps=320, learning_starts=64, train_particles=100, obs_particles=8,
+              head_hidden=(8,), enc_hidden=(4,), latent=2, buffer_size=400, batch_size=8,
+              eval_every=0, log_every=0, progress=False, env_overrides={"dt": 0.1})
+    n = {}
+    for B in (1, 16):
+        train("lightdark", out=tmp_path / f"b{B}.pt", work_dir=tmp_path / f"w{B}", n_envs=B, **kw)
+        s = resume_state.read(tmp_path / f"w{B}").meta["sb3"]
+        n[B] = (s["num_timesteps"], s["n_updates"])
+    assert n[1] == n[16] == (320, (320 - 64) // 4)
+
+
+def test_batched_training_refuses_the_two_particle_system(tmp_path):
+    from beliefcert.learning.train import train
+
+    with pytest.raises(InvalidParameterError, match="n_envs"):
+        train("two-particle", steps=10, n_envs=2, out=tmp_path / "t.pt",
+              work_dir=tmp_path / "w", progress=False)

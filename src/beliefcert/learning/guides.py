@@ -78,3 +78,38 @@ class GuidedDiscrete(gym.spaces.Discrete):
 
     def __reduce__(self):
         return (gym.spaces.Discrete, (int(self.n),))
+
+
+class VecGuidedDiscrete(GuidedDiscrete):
+    """`GuidedDiscrete` for a `BatchedBeliefEnv` of B episodes.
+
+    SB3 draws the exploratory actions of a vectorised environment as B consecutive
+    ``sample()`` calls, one per sub-environment in order (warm-up and epsilon-greedy alike);
+    call ``j`` asks the guide about sub-environment ``j mod B`` (`BatchedBeliefEnv.view`, which
+    shows the guide what a `BeliefEnv` shows it: the problem, the particles, the action set).
+    The position in that cycle is part of `state_dict` (it is 0 at every rollout boundary)."""
+
+    def __init__(self, n: int, venv, guide: Callable, prob: float, seed: int = 0):
+        super().__init__(n, venv, guide, prob, seed=seed)
+        self.n_envs = int(venv.num_envs)
+        self._next = 0
+
+    def sample(self, mask=None, probability=None):
+        i = self._next
+        self._next = (i + 1) % self.n_envs
+        if self._rng.random() < self.prob and self.env.started:
+            return np.int64(self.guide(self.env.view(i)))
+        return gym.spaces.Discrete.sample(self, mask=mask, probability=probability)
+
+    def state_dict(self) -> dict:
+        d = super().state_dict()
+        d["next"] = int(self._next)
+        return d
+
+    def load_state_dict(self, state: dict) -> None:
+        if not isinstance(state, dict) or type(state.get("next")) is not int \
+                or not 0 <= state["next"] < self.n_envs:
+            raise ValueError(f"not a guide state of {self.n_envs} environments (entry 'next')")
+        state = dict(state)
+        self._next = state.pop("next")
+        super().load_state_dict(state)

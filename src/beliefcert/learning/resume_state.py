@@ -192,13 +192,20 @@ def capture(model, *, replay: bool = True) -> tuple[dict, dict, dict]:
             arrays[f"replay.{f}"] = np.ascontiguousarray(getattr(rb, f)[:count])
 
     meta["env"] = _env_capture(env, arrays)
-    meta["monitor"] = {
-        "rewards": [float(r) for r in monitor.rewards], "needs_reset": bool(monitor.needs_reset),
-        "episode_returns": [float(r) for r in monitor.episode_returns],
-        "episode_lengths": [int(n) for n in monitor.episode_lengths],
-        "episode_times": [float(t) for t in monitor.episode_times],
-        "total_steps": int(monitor.total_steps), "elapsed": float(time.time() - monitor.t_start),
-    }
+    if _is_vec_monitor(monitor):
+        meta["monitor"] = {
+            "kind": "vec", "episode_returns": [float(r) for r in monitor.episode_returns],
+            "episode_lengths": [int(n) for n in monitor.episode_lengths],
+            "episode_count": int(monitor.episode_count),
+            "elapsed": float(time.time() - monitor.t_start)}
+    else:
+        meta["monitor"] = {
+            "rewards": [float(r) for r in monitor.rewards], "needs_reset": bool(monitor.needs_reset),
+            "episode_returns": [float(r) for r in monitor.episode_returns],
+            "episode_lengths": [int(n) for n in monitor.episode_lengths],
+            "episode_times": [float(t) for t in monitor.episode_times],
+            "total_steps": int(monitor.total_steps), "elapsed": float(time.time() - monitor.t_start),
+        }
     if any(o for o in venv._options):
         raise CheckpointError("cannot save a resume state: the environment has pending reset options")
     meta["vec_env"] = {"seeds": [None if s is None else int(s) for s in venv._seeds]}
@@ -398,6 +405,48 @@ def apply(state: ResumeState, model) -> None:
     # ---- environment, Monitor, VecEnv
     _env_apply(env, meta["env"], arr, sp)
     m = meta["monitor"]
+    if _is_vec_monitor(monitor):
+        _vec_monitor_apply(monitor, m, sp)
+    else:
+        _monitor_apply(monitor, m, sp)
+    seeds = meta["vec_env"].get("seeds")
+    if not isinstance(seeds, list) or len(seeds) != venv.num_envs or not all(
+            v is None or (type(v) is int and v >= 0) for v in seeds):
+        raise CheckpointError(f"{sp!r}: vec_env.seeds must be {venv.num_envs} seeds or nulls")
+    venv._seeds = list(seeds)
+    venv._options = [{} for _ in range(venv.num_envs)]
+    if _is_vec_monitor(monitor):
+        env.buf_obs[:] = model._last_obs
+    else:
+        venv._save_obs(0, model._last_obs[0])
+
+
+def _is_vec_monitor(monitor) -> bool:
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    return isinstance(monitor, VecMonitor)
+
+
+def _vec_monitor_apply(monitor, m: dict, sp: str) -> None:
+    B = monitor.num_envs
+    try:
+        returns = [float(v) for v in m["episode_returns"]]
+        lengths = [int(v) for v in m["episode_lengths"]]
+        count = m["episode_count"]
+        elapsed = float(m.get("elapsed", 0.0))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{sp!r}: the monitor entry is damaged ({_why(exc)})") from exc
+    if m.get("kind") != "vec" or len(returns) != B or len(lengths) != B \
+            or not all(map(math.isfinite, returns)) or min(lengths) < 0 \
+            or type(count) is not int or count < 0:
+        raise CheckpointError(f"{sp!r}: the monitor entry is damaged (not {B} episode records)")
+    monitor.episode_returns = np.asarray(returns, dtype=np.float32)
+    monitor.episode_lengths = np.asarray(lengths, dtype=np.int32)
+    monitor.episode_count = count
+    monitor.t_start = time.time() - (elapsed if math.isfinite(elapsed) else 0.0)
+
+
+def _monitor_apply(monitor, m: dict, sp: str) -> None:
     try:
         rewards = [float(v) for v in m["rewards"]]
         monitor.episode_returns = [float(v) for v in m["episode_returns"]]
@@ -411,20 +460,25 @@ def apply(state: ResumeState, model) -> None:
         raise CheckpointError(f"{sp!r}: the monitor entry is damaged")
     monitor.rewards, monitor.needs_reset, monitor.total_steps = rewards, needs_reset, total
     monitor.t_start = time.time() - (elapsed if math.isfinite(elapsed) else 0.0)
-    seeds = meta["vec_env"].get("seeds")
-    if not isinstance(seeds, list) or len(seeds) != venv.num_envs or not all(
-            v is None or (type(v) is int and v >= 0) for v in seeds):
-        raise CheckpointError(f"{sp!r}: vec_env.seeds must be {venv.num_envs} seeds or nulls")
-    venv._seeds = list(seeds)
-    venv._options = [{} for _ in range(venv.num_envs)]
-    venv._save_obs(0, model._last_obs[0])
 
 
 # --------------------------------------------------------------------------- environments
 def _env_capture(env, arrays: dict) -> dict:
     from .belief_env import BeliefEnv
     from .two_particle import TwoParticleEnv
+    from .vec_env import BatchedBeliefEnv
 
+    if isinstance(env, BatchedBeliefEnv):
+        if not env.started or any(r is None for r in env.rngs):
+            raise CheckpointError("cannot save a resume state before the environment is reset")
+        arrays["env.x"] = np.array(env.x, dtype=float)
+        arrays["env.particles"] = np.array(env.X, dtype=float)
+        return {"kind": "batched-belief", "n_envs": int(env.num_envs),
+                "rngs": [_gen_state(r) for r in env.rngs],
+                "k": [int(v) for v in env.k], "fine": [int(v) for v in env.fine],
+                "R": [float(v) if math.isfinite(v) else None for v in env.R],
+                "n_updates": [int(v) for v in env.n_updates],
+                "n_recoveries": [int(v) for v in env.n_recoveries]}
     rng = _gen_state(env.np_random)
     if isinstance(env, BeliefEnv):
         if env.belief is None:
@@ -445,12 +499,18 @@ def _env_apply(env, e: dict, arr, sp: str) -> None:
     from .belief_env import BeliefEnv
     from .two_particle import TwoParticleEnv
 
+    from .vec_env import BatchedBeliefEnv
+
     kind = e.get("kind")
     want = "belief" if isinstance(env, BeliefEnv) else \
-        "two-particle" if isinstance(env, TwoParticleEnv) else None
+        "two-particle" if isinstance(env, TwoParticleEnv) else \
+        "batched-belief" if isinstance(env, BatchedBeliefEnv) else None
     if kind != want:
         raise CheckpointError(f"{sp!r}: env.kind {kind!r} does not fit the {type(env).__name__} "
                               f"being trained")
+    if kind == "batched-belief":
+        _batched_apply(env, e, arr, sp)
+        return
     _set_gen(env.np_random, e.get("rng"), sp, "env.rng")
     if kind == "belief":
         p = env.problem
@@ -476,14 +536,57 @@ def _env_apply(env, e: dict, arr, sp: str) -> None:
         env.k = _int(e, "k", sp, "env", hi=env.spec.max_steps)
 
 
+def _batched_apply(env, e: dict, arr, sp: str) -> None:
+    from gymnasium.utils import seeding
+
+    B, N, p = env.num_envs, env.n_particles, env.problem
+    if e.get("n_envs") != B:
+        raise CheckpointError(f"{sp!r}: env.n_envs {e.get('n_envs')!r} does not fit the {B} "
+                              f"environments being trained")
+    lists = {}
+    for key in ("rngs", "k", "fine", "R", "n_updates", "n_recoveries"):
+        v = e.get(key)
+        if not isinstance(v, list) or len(v) != B:
+            raise CheckpointError(f"{sp!r}: env.{key} must be a list of {B} entries")
+        lists[key] = v
+    k = [_int({"k": v}, "k", sp, "env", hi=env.max_steps) for v in lists["k"]]
+    fine = [_int({"fine": v}, "fine", sp, "env") for v in lists["fine"]]
+    if any(f != kk * env.k_step for f, kk in zip(fine, k)):
+        raise CheckpointError(f"{sp!r}: env.fine {fine} does not match k = {k} decisions of "
+                              f"{env.k_step} steps")
+    R = [math.inf if v is None else _real({"R": v}, "R", sp, "env") for v in lists["R"]]
+    nu = [_int({"n_updates": v}, "n_updates", sp, "env") for v in lists["n_updates"]]
+    nr = [_int({"n_recoveries": v}, "n_recoveries", sp, "env") for v in lists["n_recoveries"]]
+    x = arr("env.x", float, (B, p.n))
+    X = arr("env.particles", float, (B, N, p.n))
+    rngs = []
+    for i, st in enumerate(lists["rngs"]):
+        g, _ = seeding.np_random(0)
+        _set_gen(g, st, sp, f"env.rngs[{i}]")
+        rngs.append(g)
+    env.rngs = rngs
+    env.x[:] = x
+    env.X[:] = X
+    env.k[:], env.fine[:], env.R[:] = k, fine, R
+    env.n_updates[:], env.n_recoveries[:] = nu, nr
+    env.started = True
+
+
 def _envs(model):
-    """(DummyVecEnv, Monitor, the BeliefEnv / TwoParticleEnv) of an SB3 model."""
+    """(the VecEnv, its monitor, the environment) of an SB3 model: DummyVecEnv, Monitor and
+    the BeliefEnv / TwoParticleEnv of one environment, or VecMonitor, VecMonitor and the
+    `BatchedBeliefEnv` of a batched run."""
     from stable_baselines3.common.monitor import Monitor
-    from stable_baselines3.common.vec_env import DummyVecEnv
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
+
+    from .vec_env import BatchedBeliefEnv
 
     venv = model.env
+    if isinstance(venv, VecMonitor) and isinstance(venv.venv, BatchedBeliefEnv):
+        return venv.venv, venv, venv.venv
     if not isinstance(venv, DummyVecEnv) or venv.num_envs != 1 or not isinstance(venv.envs[0], Monitor):
-        raise CheckpointError("the resume state supports one environment in Monitor + DummyVecEnv")
+        raise CheckpointError("the resume state supports one environment in Monitor + "
+                              "DummyVecEnv or a BatchedBeliefEnv in VecMonitor")
     return venv, venv.envs[0], venv.envs[0].env
 
 

@@ -58,6 +58,9 @@ class TrainConfig:
     threads: int = 1                    #: torch threads (2 cores shared: 1)
     guide: str | None = None            #: heuristic for exploratory actions (`learning.guides`)
     guide_prob: float = 0.5             #: fraction of exploratory actions the guide takes
+    n_envs: int = 1                     #: episodes stepped together (`vec_env.BatchedBeliefEnv`;
+                                        #: 1: one `BeliefEnv`). ``train_freq`` and
+                                        #: ``gradient_steps`` keep their meaning per transition
 
 
 #: Named training configs (Section "Simulation Setup": Q head 3x256, 3x128 for Lightdark).
@@ -94,6 +97,7 @@ class TrainingTask:
     obs_particles: int
     train_particles: int | None
     extra: dict = field(default_factory=dict)
+    make_vec_env: Callable[[int], object] | None = None   #: B -> batched env (belief tasks)
 
 
 @dataclass(frozen=True)
@@ -123,6 +127,7 @@ def belief_task(env, cfg: TrainConfig, env_overrides: dict | None = None) -> Tra
         env=env,
         make_env=lambda: BeliefEnv(problem, n_particles=probe.n_particles,
                                    obs_particles=probe.obs_particles, max_steps=probe.max_steps),
+        make_vec_env=lambda B: _batched(problem, B, probe),
         arch=arch,
         policy_kwargs=dict(features_extractor_class=SetFeaturesExtractor,
                            features_extractor_kwargs=dict(enc_hidden=list(cfg.enc_hidden),
@@ -133,6 +138,34 @@ def belief_task(env, cfg: TrainConfig, env_overrides: dict | None = None) -> Tra
         extra={"episode_steps": probe.max_steps, "eps": float(problem.eps),
                "delta_l": float(problem.delta_l), "meas_period": float(problem.meas_period),
                "ig_period": float(problem.ig_period), "env_overrides": dict(env_overrides or {})})
+
+
+def _batched(problem, B: int, probe):
+    from .vec_env import BatchedBeliefEnv
+
+    return BatchedBeliefEnv(problem, B, n_particles=probe.n_particles,
+                            obs_particles=probe.obs_particles, max_steps=probe.max_steps)
+
+
+def vec_schedule(train_freq: int, gradient_steps: int, n_envs: int) -> tuple[int, int]:
+    """SB3's ``(train_freq, gradient_steps)`` for ``n_envs`` environments that keep the
+    single-environment replay ratio ``gradient_steps / train_freq`` per collected transition.
+
+    SB3 counts ``train_freq`` in calls of ``VecEnv.step`` (``n_envs`` transitions each): the
+    rollout is the fewest vector steps whose ``n_envs * train_freq_vec`` transitions hold a whole
+    number of updates (antenna/bumper, 1 update per 4 transitions, 16 envs: 4 updates after
+    every vector step).  ``gradient_steps = -1`` (one update per collected transition in SB3)
+    and 0 (none) keep their meaning as they are."""
+    import math
+
+    B = int(n_envs)
+    if B == 1:
+        return int(train_freq), int(gradient_steps)
+    if gradient_steps <= 0:
+        return max(1, int(train_freq) // B), int(gradient_steps)
+    g = math.gcd(int(train_freq), B * int(gradient_steps))
+    tf = int(train_freq) // g
+    return tf, B * int(gradient_steps) * tf // int(train_freq)
 
 
 def _task(env, cfg: TrainConfig, env_overrides: dict | None) -> TrainingTask:
@@ -187,6 +220,7 @@ def check_config(cfg: TrainConfig) -> TrainConfig:
     V.count("checkpoint_every", cfg.checkpoint_every, lo=0)
     V.count("log_every", cfg.log_every, lo=0)
     V.count("threads", cfg.threads)
+    V.count("n_envs", cfg.n_envs, hi=4096)
     if not isinstance(cfg.save_replay, bool):
         raise InvalidParameterError(f"save_replay must be true or false, got {cfg.save_replay!r}")
     if cfg.guide is not None and not isinstance(cfg.guide, str):
@@ -340,14 +374,29 @@ def _train(problem, seed, out, work, cfg, state, say, env_overrides) -> TrainRes
     task = _task(problem, cfg, env_overrides)
     record_path = work / resume_state.RECORD_FILE
 
-    train_env = task.make_env()
-    train_env.reset(seed=int(seed))
+    B = int(cfg.n_envs)
+    train_freq, gradient_steps = vec_schedule(cfg.train_freq, cfg.gradient_steps, B)
+    if B == 1:
+        train_env = task.make_env()
+        train_env.reset(seed=int(seed))
+        guide_env = train_env
+    else:
+        if task.make_vec_env is None:
+            raise InvalidParameterError(f"n_envs = {B}: {env!r} trains one environment "
+                                        f"(batched training is for belief problems); use n_envs=1")
+        from stable_baselines3.common.vec_env import VecMonitor
+
+        guide_env = task.make_vec_env(B)          # sub-env i: seed + i (SB3's convention)
+        guide_env.seed(int(seed))
+        guide_env.reset()                         # learn() resets again with the same seeds
+        guide_env.seed(int(seed))
+        train_env = VecMonitor(guide_env)
     train_env.action_space.seed(int(seed))
     # the same construction for a fresh and a resumed run; a resume then loads its state
     model = DQN(
         "MlpPolicy", train_env, learning_rate=cfg.learning_rate, buffer_size=cfg.buffer_size,
         learning_starts=cfg.learning_starts, batch_size=cfg.batch_size, gamma=cfg.gamma,
-        train_freq=cfg.train_freq, gradient_steps=cfg.gradient_steps,
+        train_freq=train_freq, gradient_steps=gradient_steps,
         target_update_interval=cfg.target_update_interval, n_steps=cfg.n_steps,
         exploration_fraction=cfg.exploration_fraction,
         exploration_final_eps=cfg.exploration_final_eps, max_grad_norm=cfg.max_grad_norm,
@@ -357,13 +406,14 @@ def _train(problem, seed, out, work, cfg, state, say, env_overrides) -> TrainRes
     from stable_baselines3.common.logger import Logger
     model.set_logger(Logger(folder=None, output_formats=[]))
     if cfg.guide is not None:            # exploratory actions: guide w.p. guide_prob
-        from .guides import GuidedDiscrete
+        from .guides import GuidedDiscrete, VecGuidedDiscrete
         try:                             # fail now, not deep inside SB3, if it does not fit
-            guide(train_env)
+            guide(guide_env if B == 1 else guide_env.view(0))
         except (AttributeError, TypeError) as exc:
             raise InvalidParameterError(f"guide {cfg.guide!r} does not fit {env!r}: {exc}") from None
-        model.action_space = GuidedDiscrete(train_env.action_space.n, train_env, guide,
-                                            cfg.guide_prob, seed=int(seed))
+        space = GuidedDiscrete if B == 1 else VecGuidedDiscrete
+        model.action_space = space(train_env.action_space.n, guide_env, guide,
+                                   cfg.guide_prob, seed=int(seed))
     record = {"wall_time_s": 0.0, "evaluations": [], "sessions": 0}
     stats = {}
     if state is not None:
@@ -524,6 +574,7 @@ def _progress_callback(cfg, task, eval_env, seed, say, record, wall, save_state,
             self.loc = deque(stats.get("loc", []), maxlen=50)
             self.t_last, self.n_last = time.perf_counter(), None
             self.next_save = None
+            self.n_prev = None
 
         def state_dict(self) -> dict:
             return {"returns": [float(v) for v in self.returns],
@@ -550,9 +601,16 @@ def _progress_callback(cfg, task, eval_env, seed, say, record, wall, save_state,
                     self.lengths.append(info["episode"]["l"])
                     self.loc.append(bool(info.get("localized", False)))
             n = self.num_timesteps
+            # n grows by n_envs per call: act when a multiple of the period was passed
+            prev = n - self.training_env.num_envs if self.n_prev is None else self.n_prev
+            self.n_prev = n
+
+            def due(every: int) -> bool:
+                return bool(every) and n // every > prev // every
+
             if self.n_last is None:
                 self.n_last = n - 1
-            if cfg.log_every and n % cfg.log_every == 0:
+            if due(cfg.log_every):
                 now = time.perf_counter()
                 fps = (n - self.n_last) / max(now - self.t_last, 1e-9)
                 self.t_last, self.n_last = now, n
@@ -560,7 +618,7 @@ def _progress_callback(cfg, task, eval_env, seed, say, record, wall, save_state,
                          f"loc {np.mean(self.loc):.2f}") if self.returns else "no episode yet"
                 say(f"[train {task.env}] step {n:7d}/{cfg.steps} {fps:6.0f} steps/s "
                     f"eps {self.model.exploration_rate:.3f} {stats} wall {wall():.0f}s")
-            if cfg.eval_every and n % cfg.eval_every == 0:
+            if due(cfg.eval_every):
                 ev = evaluate_greedy(self.model, eval_env, cfg.eval_episodes, 10_000 + int(seed))
                 ev["step"] = int(n)
                 ev["wall_time_s"] = round(wall(), 1)
