@@ -416,6 +416,8 @@ def cmd_train(args) -> int:
         extra["guide"] = None if args.guide.lower() == "none" else args.guide
     if args.guide_prob is not None:
         extra["guide_prob"] = args.guide_prob
+    if args.envs is not None:
+        extra["n_envs"] = args.envs
     r = train(_env(args), steps=args.steps, seed=args.seed, out=args.out, resume=args.resume,
               work_dir=args.work_dir, progress=not args.quiet, **extra)
     print(f"wrote {r.path}: {r.env}, {r.steps} steps, seed {r.seed}, {r.wall_time_s:.0f} s")
@@ -437,6 +439,8 @@ def _cmd_train_sweep(args, ex: dict) -> int:
         extra["guide"] = None if args.guide.lower() == "none" else args.guide
     if args.guide_prob is not None:
         extra["guide_prob"] = args.guide_prob
+    if args.envs is not None:
+        extra["n_envs"] = args.envs
     r = train_sweep(args.env, seeds, steps=args.steps, out=args.out, select_seeds=select,
                     select_episodes=20 if args.select_episodes is None else args.select_episodes,
                     controller=args.select_controller or "ours", resume=args.resume,
@@ -635,6 +639,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "the environment's config, range-descent on antenna)")
     p.add_argument("--guide-prob", type=_finite_float, default=None,
                    help="share of exploratory actions the guide takes, in [0, 1] (default 0.5)")
+    p.add_argument("--envs", type=int, default=None, metavar="B",
+                   help="episodes stepped together in one batched belief environment (default "
+                        "1: one BeliefEnv); the gradient updates per collected transition stay "
+                        "those of the config, so B mainly speeds up the environment side")
     p.add_argument("--seeds", default=None, metavar="SEEDS",
                    help="train these seeds in parallel (0-3 or 0,2,5) into <out stem>-s<seed>.pt "
                         "and copy the best (closed-loop success on --select-seeds) to --out")
