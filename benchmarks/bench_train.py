@@ -5,8 +5,10 @@
 `beliefcert.learning.train.train` with the shipped Antenna config (DQN updates included: one
 gradient step of batch 64 per 4 transitions, in both), one torch thread, measured from the
 run's own progress lines after the warm-up (``learning_starts``), median over the logged
-periods.  ``value`` is that rate; ``median_s`` its inverse (seconds per step).  Each record
-also carries the **environment-only** rate (random actions, no learning, the same episodes
+periods.  ``value`` is that rate; ``median_s`` its inverse (seconds per step); ``cpu_value``
+the same rate per second of this process's CPU time (robust to other jobs time-slicing the
+cores).  Each record
+also carries the **environment-only** rate (wall clock and CPU time) (random actions, no learning, the same episodes
 and auto-resets: ``env_steps_per_s``), measured in the same run, and the vec record the
 ratios to the single environment (``ratio``: full training; ``env_ratio``: environment only).
 
@@ -25,7 +27,8 @@ import numpy as np
 B_VEC = 16
 
 
-def _env_rate(B: int, seconds: float = 4.0) -> float:
+def _env_rate(B: int, seconds: float = 4.0) -> tuple[float, float]:
+    """(wall-clock, CPU-time) environment steps per second, random actions."""
     import beliefcert as bc
     from beliefcert.learning.belief_env import BeliefEnv
     from beliefcert.learning.vec_env import BatchedBeliefEnv
@@ -50,40 +53,50 @@ def _env_rate(B: int, seconds: float = 4.0) -> float:
             venv.step(rng.integers(0, 9, B))
             return B
     step()
-    n, t0 = 0, time.perf_counter()
+    n, t0, c0 = 0, time.perf_counter(), time.process_time()
     while time.perf_counter() - t0 < seconds:
         n += step()
-    return n / (time.perf_counter() - t0)
+    return n / (time.perf_counter() - t0), n / (time.process_time() - c0)
 
 
 def _train_rate(B: int, steps: int, **cfg) -> dict:
     from beliefcert.learning.train import train
 
-    lines: list[str] = []
+    marks: list[tuple[int, float, float]] = []
     warm = 1000
+
+    def log(line: str) -> None:
+        m = re.search(r"step\s+(\d+)/", line)
+        if m:
+            marks.append((int(m.group(1)), time.perf_counter(), time.process_time()))
+
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
         train("antenna", steps=steps, seed=0, out=f"{d}/m.pt", work_dir=f"{d}/w", n_envs=B,
               learning_starts=warm, eval_every=0, checkpoint_every=0, log_every=500,
-              log=lines.append, **cfg)
+              log=log, **cfg)
         wall = time.perf_counter() - t0
-    rates = []
-    for line in lines:
-        m = re.search(r"step\s+(\d+)/\d+\s+(\d+) steps/s", line)
-        if m and int(m.group(1)) > warm + 500:          # periods entirely after the warm-up
-            rates.append(float(m.group(2)))
-    rate = statistics.median(rates)
-    return {"rate": rate, "periods": len(rates), "wall_s": wall}
+    wall_rates, cpu_rates = [], []
+    for (n0, w0, c0), (n1, w1, c1) in zip(marks, marks[1:]):
+        if n0 >= warm + 500:                    # periods entirely after the warm-up
+            wall_rates.append((n1 - n0) / (w1 - w0))
+            cpu_rates.append((n1 - n0) / (c1 - c0))
+    return {"rate": statistics.median(wall_rates), "cpu_rate": statistics.median(cpu_rates),
+            "periods": len(wall_rates), "wall_s": wall}
 
 
-def _record(name: str, B: int, steps: int, env_rate: float, **cfg) -> dict:
+def _record(name: str, B: int, steps: int, env_rate, **cfg) -> dict:
     r = _train_rate(B, steps, **cfg)
-    return {"name": name, "median_s": 1.0 / r["rate"], "value": r["rate"], "unit": "steps/s",
-            "n_envs": B, "env_steps_per_s": env_rate, "periods": r["periods"],
-            "train_steps": steps, "wall_s": r["wall_s"], **cfg}
+    rec = {"name": name, "median_s": 1.0 / r["rate"], "value": r["rate"], "unit": "steps/s",
+           "cpu_value": r["cpu_rate"], "n_envs": B, "periods": r["periods"],
+           "train_steps": steps, "wall_s": r["wall_s"], **cfg}
+    if env_rate is not None:
+        rec["env_steps_per_s"], rec["env_cpu_steps_per_s"] = env_rate
+    return rec
 
 
 _SINGLE: dict = {}
+_VEC: dict = {}
 
 
 def train_steps_per_s_antenna_single() -> dict:
@@ -96,16 +109,23 @@ def train_steps_per_s_antenna_vec() -> dict:
     single = _SINGLE or train_steps_per_s_antenna_single()
     rec = _record("train_steps_per_s_antenna_vec", B_VEC, 8000, _env_rate(B_VEC))
     rec.update(ratio=rec["value"] / single["value"],
+               cpu_ratio=rec["cpu_value"] / single["cpu_value"],
                env_ratio=rec["env_steps_per_s"] / single["env_steps_per_s"],
-               single_value=single["value"], single_env_steps_per_s=single["env_steps_per_s"],
+               env_cpu_ratio=rec["env_cpu_steps_per_s"] / single["env_cpu_steps_per_s"],
+               single_value=single["value"], single_cpu_value=single["cpu_value"],
+               single_env_steps_per_s=single["env_steps_per_s"],
+               single_env_cpu_steps_per_s=single["env_cpu_steps_per_s"],
                goal="vec >= 1000 steps/s and >= 5x single")
+    _VEC.update(rec)
     return rec
 
 
 def train_steps_per_s_antenna_vec_b256() -> dict:
-    rec = _record("train_steps_per_s_antenna_vec_b256", B_VEC, 8000, float("nan"),
+    rec = _record("train_steps_per_s_antenna_vec_b256", B_VEC, 8000, None,
                   batch_size=256, train_freq=16)
-    rec.pop("env_steps_per_s")
+    vec = _VEC or train_steps_per_s_antenna_vec()
+    rec.update(ratio_to_vec=rec["value"] / vec["value"],
+               cpu_ratio_to_vec=rec["cpu_value"] / vec["cpu_value"])
     return rec
 
 

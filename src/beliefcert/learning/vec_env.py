@@ -177,8 +177,12 @@ class BatchedBeliefEnv(VecEnv):
         if acts.min() < 0 or acts.max() >= len(self.actions):
             raise InvalidParameterError(f"actions must lie in [0, {len(self.actions)}), got {acts}")
         rewards = np.array([bclf_reward(r) for r in self.R], dtype=np.float32)
+        N = self.n_particles
+        row_act = np.concatenate([acts, np.repeat(acts, N)])     # the input of every row
+        # g u of every row (a constant G: the same vector G u per episode as `input_effect`)
+        effect = None if self._effects is None else self._effects[row_act]
         for _ in range(self.k_step):
-            self._fine_step(acts)
+            self._fine_step(acts, row_act, effect)
         self.k += 1
         for i in range(B):
             self.R[i] = self._uncertainty(i)
@@ -254,7 +258,7 @@ class BatchedBeliefEnv(VecEnv):
             X = X[self.rngs[i].choice(X.shape[0], self.obs_particles, replace=False)]
         return self.normalise(X)
 
-    def _fine_step(self, acts: np.ndarray) -> None:
+    def _fine_step(self, acts: np.ndarray, row_act: np.ndarray, effect) -> None:
         """One fine step of every episode: the noise of each from its own generator (true
         state first, then its particles, as `ClosedLoop.step`), one stacked Euler-Maruyama
         step, then the measurement updates that fall due."""
@@ -268,19 +272,20 @@ class BatchedBeliefEnv(VecEnv):
             self.S = self._fused_groups(acts, dt)
         else:
             S = self.S
-            if self._effects is not None:
-                row_act = np.concatenate([acts, np.repeat(acts, N)])
-                effect = self._effects[row_act]
-            else:
+            if effect is None:                   # g(x) u, state-dependent: per input group
                 Gm = p.input_matrix(S)
                 effect = np.empty_like(S)
-                row_act = np.concatenate([acts, np.repeat(acts, N)])
                 for a in np.unique(acts):
                     rows = np.flatnonzero(row_act == a)
                     effect[rows] = np.einsum("nij,j->ni", Gm[rows], self.actions[a])
             noise = self._noise(Z, dt)
-            self.S = np.ascontiguousarray(p.constrain(S + (p.drift(S) + effect) * dt + noise),
-                                          dtype=float)
+            # X + (f + g u) dt + noise, then the walls: `problem.generic_step`'s arithmetic in
+            # its order (in place: the same roundings), on all rows at once
+            step = p.drift(S) + effect
+            step *= dt
+            Xn = S + step
+            Xn += noise
+            self.S = np.ascontiguousarray(p.constrain(Xn), dtype=float)
         self.fine += 1
         due = (self.fine % self.k_meas) == 0
         if due.any():
@@ -338,6 +343,6 @@ class BatchedBeliefEnv(VecEnv):
             u0[i] = rng.random()
         if active.any():
             W = np.exp(LL)
-            out = X.copy()
-            _resample_batch(X, W, u0, active, out)
-            self.S[B:] = out.reshape(B * N, self.n)
+            out = self.S.copy()              # the new state (inactive beliefs: unchanged)
+            _resample_batch(X, W, u0, active, out[B:].reshape(B, N, self.n))
+            self.S = out
