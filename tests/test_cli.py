@@ -112,3 +112,19 @@ def test_bclf_controller_on_space_goal_shares_the_space_model():
 
     tr = bc.simulate(bc.make("space-goal", horizon=0.5), "ref+bclf", seed=0, n_particles=500)
     assert tr.metrics.duration > 0
+
+
+def test_train_envs_smoke_and_errors(tmp_path, capsys):
+    out = tmp_path / "b.pt"
+    assert main(["train", "--env", "antenna", "--steps", "300", "--envs", "4", "--out", str(out),
+                 "--work-dir", str(tmp_path / "run"), "--quiet"]) == 0
+    from beliefcert.learning.checkpoint import load_checkpoint
+    assert load_checkpoint(out).training["config"]["n_envs"] == 4
+    capsys.readouterr()
+    assert main(["train", "--env", "lightdark", "--steps", "10", "--envs", "0",
+                 "--out", str(tmp_path / "x.pt"), "--work-dir", str(tmp_path / "r2"), "--quiet"]) == 2
+    assert "n_envs" in capsys.readouterr().err
+    # a run is resumed with the number of environments it was trained with, or refused
+    assert main(["train", "--env", "antenna", "--steps", "400", "--envs", "2", "--resume",
+                 "--out", str(out), "--work-dir", str(tmp_path / "run"), "--quiet"]) == 2
+    assert "n_envs (recorded 4, asked 2)" in capsys.readouterr().err
