@@ -242,3 +242,31 @@ def test_batched_training_refuses_the_two_particle_system(tmp_path):
     with pytest.raises(InvalidParameterError, match="n_envs"):
         train("two-particle", steps=10, n_envs=2, out=tmp_path / "t.pt",
               work_dir=tmp_path / "w", progress=False)
+
+
+def test_the_vec_guide_asks_about_each_sub_environment_in_turn():
+    from beliefcert.learning.guides import VecGuidedDiscrete, range_descent
+
+    p = bc.make("antenna")
+    vec = BatchedBeliefEnv(p, 3, n_particles=200)
+    vec.seed(4)
+    vec.reset()
+    seen = []
+
+    def guide(view):
+        seen.append(next(i for i in range(3) if view.belief.X is not None
+                         and np.array_equal(view.belief.X, vec.X[i])))
+        return range_descent(view)
+
+    space = VecGuidedDiscrete(9, vec, guide, prob=1.0, seed=0)
+    acts = [int(space.sample()) for _ in range(6)]
+    assert seen == [0, 1, 2, 0, 1, 2]
+    # what the guide answers for sub-env i is what it answers for a BeliefEnv in its state
+    for i in range(3):
+        single = BeliefEnv(p, n_particles=200)
+        single.reset(seed=4 + i)
+        assert acts[i] == acts[i + 3] == range_descent(single)
+    state = space.state_dict()
+    space.sample()
+    space.load_state_dict(state)
+    assert space._next == 0

@@ -42,6 +42,7 @@ import numpy as np
 from gymnasium.utils import seeding
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
+from ..belief import measurement_dim
 from ..conformal import localization_radius
 from ..errors import InvalidParameterError, NonFiniteError, require_finite
 from .. import validate
@@ -130,6 +131,7 @@ class BatchedBeliefEnv(VecEnv):
         self.started = False
         self._actions = np.zeros(B, dtype=np.int64)
         self._fused = getattr(problem, "fused_step", None)
+        self.dz = measurement_dim(problem)
         G = problem.G
         self._effects = None if G is None else np.stack(
             [np.asarray(G @ u, dtype=float) for u in self.actions])     # g u per action
@@ -329,6 +331,10 @@ class BatchedBeliefEnv(VecEnv):
         for i in np.flatnonzero(due):
             rng = self.rngs[i]
             z = np.asarray(p.measure(x[i][None], rng)[0], dtype=float).ravel()
+            if z.shape[0] != self.dz:
+                raise InvalidParameterError(
+                    f"measurement z must hold {self.dz} number(s) ({p.name} measures dz = "
+                    f"{self.dz}), got {z.shape[0]}")
             require_finite("measurement z", z)
             ll = p.log_likelihood(z, X[i])
             if np.isnan(ll).any():
