@@ -45,6 +45,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 from ..belief import measurement_dim
 from ..conformal import localization_radius
 from ..errors import InvalidParameterError, NonFiniteError, require_finite
+from ..problem import fast_path
 from .. import validate
 from .belief_env import DEFAULT_OBS_PARTICLES, BeliefEnv, bclf_reward
 
@@ -130,7 +131,7 @@ class BatchedBeliefEnv(VecEnv):
         self.n_recoveries = np.zeros(B, dtype=np.int64)
         self.started = False
         self._actions = np.zeros(B, dtype=np.int64)
-        self._fused = getattr(problem, "fused_step", None)
+        self._fused = fast_path(problem, "fused_step")
         self.dz = measurement_dim(problem)
         G = problem.G
         self._effects = None if G is None else np.stack(
