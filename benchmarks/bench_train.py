@@ -95,6 +95,105 @@ def _record(name: str, B: int, steps: int, env_rate, **cfg) -> dict:
     return rec
 
 
+class _StockSetExtractor:
+    """The obvious extractor (what training used before `network.encode_max`):
+    ``encoder(obs).amax(-2)`` through ``nn.Sequential`` and autograd."""
+
+    def __new__(cls, observation_space, enc_hidden=(32, 32), latent=8):
+        from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+        from beliefcert.learning.network import mlp
+
+        class Stock(BaseFeaturesExtractor):
+            def __init__(self):
+                super().__init__(observation_space, features_dim=int(latent))
+                self.encoder = mlp(observation_space.shape[-1], enc_hidden, latent)
+
+            def forward(self, obs):
+                return self.encoder(obs).amax(dim=-2)
+
+        return Stock()
+
+
+def _update_model(stock: bool, fill: int = 3_200):
+    """A DQN of the Antenna config as `train` builds it (``stock``: SB3's defaults instead,
+    plain extractor and for-loop Adam) over a replay buffer of ``fill`` transitions."""
+    import torch
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.logger import Logger
+
+    import beliefcert as bc
+    from beliefcert.learning.sb3 import BeliefDQN
+    from beliefcert.learning.train import belief_task, sb3_policy_kwargs
+
+    cfg = bc.make("antenna").train_config()
+    task = belief_task("antenna", cfg)
+    kw = sb3_policy_kwargs(task)
+    if stock:
+        kw = dict(task.policy_kwargs, features_extractor_class=_StockSetExtractor)
+    env = task.make_env()
+    torch.manual_seed(0)
+    model = (DQN if stock else BeliefDQN)("MlpPolicy", env, learning_rate=cfg.learning_rate, buffer_size=cfg.buffer_size,
+                learning_starts=cfg.learning_starts, batch_size=cfg.batch_size, gamma=cfg.gamma,
+                train_freq=cfg.train_freq, gradient_steps=cfg.gradient_steps,
+                target_update_interval=cfg.target_update_interval, n_steps=cfg.n_steps,
+                max_grad_norm=cfg.max_grad_norm, policy_kwargs=kw, seed=0, device="cpu",
+                verbose=0)
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    rb = model.replay_buffer
+    # real transitions (random actions) of 16 batched episodes: resampled particle subsets
+    # with their duplicates, as training samples them
+    from beliefcert.learning.vec_env import BatchedBeliefEnv
+
+    venv = BatchedBeliefEnv(bc.make("antenna"), 16)
+    venv.seed(0)
+    obs = venv.reset()
+    rng = np.random.default_rng(0)
+    for i in range(fill // 16):
+        a = rng.integers(0, len(task.actions), 16)
+        nxt, r, done, infos = venv.step(a)
+        sl = slice(16 * i, 16 * i + 16)
+        rb.observations[sl, 0] = obs
+        rb.next_observations[sl, 0] = nxt
+        for j in np.flatnonzero(done):
+            rb.next_observations[16 * i + j, 0] = infos[j]["terminal_observation"]
+        rb.actions[sl, 0, 0] = a
+        rb.rewards[sl, 0] = r
+        rb.dones[sl, 0] = done
+        obs = nxt
+    fill = fill // 16 * 16
+    rb.pos = fill
+    return model, cfg
+
+
+def train_update_ms_antenna() -> dict:
+    """CPU time of one DQN gradient step (``DQN.train(1, 64)``: replay sampling, target and
+    online forward, Huber loss, backward, gradient clipping, Adam) of the Antenna config as
+    `train` builds it, beside SB3's defaults (plain extractor, for-loop Adam) in the same run,
+    alternating in rounds; one torch thread.  ``median_s``: ours (CPU seconds per update)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        models = {k: _update_model(k == "stock")[0] for k in ("stock", "ours")}
+        times: dict = {k: [] for k in models}
+        for m in models.values():
+            m.train(4, 64)
+        for _ in range(7):                     # rounds: both see the same load drift
+            for k, m in models.items():
+                c0 = time.process_time()
+                for _ in range(10):            # as `train` calls it with 16 batched envs
+                    m.train(4, 64)
+                times[k].append((time.process_time() - c0) / 40)
+    finally:
+        torch.set_num_threads(threads)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    return {"name": "train_update_ms_antenna", "median_s": med["ours"],
+            "stock_median_s": med["stock"], "ratio": med["stock"] / med["ours"],
+            "clock": "process CPU time", "batch_size": 64, "rounds": 7, "updates_per_round": 40}
+
+
 _SINGLE: dict = {}
 _VEC: dict = {}
 
@@ -129,6 +228,7 @@ def train_steps_per_s_antenna_vec_b256() -> dict:
     return rec
 
 
-BENCHMARKS = {"train_steps_per_s_antenna_single": train_steps_per_s_antenna_single,
+BENCHMARKS = {"train_update_ms_antenna": train_update_ms_antenna,
+              "train_steps_per_s_antenna_single": train_steps_per_s_antenna_single,
               "train_steps_per_s_antenna_vec": train_steps_per_s_antenna_vec,
               "train_steps_per_s_antenna_vec_b256": train_steps_per_s_antenna_vec_b256}

@@ -59,6 +59,156 @@ class SetQNet(nn.Module):
         return self.head(self.embed(x))
 
 
+class _Scratch:
+    """Reused output buffers of `encode_max`, keyed by (shape, dtype, slot).
+
+    A fresh (32, B*P) float32 tensor of a training batch (64 x 128 particles: 1 MB) is above
+    glibc's mmap threshold, so each one is new pages from the kernel; faulting them in cost
+    more than the matrix products here (encoder forward 1.8 ms with fresh outputs, 1.0 ms with
+    reused ones, one thread).  A few shapes are kept (the training batch, acting on one belief,
+    acting on B beliefs); more are dropped oldest first."""
+
+    __slots__ = ("bufs",)
+    KEEP = 12
+
+    def __init__(self):
+        self.bufs: dict = {}
+
+    def get(self, shape: tuple, dtype, slot: int) -> torch.Tensor:
+        key = (shape, dtype, slot)
+        t = self.bufs.get(key)
+        if t is None:
+            if len(self.bufs) >= self.KEEP:
+                self.bufs.pop(next(iter(self.bufs)))
+            t = self.bufs[key] = torch.empty(shape, dtype=dtype)
+        return t
+
+    def __deepcopy__(self, memo):          # buffers are per module, never shared or copied
+        return _Scratch()
+
+    def __getstate__(self):
+        return None
+
+    def __setstate__(self, state):
+        self.bufs = {}
+
+
+def _linears(encoder: nn.Sequential) -> list[tuple[nn.Linear, bool]]:
+    """(Linear, followed by ReLU) for an encoder of `mlp`'s layout (else ValueError)."""
+    layers = list(encoder)
+    out = []
+    i = 0
+    while i < len(layers):
+        lin = layers[i]
+        if not isinstance(lin, nn.Linear) or lin.bias is None:
+            raise ValueError(f"encode_max needs mlp()'s Linear(bias)/ReLU layout, found {lin!r}")
+        relu = i + 1 < len(layers) and isinstance(layers[i + 1], nn.ReLU)
+        out.append((lin, relu))
+        i += 2 if relu else 1
+    return out
+
+
+def _encode_t(lins, x2: torch.Tensor, scratch: _Scratch) -> torch.Tensor:
+    """The encoder on the (M, d) particle rows ``x2``, computed feature-major: (latent, M).
+
+    ``W @ H^T + b`` on (features, particles) buffers keeps the long particle axis as the
+    matrix products' wide dimension (the latent layer 32 -> 8 takes a third of the time of the
+    particle-major ``H @ W^T + b``) and makes the maximum a reduction over contiguous memory."""
+    h = x2.t()
+    M = x2.shape[0]
+    for i, (lin, relu) in enumerate(lins):
+        out = scratch.get((lin.out_features, M), x2.dtype, i)
+        torch.addmm(lin.bias.unsqueeze(1), lin.weight, h, out=out)
+        if relu:
+            out.relu_()
+        h = out
+    return h
+
+
+def _flat(x: torch.Tensor) -> tuple[tuple, int, int, torch.Tensor]:
+    lead, (P, d) = tuple(x.shape[:-2]), x.shape[-2:]
+    B = 1
+    for s in lead:
+        B *= int(s)
+    return lead, B, int(P), x.reshape(B * int(P), int(d))
+
+
+class _EncodeMax(torch.autograd.Function):
+    """o = max_i e_psi(x_i) with the encoder's weights as the differentiable inputs.
+
+    Forward: the encoder on every particle (`_encode_t`, reused buffers) and the exact maximum
+    with its arg-max.  Backward: the gradient of a maximum reaches only the particle that
+    attains it, per latent coordinate, so B x latent of the B x P rows (64 x 8 of 64 x 128 in
+    training) carry a gradient: only those rows' inputs are saved, their activations recomputed
+    and back-propagated, each with the one-hot gradient of its coordinate.  This is the
+    gradient of autograd through ``encoder(x).amax(-2)`` up to floating-point rounding:
+    ``amax`` shares a tied maximum equally among the tied particles where the arg-max gives it
+    to one, which is the same weight gradient when the tied particles are copies (resampled
+    beliefs hold many) or carry no gradient through the tied coordinate (a dead ReLU layer);
+    only an exact tie between different activations would differ."""
+
+    @staticmethod
+    def forward(ctx, x, lins, scratch, *params):
+        lead, B, P, x2 = _flat(x)
+        zt = _encode_t(lins, x2, scratch)                 # (k, B*P)
+        k = zt.shape[0]
+        ot, arg = zt.view(k, B, P).max(-1)                # (k, B): the maxima, their particles
+        arg += torch.arange(0, B * P, P)                  # rows of x2, coordinate-major
+        ctx.lins = lins
+        ctx.save_for_backward(x2.index_select(0, arg.view(-1)))
+        return ot.t().reshape(*lead, k)
+
+    @staticmethod
+    def backward(ctx, grad_o):
+        (xr,) = ctx.saved_tensors                         # (k*B, d): row j*B + b
+        k = ctx.lins[-1][0].out_features
+        g_o = grad_o.reshape(-1, k)
+        g = (g_o.t().unsqueeze(-1) * torch.eye(k, dtype=g_o.dtype).unsqueeze(1)).reshape(-1, k)
+        acts = [xr]                                       # recompute the rows' activations
+        h = xr
+        for lin, relu in ctx.lins:
+            h = torch.addmm(lin.bias, h, lin.weight.t())
+            if relu:
+                h = h.relu_()
+            acts.append(h)
+        grads = []
+        for j in range(len(ctx.lins) - 1, -1, -1):
+            lin, _ = ctx.lins[j]
+            a_in = acts[j]
+            grads.append((g.t().mm(a_in), g.sum(0)))
+            if j > 0:
+                g = g.mm(lin.weight)
+                if ctx.lins[j - 1][1]:
+                    g = g.masked_fill_(a_in <= 0, 0.0)   # ReLU's backward
+        flat = []
+        for gw, gb in reversed(grads):
+            flat += [gw, gb]
+        return (None, None, None, *flat)
+
+
+def encode_max(encoder: nn.Sequential, x: torch.Tensor, scratch: _Scratch | None = None
+               ) -> torch.Tensor:
+    """``encoder(x).amax(dim=-2)`` for particle sets x (..., P, d), fast on one CPU thread.
+
+    ``encoder`` has `mlp`'s layout.  Without gradients (the target network, acting) the
+    values are those of the plain expression up to rounding (the same products, feature-major;
+    equal bit for bit in our checks); with gradients for the encoder's weights (`_EncodeMax`)
+    the gradient is the same up to summation order.  A gradient with respect to ``x`` itself
+    takes the plain autograd path.  ``scratch`` holds reused buffers (one per caller, e.g. per
+    module; the result never aliases them)."""
+    if x.requires_grad or x.dim() < 2:
+        return encoder(x).amax(dim=-2)
+    lins = _linears(encoder)
+    scratch = scratch if scratch is not None else _Scratch()
+    params = [p for lin, _ in lins for p in (lin.weight, lin.bias)]
+    if torch.is_grad_enabled() and any(p.requires_grad for p in params):
+        return _EncodeMax.apply(x, lins, scratch, *params)
+    with torch.no_grad():
+        lead, B, P, x2 = _flat(x)
+        zt = _encode_t(lins, x2, scratch)
+        return zt.view(zt.shape[0], B, P).amax(-1).t().reshape(*lead, zt.shape[0])
+
+
 class MLPQNet(nn.Module):
     """Q(b, .) for a flat belief vector (the two-particle analysis)."""
 

@@ -364,10 +364,28 @@ def _resumed_config(state, env, seed, env_overrides, config, overrides) -> Train
     return asked
 
 
+def sb3_policy_kwargs(task: TrainingTask) -> dict:
+    """SB3 ``policy_kwargs`` of a training run: the task's network with the fused Adam
+    (`sb3.FUSED_ADAM`: the same update as the default for-loop Adam up to rounding)."""
+    from .sb3 import FUSED_ADAM
+
+    return {**task.policy_kwargs, "optimizer_kwargs": dict(FUSED_ADAM)}
+
+
+def fused_adam(model) -> None:
+    """Make the policy's Adam fused again after ``load_state_dict`` (which restores the saved
+    param-group flags: a resume state written by an earlier version has ``fused = None``)."""
+    from .sb3 import FUSED_ADAM
+
+    for group in model.policy.optimizer.param_groups:
+        group.update(FUSED_ADAM)
+        group["foreach"] = None
+
+
 def _train(problem, seed, out, work, cfg, state, say, env_overrides) -> TrainResult:
     import torch
-    from stable_baselines3 import DQN
 
+    from .sb3 import BeliefDQN
     from .checkpoint import save_checkpoint
     from . import resume_state
     from ..io import atomic_write_json
@@ -401,14 +419,14 @@ def _train(problem, seed, out, work, cfg, state, say, env_overrides) -> TrainRes
         train_env = VecMonitor(guide_env)
     train_env.action_space.seed(int(seed))
     # the same construction for a fresh and a resumed run; a resume then loads its state
-    model = DQN(
+    model = BeliefDQN(
         "MlpPolicy", train_env, learning_rate=cfg.learning_rate, buffer_size=cfg.buffer_size,
         learning_starts=cfg.learning_starts, batch_size=cfg.batch_size, gamma=cfg.gamma,
         train_freq=train_freq, gradient_steps=gradient_steps,
         target_update_interval=cfg.target_update_interval, n_steps=cfg.n_steps,
         exploration_fraction=cfg.exploration_fraction,
         exploration_final_eps=cfg.exploration_final_eps, max_grad_norm=cfg.max_grad_norm,
-        policy_kwargs=task.policy_kwargs, seed=int(seed), device="cpu", verbose=0)
+        policy_kwargs=sb3_policy_kwargs(task), seed=int(seed), device="cpu", verbose=0)
     # a logger without outputs: SB3's default creates an empty /tmp/SB3-<date> folder per
     # learn() call (it only records; the training is the same)
     from stable_baselines3.common.logger import Logger
@@ -426,6 +444,7 @@ def _train(problem, seed, out, work, cfg, state, say, env_overrides) -> TrainRes
     stats = {}
     if state is not None:
         resume_state.apply(state, model)
+        fused_adam(model)           # a state saved before Adam was fused loads as unfused
         record = _record_from(state)
         stats = state.run.get("progress") or {}
         if not state.meta["replay"].get("saved", False):
