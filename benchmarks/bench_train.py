@@ -1,4 +1,5 @@
-"""BCLF training throughput on Antenna: one `BeliefEnv` against the batched environment.
+"""BCLF training throughput on Antenna: one `BeliefEnv` against the batched environment, and
+the CPU time of one DQN gradient step.
 
 ``train_steps_per_s_antenna_single`` / ``train_steps_per_s_antenna_vec``: environment steps
 (IG decisions, i.e. collected transitions) per second of the full training loop,
@@ -7,10 +8,17 @@ gradient step of batch 64 per 4 transitions, in both), one torch thread, measure
 run's own progress lines after the warm-up (``learning_starts``), median over the logged
 periods.  ``value`` is that rate; ``median_s`` its inverse (seconds per step); ``cpu_value``
 the same rate per second of this process's CPU time (robust to other jobs time-slicing the
-cores).  Each record
-also carries the **environment-only** rate (wall clock and CPU time) (random actions, no learning, the same episodes
-and auto-resets: ``env_steps_per_s``), measured in the same run, and the vec record the
-ratios to the single environment (``ratio``: full training; ``env_ratio``: environment only).
+cores).  Each record also carries the **environment-only** rate (wall clock and CPU time)
+(random actions, no learning, the same episodes and auto-resets: ``env_steps_per_s``),
+measured in the same run, the CPU time per transition outside the environment
+(``learn_cpu_ms_per_step``: the updates and SB3's collection), and the same training run with
+SB3's DQN update as it comes (``stock_*``, ``speedup``: `_stock_update`, the plain extractor
+through autograd and the for-loop Adam); the vec record the ratios to the single environment
+(``ratio``: full training; ``env_ratio``: environment only).
+
+``train_update_ms_antenna``: CPU time of one gradient step (``DQN.train``) of the Antenna
+config as `train` builds it beside SB3's defaults, alternating in the same process over the
+same replay data (real transitions); ``ratio`` = stock / ours.
 
 ``train_steps_per_s_antenna_vec_b256`` (a variant, not the default): the same loop with batch
 256 and a quarter of the gradient steps (the same samples per transition, 4x fewer updates).
@@ -85,13 +93,44 @@ def _train_rate(B: int, steps: int, **cfg) -> dict:
             "periods": len(wall_rates), "wall_s": wall}
 
 
-def _record(name: str, B: int, steps: int, env_rate, **cfg) -> dict:
+class _stock_update:
+    """While active, `train` builds SB3's DQN as it comes (``DQN.train``, the plain extractor
+    ``encoder(obs).amax(-2)`` through autograd, the default for-loop Adam): the obvious
+    implementation the fast gradient step is measured against, in the same process."""
+
+    def __enter__(self):
+        from stable_baselines3 import DQN
+
+        from beliefcert.learning import sb3, train
+
+        self.saved = (sb3.BeliefDQN, train.sb3_policy_kwargs, sb3.SetFeaturesExtractor.forward)
+        sb3.BeliefDQN = DQN
+        train.sb3_policy_kwargs = lambda task: dict(task.policy_kwargs)
+        sb3.SetFeaturesExtractor.forward = lambda self, obs: self.encoder(obs).amax(dim=-2)
+        return self
+
+    def __exit__(self, *exc):
+        from beliefcert.learning import sb3, train
+
+        sb3.BeliefDQN, train.sb3_policy_kwargs, sb3.SetFeaturesExtractor.forward = self.saved
+
+
+def _record(name: str, B: int, steps: int, env_rate, stock: bool = True, **cfg) -> dict:
     r = _train_rate(B, steps, **cfg)
     rec = {"name": name, "median_s": 1.0 / r["rate"], "value": r["rate"], "unit": "steps/s",
            "cpu_value": r["cpu_rate"], "n_envs": B, "periods": r["periods"],
            "train_steps": steps, "wall_s": r["wall_s"], **cfg}
     if env_rate is not None:
         rec["env_steps_per_s"], rec["env_cpu_steps_per_s"] = env_rate
+        # CPU per transition spent outside the environment (DQN updates, SB3's collection)
+        rec["learn_cpu_ms_per_step"] = 1e3 * (1.0 / r["cpu_rate"] - 1.0 / env_rate[1])
+    if stock:                        # the same run with SB3's DQN update as it comes
+        with _stock_update():
+            s = _train_rate(B, steps, **cfg)
+        rec.update(stock_value=s["rate"], stock_cpu_value=s["cpu_rate"],
+                   speedup=r["rate"] / s["rate"], cpu_speedup=r["cpu_rate"] / s["cpu_rate"])
+        if env_rate is not None:
+            rec["stock_learn_cpu_ms_per_step"] = 1e3 * (1.0 / s["cpu_rate"] - 1.0 / env_rate[1])
     return rec
 
 
@@ -220,7 +259,7 @@ def train_steps_per_s_antenna_vec() -> dict:
 
 
 def train_steps_per_s_antenna_vec_b256() -> dict:
-    rec = _record("train_steps_per_s_antenna_vec_b256", B_VEC, 8000, None,
+    rec = _record("train_steps_per_s_antenna_vec_b256", B_VEC, 8000, None, stock=False,
                   batch_size=256, train_freq=16)
     vec = _VEC or train_steps_per_s_antenna_vec()
     rec.update(ratio_to_vec=rec["value"] / vec["value"],
