@@ -68,14 +68,18 @@ def test_encode_max_refuses_a_foreign_layout():
         encode_max(torch.nn.Sequential(torch.nn.Linear(2, 4), torch.nn.Tanh()), torch.zeros(3, 2))
 
 
-def _fill(rb, rng, steps):
+def _fill(rb, rng, steps, scale=3.0):
+    """``steps`` random transitions; rewards in [-1 - scale, -1] (``scale`` < 0: small
+    rewards in [scale, 0], so TD errors stay in the Huber loss's quadratic part, where the
+    gradient depends on the target's value and not only on its sign)."""
     shape = rb.observations.shape[2:]
     for _ in range(steps):
         o = rng.uniform(-1, 1, (rb.n_envs, *shape)).astype(np.float32)
         done = rng.uniform(size=rb.n_envs) < 0.2
         cut = done & (rng.uniform(size=rb.n_envs) < 0.4)
         rb.add(o, np.roll(o, 1, axis=-2), rng.integers(0, rb.action_space.n, (rb.n_envs,)),
-               (-1 - 3 * rng.uniform(size=rb.n_envs)).astype(np.float32), done,
+               (scale * rng.uniform(size=rb.n_envs) if scale < 0
+                else -1 - scale * rng.uniform(size=rb.n_envs)).astype(np.float32), done,
                [{"TimeLimit.truncated": bool(c)} for c in cut])
 
 
@@ -125,7 +129,7 @@ def _dqn(cls, n_steps, extractor=None, fused=True, seed=0):
                 learning_starts=10, n_steps=n_steps, gamma=0.99, max_grad_norm=0.5,
                 device="cpu", seed=seed)
     model.set_logger(Logger(folder=None, output_formats=[]))
-    _fill(model.replay_buffer, np.random.default_rng(5), 120)
+    _fill(model.replay_buffer, np.random.default_rng(5), 120, scale=-0.2)
     return model
 
 
