@@ -172,7 +172,8 @@ def _update_model(stock: bool, fill: int = 3_200):
         kw = dict(task.policy_kwargs, features_extractor_class=_StockSetExtractor)
     env = task.make_env()
     torch.manual_seed(0)
-    model = (DQN if stock else BeliefDQN)("MlpPolicy", env, learning_rate=cfg.learning_rate, buffer_size=cfg.buffer_size,
+    cls = DQN if stock else BeliefDQN
+    model = cls("MlpPolicy", env, learning_rate=cfg.learning_rate, buffer_size=cfg.buffer_size,
                 learning_starts=cfg.learning_starts, batch_size=cfg.batch_size, gamma=cfg.gamma,
                 train_freq=cfg.train_freq, gradient_steps=cfg.gradient_steps,
                 target_update_interval=cfg.target_update_interval, n_steps=cfg.n_steps,

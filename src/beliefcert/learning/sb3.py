@@ -5,9 +5,10 @@ features are the max-pooled belief embedding ``o_bar`` of Fig. CLFArch and ``net
 Q head.  `network.sb3_state_to_qnet` maps the trained weights onto `network.SetQNet`.
 
 The extractor computes ``encoder(obs).amax(-2)`` with `network.encode_max`: the same values
-(bit for bit without gradients, e.g. the target network and acting) and the same gradient up to
-summation order, in a fraction of the CPU time of a DQN update (reused output buffers, a
-backward pass through the maximising particles only; docs/bclf.md, "Speed of one update").
+without gradients (the target network, acting; bitwise equal in our checks) and the same
+gradient up to summation order, in a fraction of the CPU time of a DQN update (reused output
+buffers, a backward pass through the maximising particles only; docs/bclf.md, "Speed of one
+DQN update").  `BeliefDQN` is SB3's DQN with the same gradient step and less per-step overhead.
 """
 from __future__ import annotations
 
