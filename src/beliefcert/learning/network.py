@@ -10,6 +10,10 @@ the particles, so a network trained on subsets of 128 particles can act on all 8
 `MLPQNet` is the plain MLP of the two-particle analysis (Section "Analysis of Theoretical
 Properties": two hidden layers of 256, no encoder).
 
+`encode_max` is ``encoder(x).amax(-2)`` computed for training's DQN step (reused buffers,
+feature-major products, a backward pass through the maximising particles only; the
+stable-baselines3 extractor of `learning.sb3` uses it, `SetQNet` keeps the plain form).
+
 Both are described by a plain ``arch`` dict (stored in checkpoints) and rebuilt with
 `build_qnet`.  The layer layout of every MLP is exactly stable-baselines3's ``create_mlp``
 (Linear, ReLU, ..., Linear), so the weights of a trained SB3 policy map one to one.
