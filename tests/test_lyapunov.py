@@ -183,7 +183,7 @@ def test_problem_hysteresis_is_the_default_and_the_option_overrides_it():
     p = bc.make("antenna")
     assert registry.make("ours", p).ig.gate.margin == p.ig_hysteresis > 0
     assert registry.make("sc", p, relocalize=0.0).ig.gate.margin == 0.0
-    assert registry.make("ref+bclf", bc.make("lightdark")).ig.gate.margin == 0.0
+    assert registry.make("ref+bclf", bc.make("space")).ig.gate.margin == 0.0   # no ig_hysteresis: 0
     with pytest.raises(InvalidParameterError):
         registry.make("ours", p, relocalize=-1.0)
 

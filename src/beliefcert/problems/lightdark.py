@@ -10,6 +10,17 @@ Choices the paper leaves open (documented in the README):
 * ``horizon = 10 s`` (50 measurements; the MCTS comparison runs 100 steps of 0.1 s), ``dt = 0.02`` (50 Hz safety filter), N = 1000
   particles (the outer filter size of the MCTS comparison).
 * reference gain 1 /s (u = -mean, saturated at |u| <= 10).
+* ``ig_hysteresis = 0.5`` m (`beliefcert.control.lyapunov.RelocalizationGate`): after
+  localisation the BCLF constraint stays off until ``R_eps > 0.5``, i.e. until the conformal
+  radius exceeds eps + 0.5 = 1 m = the goal radius, where the eps-ball could not fit the goal
+  even with the mean at its centre.  Why: in the dark (observation std 7 m at the goal) the
+  99 % radius of a localised belief is set by its outermost ~10 particles and wanders around
+  eps under resampling (measured: up to R_eps = +0.3 after the first localisation in 1 % of
+  episodes), so under the per-step rule (margin 0) a fluctuation of a few centimetres on the
+  way to the goal, or while the mean settles to ``|mean| <= eps``, sent the robot back to the
+  light and the episode timed out.  Tuning seeds 6000, 6100, 6200, 6300 (400 episodes of
+  ``ours``): success 0.9725 at margin 0, 0.99 at 0.3, 0.995 at 0.5 and at inf (the two
+  failures left are avoid failures before the first localisation); docs/bclf.md.
 """
 from __future__ import annotations
 
@@ -45,6 +56,7 @@ class Lightdark(geo.GeometricBarrier):
     eps: float = positive(0.5)
     delta_l: float = probability(0.01)
     delta_a_bar: float = probability(0.01)     #: per-interval safety 0.99 (paper)
+    ig_hysteresis: float = nonnegative(0.5, inf_ok=True)   #: BCLF relocalisation margin (m; inf: never), module doc
     u_max: float = positive(10.0)              #: input bound |u| <= u_max (> 0)
     ref_gain: float = nonnegative(1.0)
     init_low: float = real_param(-10.0)        #: initial belief U(init_low, init_high) inside bounds
