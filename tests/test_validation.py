@@ -133,9 +133,11 @@ def test_primary_fields_drive_the_derived_ones():
 
 #: sha256 prefixes of every dataclass field of every registered problem (json, arrays as
 #: lists; the recipe of `experiments.runner.fingerprint`), recorded before the validation
-#: was added: the defaults must come out exactly as before
+#: was added: the defaults must come out exactly as before (lightdark: since its field
+#: ig_hysteresis = 0.5 was added, issue 10 item 7; it was 1760c52529920594, and the shipped
+#: table cells were recomputed for the new hash)
 DEFAULT_HASHES = {
-    "toy1d": "aeaea2245a4b3d22", "lightdark": "1760c52529920594", "antenna": "07c9f04311192685",
+    "toy1d": "aeaea2245a4b3d22", "lightdark": "692a0816528fdd36", "antenna": "07c9f04311192685",
     "bumper": "4d79d1490d496c0e", "space": "08802537fdfac239", "space-goal": "028195a24e5b7d2e",
 }
 
