@@ -362,3 +362,38 @@ def test_hessian_tolerance_is_relative_to_each_state():
     check_problem(_Over(LD, barrier_hess=lambda X: -X[:, :, None], **cubic))
     with pytest.raises(ProblemDefinitionError, match="barrier_hess disagrees"):
         check_problem(_Over(LD, barrier_hess=lambda X: -X[:, :, None] + 3e-3, **cubic))
+
+
+# ------------------------------------------------------------------ sampled mutation run
+# (docs/mutation.md, "Sampled score": survivors of the seeded sample of all mutants)
+SP = problems.make("space")
+
+
+def test_check_problem_finds_a_fused_step_that_swaps_the_inputs():
+    """The space platform's input box is the same on both axes, so its corners and centre all
+    have u_0 = u_1: only the uniformly drawn input of the fast-path check can see a fused step
+    that reads the inputs in the wrong order (`_check_fast_paths` 73: a scalar draw, i.e. an
+    input on the diagonal, would pass it)."""
+    def swapped(X, u, dt, Z):
+        return SP.fused_step(X, np.ascontiguousarray(u[::-1]), dt, Z)
+
+    check_problem(_Over(SP, fused_step=lambda X, u, dt, Z: SP.fused_step(X, u, dt, Z)), n_samples=32)
+    with pytest.raises(ProblemDefinitionError,
+                       match=r"^space: fused_step disagrees with the generic Euler-Maruyama step \+ "
+                             r"constrain \(relative error .+ > .+ at x = \[.+\], u = \[.+\], dt = .+\)$"):
+        check_problem(_Over(SP, fused_step=swapped), n_samples=32)
+
+
+def test_check_problem_names_the_barrier_all_output_and_the_state_that_disagree():
+    """A barrier_all whose h is off by 1e-6 relative: the message names "h" (not grad / hess)
+    and the state (`_check_fast_paths` 159 renamed the output, 171 dropped the state)."""
+    def h_off(X):
+        h, g, H = SP.barrier_all(X)
+        return h * (1 + 1e-6) + 1e-6, g, H
+
+    num = r"-?[0-9.e+-]+"
+    with pytest.raises(ProblemDefinitionError,
+                       match=rf"^space: barrier_all's h disagrees with barrier / barrier_grad / "
+                             rf"barrier_hess \(relative error {num} > {num} at x = "
+                             rf"\[{num}, {num}, {num}, {num}\]\)$"):
+        check_problem(_Over(SP, barrier_all=h_off, barrier_with_trace=_GONE), n_samples=32)

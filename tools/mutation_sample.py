@@ -16,8 +16,8 @@ and writes every mutant name to ``results/mutation/all_mutants.txt`` and the per
 to ``results/mutation/all_mutants.json``.  ``sample`` draws ``n`` names without replacement with
 ``numpy.random.default_rng(seed).choice`` from the sorted list (a uniform sample, so the
 per-module shares follow the module sizes).  ``score`` reads mutmut's results
-(``mutants/**/*.py.meta``), counts the survivors listed in docs/mutation.md as
-``- `name` (equivalent): ...`` as equivalent, and prints the kill rate with a 95 % Wilson
+(``mutants/**/*.py.meta``), counts the survivors listed in docs/mutation.md's section
+"Sampled score" as ``- `name` (equivalent): ...`` as equivalent, and prints the kill rate with a 95 % Wilson
 interval per module and overall.
 """
 
@@ -101,9 +101,20 @@ def wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
     return (max(0.0, c - h), min(1.0, c + h))
 
 
+SECTION = "## Sampled score"
+
+
 def judged() -> dict[str, str]:
+    """Survivors judged in docs/mutation.md's section "Sampled score" (only there: mutant numbers
+    change when a function changes, so the older lists elsewhere in that file name the mutants
+    of the code of their time)."""
     text = DOC.read_text() if DOC.exists() else ""
-    return dict(re.findall(r"^- `([^`]+)` \((equivalent|import-time)\):", text, re.M))
+    start = text.find("\n" + SECTION)
+    if start < 0:
+        return {}
+    end = text.find("\n## ", start + 1)
+    part = text[start:] if end < 0 else text[start:end]
+    return dict(re.findall(r"^- `([^`]+)` \((equivalent|killed by hand)\):", part, re.M))
 
 
 def results() -> dict[str, str]:
@@ -117,45 +128,91 @@ def results() -> dict[str, str]:
 
 
 KILLED = ("killed", "timeout", "segfault")
+COLS = ["killed", "timeout", "segfault", "survived", "no tests", "not checked", "equivalent",
+        "killed by hand", "left"]
 
 
-def score(seed: int, extra_killed: pathlib.Path | None = None) -> None:
+def _ratio(k: int, n: int) -> tuple[str, str]:
+    if not n:
+        return "-", "-"
+    lo, hi = wilson(k, n)
+    return f"{k}/{n} = {100 * k / n:.1f} %", f"[{100 * lo:.1f}, {100 * hi:.1f}] %"
+
+
+def score(seed: int, source: pathlib.Path | None = None, save: pathlib.Path | None = None) -> None:
+    """Print the per-module table of the sample; ``source``: statuses saved by an earlier
+    ``--save`` (default: mutmut's current results in ``mutants/``).
+
+    *tool*: mutmut's verdicts as they are, (killed + timeout + segfault) / all checked.
+    *judged*: survivors judged equivalent (docs/mutation.md) left out, and survivors whose
+    mutant, applied by hand (`hand`), fails the suite counted as killed (mutmut cannot
+    activate code that runs at import, e.g. field declarations)."""
     chosen = (OUTDIR / f"sample_{seed}.txt").read_text().split()
-    status, eq = results(), judged()
-    # survivors killed by tests written after the run, each confirmed by a rerun of the mutant
-    later = set(extra_killed.read_text().split()) if extra_killed and extra_killed.exists() else set()
+    status = json.loads(source.read_text()) if source else results()
+    verdict = judged()
+    if save:
+        save.write_text(json.dumps({n: status.get(n, "not checked") for n in chosen}, indent=0) + "\n")
     rows: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+    left = []
     for name in chosen:
         st = status.get(name, "not checked")
-        if st == "survived" and name in eq:
-            st = eq[name]
-        if st in ("survived", "no tests") and name in later:
-            st = "killed later"
-        rows[module_of(name)][st] += 1
-    cols = ["killed", "timeout", "segfault", "survived", "no tests", "equivalent", "import-time",
-            "not checked", "killed later"]
+        c = rows[module_of(name)]
+        c[st] += 1
+        if st in ("survived", "no tests"):
+            v = verdict.get(name)
+            c[v if v in ("equivalent", "killed by hand") else "left"] += 1
+            if v not in ("equivalent", "killed by hand"):
+                left.append(name)
     total: collections.Counter = collections.Counter()
-    print(f"sample {seed}: {len(chosen)} mutants")
-    print("| module | sampled | " + " | ".join(cols) + " | score (run) | 95 % Wilson | score (now) | 95 % Wilson |")
-    print("|---" * (len(cols) + 6) + "|")
+    print(f"sample {seed}: {len(chosen)} mutants" + (f" (statuses from {source.name})" if source else ""))
+    print("| module | sampled | " + " | ".join(COLS) + " | tool | 95 % Wilson | judged | 95 % Wilson |")
+    print("|---" * (len(COLS) + 6) + "|")
     for mod in sorted(rows) + ["**total**"]:
         c = rows[mod] if mod != "**total**" else total
         if mod != "**total**":
             total.update(c)
-        k_run = sum(c[s] for s in KILLED)
-        n_run = k_run + c["survived"] + c["no tests"] + c["killed later"]
-        k_now = k_run + c["killed later"]
+        k = sum(c[s] for s in KILLED)
+        tool = _ratio(k, k + c["survived"] + c["no tests"])
+        judged_ = _ratio(k + c["killed by hand"], k + c["killed by hand"] + c["left"])
+        print(f"| {mod} | {sum(c[s] for s in COLS[:6])} | " + " | ".join(str(c[s]) for s in COLS)
+              + f" | {tool[0]} | {tool[1]} | {judged_[0]} | {judged_[1]} |")
+    if left:
+        print("\nsurvivors neither judged equivalent nor killed by hand:")
+        print("\n".join(left))
 
-        def fmt(k: int, n: int) -> tuple[str, str]:
-            if not n:
-                return "-", "-"
-            lo, hi = wilson(k, n)
-            return f"{k}/{n} = {100 * k / n:.1f} %", f"[{100 * lo:.1f}, {100 * hi:.1f}] %"
 
-        run_s, run_i = fmt(k_run, n_run)
-        now_s, now_i = fmt(k_now, n_run)
-        print(f"| {mod} | {sum(c.values())} | " + " | ".join(str(c[s]) for s in cols)
-              + f" | {run_s} | {run_i} | {now_s} | {now_i} |")
+def hand(name: str, pytest_args: list[str]) -> int:
+    """Run ``pytest_args`` against a copy of ``src`` with mutant ``name`` written into it.
+
+    For the mutants mutmut cannot activate (code that runs at import: field declarations, the
+    registry's ``register`` calls) and to confirm a kill by hand: the mutated function replaces
+    the original in a temporary copy of the package (mutmut's own `apply` logic, which edits
+    ``src`` in place, redirected), and the tests import that copy (``PYTHONPATH``)."""
+    import shutil  # noqa: PLC0415
+    import subprocess  # noqa: PLC0415
+    import tempfile  # noqa: PLC0415
+
+    os.chdir(ROOT)
+    import libcst as cst  # noqa: PLC0415
+    from mutmut.mutation import diff_apply as D  # noqa: PLC0415
+    from mutmut.utils.format_utils import orig_function_and_class_names_from_key  # noqa: PLC0415
+
+    path = D.find_mutant(name).path
+    fname = orig_function_and_class_names_from_key(name)[0].rpartition(".")[-1]
+    orig = D.read_orig_module(path)
+    fn = D.find_top_level_function_or_method(orig, fname)
+    idx = D.read_functions_from_index(name, path)
+    mut = idx[1] if idx is not None else D.read_mutant_function(D.read_mutants_module(path), name)
+    code = orig.deep_replace(fn, mut.with_changes(name=cst.Name(fname))).code
+    with tempfile.TemporaryDirectory(prefix="mutant-") as tmp:
+        shutil.copytree(ROOT / "src", pathlib.Path(tmp) / "src")
+        (pathlib.Path(tmp) / path).write_text(code)
+        env = dict(os.environ, PYTHONPATH=str(pathlib.Path(tmp) / "src"), MPLBACKEND="Agg")
+        env.pop("MUTANT_UNDER_TEST", None)
+        rc = subprocess.call([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider",
+                              *pytest_args], env=env, cwd=ROOT)
+    print(f"{name}: pytest exit {rc} ({'killed' if rc == 1 else 'survived' if rc == 0 else 'error'})")
+    return rc
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -167,14 +224,21 @@ def main(argv: list[str] | None = None) -> None:
     s.add_argument("--seed", type=int, default=20261215)
     r = sub.add_parser("score")
     r.add_argument("--seed", type=int, default=20261215)
-    r.add_argument("--killed-later", type=pathlib.Path, default=OUTDIR / "killed_later.txt")
+    r.add_argument("--from", dest="source", type=pathlib.Path, default=None,
+                   help="statuses saved by an earlier --save (default: mutants/)")
+    r.add_argument("--save", type=pathlib.Path, default=None, help="write the sample's statuses here")
+    h = sub.add_parser("hand", help="run tests against a copy of src with one mutant applied")
+    h.add_argument("name")
+    h.add_argument("pytest_args", nargs=argparse.REMAINDER)
     a = ap.parse_args(argv)
     if a.cmd == "generate":
         generate()
     elif a.cmd == "sample":
         sample(a.n, a.seed)
+    elif a.cmd == "hand":
+        return hand(a.name, a.pytest_args)
     else:
-        score(a.seed, a.killed_later)
+        score(a.seed, a.source, a.save)
 
 
 if __name__ == "__main__":
