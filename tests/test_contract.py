@@ -167,6 +167,15 @@ def test_check_rejects_a_missing_reference_gain(name, hidden, law):
     assert f"missing the reference gain {hidden[0]}" in msg and law in msg
 
 
+def test_check_names_every_missing_reference_gain():
+    """Both gains of the double-integrator law missing: both named, in the law's order
+    (`_check_reference` 29 joined them with another separator)."""
+    with pytest.raises(ProblemDefinitionError,
+                       match=r"^space: missing the reference gains kp, kd: the double-integrator "
+                             r"reference law .*reads kp, kd, which this problem does not define$"):
+        check_problem(_Without(problems.make("space"), "kp", "kd"))
+
+
 def test_check_rejects_a_non_finite_reference_gain():
     class _NanGain(_Wrap):
         ref_gain = float("nan")

@@ -287,3 +287,30 @@ def test_loaded_actions_and_bounds_are_float_arrays(tmp_path):
         actions=[[int(a)] for a in range(-3, 4)], bounds=[[-15, 15]]))
     ck = load_checkpoint(ints)
     assert ck.actions.dtype == np.float64 and ck.bounds.dtype == np.float64
+
+
+# ------------------------------------------------------------------ sampled mutation run
+# (docs/mutation.md, "Sampled score")
+@pytest.mark.parametrize("arch", [set_arch(2, 7, (16, 8), enc_hidden=(8, 4), latent=3),
+                                  mlp_arch(3, 5, (6, 4))], ids=["set", "mlp"])
+def test_the_weight_limit_counts_exactly_the_weights_of_the_network(monkeypatch, arch):
+    """The architecture's weight count (refused above MAX_PARAMETERS) is the number of
+    parameters of the network it builds (`_mlp_size` 6: (d - 1) h per layer): an architecture
+    of exactly the limit passes, one weight less in the limit refuses it naming the count."""
+    from beliefcert.learning import checkpoint as ck
+
+    n = sum(p.numel() for p in build_qnet(arch).parameters())
+    monkeypatch.setattr(ck, "MAX_PARAMETERS", n)
+    assert ck.check_arch(dict(arch), "x.pt") == arch
+    monkeypatch.setattr(ck, "MAX_PARAMETERS", n - 1)
+    with pytest.raises(CheckpointError, match=rf"^'x\.pt': its architecture declares {n} weights, "
+                                              rf"more than {n - 1} \(not a BCLF checkpoint\)$"):
+        ck.check_arch(dict(arch), "x.pt")
+
+
+def test_a_folder_of_checkpoints_lists_what_it_holds(tmp_path):
+    for name in ("b.pt", "a.pt", "c.txt"):
+        (tmp_path / name).write_bytes(b"")
+    with pytest.raises(CheckpointError, match=r"is a folder, not a checkpoint file \(give the \.pt "
+                                              r"file itself; it holds a\.pt, b\.pt\)$"):
+        load_checkpoint(tmp_path)
