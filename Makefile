@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench clean mutate mutate-results
+.PHONY: setup demo test bench clean mutate mutate-results mutate-sample
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -41,6 +41,22 @@ mutate: $(VENV)/.mutate
 	mkdir -p mutants/src
 	$(MUTATE_ENV) $(BIN)/mutmut run --max-children $(MUTATE_JOBS) $(MUTANTS)
 	$(MAKE) --no-print-directory mutate-results
+
+# Sampled score over all configured modules (docs/mutation.md, "Sampled score"): list every
+# mutant (mutmut's generation step only), draw SAMPLE_N with SAMPLE_SEED (in draw order), run
+# the first SAMPLE_TAKE of them, print the per-module table with 95 % Wilson intervals.
+# From an interactive shell only: a background job of a non-interactive shell starts with
+# SIGINT ignored, which the Ctrl-C tests then see as a run that cannot be interrupted.
+SAMPLE_N ?= 300
+SAMPLE_SEED ?= 20261215
+SAMPLE_TAKE ?= $(SAMPLE_N)
+SAMPLE_FILE := results/mutation/sample_$(SAMPLE_SEED).txt
+mutate-sample: $(VENV)/.mutate
+	mkdir -p mutants/src
+	$(BIN)/python tools/mutation_sample.py generate
+	test -f $(SAMPLE_FILE) || $(BIN)/python tools/mutation_sample.py sample --n $(SAMPLE_N) --seed $(SAMPLE_SEED)
+	$(MUTATE_ENV) $(BIN)/mutmut run --max-children $(MUTATE_JOBS) $$(head -n $(SAMPLE_TAKE) $(SAMPLE_FILE))
+	$(BIN)/python tools/mutation_sample.py score --seed $(SAMPLE_SEED) --take $(SAMPLE_TAKE)
 
 # Per-module table from mutants/**/*.meta.  Survivors listed in docs/mutation.md as
 # "- `<mutant name>` (equivalent): reason" or "(import-time)" are counted in those columns;

@@ -114,7 +114,8 @@ def judged() -> dict[str, str]:
         return {}
     end = text.find("\n## ", start + 1)
     part = text[start:] if end < 0 else text[start:end]
-    return dict(re.findall(r"^- `([^`]+)` \((equivalent|killed by hand)\):", part, re.M))
+    return dict(re.findall(r"^- `([^`]+)` \((equivalent|killed by hand|killed by new test)\):",
+                           part, re.M))
 
 
 def results() -> dict[str, str]:
@@ -128,26 +129,29 @@ def results() -> dict[str, str]:
 
 
 KILLED = ("killed", "timeout", "segfault")
-COLS = ["killed", "timeout", "segfault", "survived", "no tests", "not checked", "equivalent",
-        "killed by hand", "left"]
+VERDICTS = ("equivalent", "killed by hand", "killed by new test")
+COLS = ["killed", "timeout", "segfault", "survived", "no tests", "not checked", *VERDICTS, "left"]
 
 
-def _ratio(k: int, n: int) -> tuple[str, str]:
+def _ratio(k: int, n: int) -> str:
     if not n:
-        return "-", "-"
+        return "- | -"
     lo, hi = wilson(k, n)
-    return f"{k}/{n} = {100 * k / n:.1f} %", f"[{100 * lo:.1f}, {100 * hi:.1f}] %"
+    return f"{k}/{n} = {100 * k / n:.1f} % | [{100 * lo:.1f}, {100 * hi:.1f}] %"
 
 
-def score(seed: int, source: pathlib.Path | None = None, save: pathlib.Path | None = None) -> None:
-    """Print the per-module table of the sample; ``source``: statuses saved by an earlier
-    ``--save`` (default: mutmut's current results in ``mutants/``).
+def score(seed: int, take: int | None = None, source: pathlib.Path | None = None,
+          save: pathlib.Path | None = None) -> None:
+    """Print the per-module table of the first ``take`` mutants of the sample (all: None).
 
-    *tool*: mutmut's verdicts as they are, (killed + timeout + segfault) / all checked.
-    *judged*: survivors judged equivalent (docs/mutation.md) left out, and survivors whose
-    mutant, applied by hand (`hand`), fails the suite counted as killed (mutmut cannot
-    activate code that runs at import, e.g. field declarations)."""
-    chosen = (OUTDIR / f"sample_{seed}.txt").read_text().split()
+    ``source``: statuses saved by an earlier ``--save`` (default: mutmut's current results in
+    ``mutants/``).  Columns: *tool*, mutmut's verdicts as they are, (killed + timeout +
+    segfault) / all checked; *judged*, the survivors judged equivalent in docs/mutation.md left
+    out and those whose mutant, applied by hand (`hand`) to code mutmut cannot activate (it
+    runs at import: field declarations, registrations), fails the suite counted as killed;
+    *with new tests*, also counting the survivors killed by a test written for them (each
+    confirmed with `hand`)."""
+    chosen = (OUTDIR / f"sample_{seed}.txt").read_text().split()[:take]
     status = json.loads(source.read_text()) if source else results()
     verdict = judged()
     if save:
@@ -159,25 +163,29 @@ def score(seed: int, source: pathlib.Path | None = None, save: pathlib.Path | No
         c = rows[module_of(name)]
         c[st] += 1
         if st in ("survived", "no tests"):
-            v = verdict.get(name)
-            c[v if v in ("equivalent", "killed by hand") else "left"] += 1
-            if v not in ("equivalent", "killed by hand"):
+            v = verdict.get(name, "left")
+            c[v] += 1
+            if v == "left":
                 left.append(name)
     total: collections.Counter = collections.Counter()
-    print(f"sample {seed}: {len(chosen)} mutants" + (f" (statuses from {source.name})" if source else ""))
-    print("| module | sampled | " + " | ".join(COLS) + " | tool | 95 % Wilson | judged | 95 % Wilson |")
-    print("|---" * (len(COLS) + 6) + "|")
+    print(f"sample {seed}: the first {len(chosen)} mutants"
+          + (f" (statuses from {source})" if source else ""))
+    print("| module | sampled | " + " | ".join(COLS)
+          + " | tool | 95 % Wilson | judged | 95 % Wilson | with new tests | 95 % Wilson |")
+    print("|---" * (len(COLS) + 8) + "|")
     for mod in sorted(rows) + ["**total**"]:
         c = rows[mod] if mod != "**total**" else total
         if mod != "**total**":
             total.update(c)
         k = sum(c[s] for s in KILLED)
-        tool = _ratio(k, k + c["survived"] + c["no tests"])
-        judged_ = _ratio(k + c["killed by hand"], k + c["killed by hand"] + c["left"])
+        hand_k, new_k = c["killed by hand"], c["killed by new test"]
+        rest = c["left"]
         print(f"| {mod} | {sum(c[s] for s in COLS[:6])} | " + " | ".join(str(c[s]) for s in COLS)
-              + f" | {tool[0]} | {tool[1]} | {judged_[0]} | {judged_[1]} |")
+              + f" | {_ratio(k, k + c['survived'] + c['no tests'])}"
+              + f" | {_ratio(k + hand_k, k + hand_k + new_k + rest)}"
+              + f" | {_ratio(k + hand_k + new_k, k + hand_k + new_k + rest)} |")
     if left:
-        print("\nsurvivors neither judged equivalent nor killed by hand:")
+        print("\nsurvivors not judged in docs/mutation.md:")
         print("\n".join(left))
 
 
@@ -224,6 +232,7 @@ def main(argv: list[str] | None = None) -> None:
     s.add_argument("--seed", type=int, default=20261215)
     r = sub.add_parser("score")
     r.add_argument("--seed", type=int, default=20261215)
+    r.add_argument("--take", type=int, default=None, help="score the first TAKE mutants of the sample")
     r.add_argument("--from", dest="source", type=pathlib.Path, default=None,
                    help="statuses saved by an earlier --save (default: mutants/)")
     r.add_argument("--save", type=pathlib.Path, default=None, help="write the sample's statuses here")
@@ -238,7 +247,7 @@ def main(argv: list[str] | None = None) -> None:
     elif a.cmd == "hand":
         return hand(a.name, a.pytest_args)
     else:
-        score(a.seed, a.source, a.save)
+        score(a.seed, a.take, a.source, a.save)
 
 
 if __name__ == "__main__":
