@@ -72,3 +72,23 @@ def test_kernel_check_names_the_part_the_state_and_both_values(monkeypatch, over
 def test_the_unmodified_proxy_passes(monkeypatch):
     _patched(monkeypatch, lambda m: {})
     check_mod.check_planner_kernel(make("lightdark"), n=500)
+
+
+@pytest.mark.parametrize("kw, message", [
+    (dict(step_penalty=float("nan")), r"step_penalty must be a finite number, got nan"),
+    (dict(r_fail="x"), r"r_fail must be a finite number, got 'x'"),
+    (dict(gamma=1.0), r"gamma must be in \(0, 1\), got 1\.0"),
+    (dict(budget=-0.5), r"budget must be >= 0, got -0\.5"),
+    (dict(depth=0), r"queries and depth must be >= 1, got \(1000, 0\)"),
+    (dict(n_particles=0), r"n_particles must be >= 1 or None, got 0"),
+    (dict(leaf={"cpomcpow": "greedy"}),
+     r"leaf must be a dict \{planner: leaf\} over \('cpomcpow', 'cpft-dpw'\) and \('zero', "
+     r"'true-cost', 'heuristic', 'random'\), got \{'cpomcpow': 'greedy'\}"),
+    (dict(leaf={"pomcp": "zero"}), r"leaf must be a dict \{planner: leaf\} over .+, got \{'pomcp': 'zero'\}"),
+])
+def test_planner_settings_refusals_name_the_field_rule_and_value(kw, message):
+    from beliefcert.errors import InvalidParameterError
+    from beliefcert.planners.settings import PlannerSettings
+
+    with pytest.raises(InvalidParameterError, match=rf"^PlannerSettings: {message}$"):
+        PlannerSettings(**kw)
