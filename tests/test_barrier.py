@@ -326,7 +326,7 @@ def test_history_minus_infinity():
     assert act.status == "infeasible" and act.bound == math.inf
     np.testing.assert_array_equal(act.u, [0.5, 0.0])        # rows still hold: u_nom kept
     b.xi[0] = np.nan
-    with pytest.raises(NonFiniteError):
+    with pytest.raises(NonFiniteError, match=r"^the history state xi of the belief holds NaN$"):
         f.certify(b, np.array([0.5, 0.0]))
 
 

@@ -92,3 +92,18 @@ def test_planner_settings_refusals_name_the_field_rule_and_value(kw, message):
 
     with pytest.raises(InvalidParameterError, match=rf"^PlannerSettings: {message}$"):
         PlannerSettings(**kw)
+
+
+def test_largest_step_reward_is_zero_unless_a_path_can_end_with_r_goal():
+    """Without a stop action and without goal_terminal every step's reward is -step_penalty -
+    w_dist dist <= 0, so R_max = 0 (`reward_bounds` 23 gave r_goal, a looser lambda_max)."""
+    from beliefcert.planners.settings import PlannerSettings
+
+    p = make("antenna")
+    width = float(np.hypot(*(p.bounds[list(p.loc_dims), 1] - p.bounds[list(p.loc_dims), 0])))
+    plain = PlannerSettings(step_penalty=2.0, w_dist=0.5)
+    assert plain.reward_bounds(p, True) == (-2.0 - 0.5 * width, 0.0)
+    stop = PlannerSettings(stop=0, step_penalty=2.0, w_dist=0.5)
+    assert stop.reward_bounds(p, False) == (-2.0 - 0.5 * width, 0.0)      # stop not offered
+    assert stop.reward_bounds(p, True) == (-100.0, 100.0)
+    assert PlannerSettings(goal_terminal=True).reward_bounds(p, False)[1] == 100.0
