@@ -397,3 +397,21 @@ def test_check_problem_names_the_barrier_all_output_and_the_state_that_disagree(
                              rf"barrier_hess \(relative error {num} > {num} at x = "
                              rf"\[{num}, {num}, {num}, {num}\]\)$"):
         check_problem(_Over(SP, barrier_all=h_off, barrier_with_trace=_GONE), n_samples=32)
+
+
+def test_a_fixed_field_takes_only_its_own_value():
+    """`with_overrides` on a fixed field: the environment's value (in any spelling: a list for
+    a tuple, "2" for 2) is a no-op, any other value is refused naming the field and both values
+    (`_override_equal` 3 inverted the tuple comparison)."""
+    assert with_overrides(AN, loc_dims=[0, 1]).loc_dims == (0, 1)
+    assert with_overrides(AN, loc_dims=("0", "1"), n="2").n == 2
+    with pytest.raises(InvalidParameterError,
+                       match=r"^antenna: loc_dims is fixed by the environment at \(0, 1\) and cannot "
+                             r"be overridden \(got \(1, 0\)\)$"):
+        with_overrides(AN, loc_dims=(1, 0))
+    with pytest.raises(InvalidParameterError, match=r"^antenna: loc_dims is fixed .* \(got 'xy'\)$"):
+        with_overrides(AN, loc_dims="xy")
+    with pytest.raises(InvalidParameterError,
+                       match=r"^antenna: n is fixed by the environment at 2 and cannot be overridden "
+                             r"\(got 3\)$"):
+        with_overrides(AN, n=3)
