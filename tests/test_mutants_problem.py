@@ -415,3 +415,18 @@ def test_a_fixed_field_takes_only_its_own_value():
                        match=r"^antenna: n is fixed by the environment at 2 and cannot be overridden "
                              r"\(got 3\)$"):
         with_overrides(AN, n=3)
+
+
+def test_the_name_given_at_construction_is_checked_and_stripped():
+    """The identity field (the name) is not overridable but a class may be built with one; it is
+    checked like a text field (`clean_value` 51 let it through unchecked)."""
+    from beliefcert.problems import Lightdark
+
+    assert Lightdark(name=" my-ld.2 ").name == "my-ld.2"
+    # (the message's label is the environment's name, here the refused one itself)
+    with pytest.raises(InvalidParameterError,
+                       match=r"^two words: name must be a name of letters, digits and _\.\+- \(at most "
+                             r"64\), got 'two words'$"):
+        Lightdark(name="two words")
+    with pytest.raises(InvalidParameterError, match=r"^3: name must be .*, got 3$"):
+        Lightdark(name=3)
