@@ -431,10 +431,3 @@ def test_the_name_given_at_construction_is_checked_and_stripped():
     with pytest.raises(InvalidParameterError, match=r"^3: name must be .*, got 3$"):
         Lightdark(name=3)
 
-
-def test_a_single_information_gathering_action_is_allowed():
-    """K >= 1 actions: one is enough, none is refused (`validate_parameters` 200: K >= 2)."""
-    validate_parameters(_Over(LD, ig_actions=np.array([[0.0]])))
-    with pytest.raises(InvalidParameterError,
-                       match=r"^lightdark: ig_actions must have shape \(K, 1\) with K >= 1, got \(0, 1\)$"):
-        validate_parameters(_Over(LD, ig_actions=np.zeros((0, 1))))

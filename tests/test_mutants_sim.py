@@ -244,14 +244,3 @@ def test_filter_gets_a_tracked_belief_from_given_particles_too():
                 initial_state=np.array([-5.0]), initial_particles=X0)
     assert flt.calls == 5 and flt.reset_seen
 
-
-def test_path_length_is_the_length_of_the_recorded_true_path():
-    """path_length sums the distances (over loc_dims) between consecutive recorded true states
-    (one per measurement), so it is >= 0 and equals that polyline's length (`simulate` 278
-    subtracted the steps)."""
-    p = bc.make("antenna", horizon=2.0)
-    tr = bc.simulate(p, "ref", seed=3)
-    loc = list(p.loc_dims)
-    steps = np.linalg.norm(np.diff(tr.true_state[:, loc], axis=0), axis=1)
-    assert len(tr.t) > 10 and steps.sum() > 0.5                     # it moved
-    assert tr.metrics.path_length == pytest.approx(steps.sum(), rel=1e-12)

@@ -167,6 +167,8 @@ def score(seed: int, take: int | None = None, source: pathlib.Path | None = None
             c[v] += 1
             if v == "left":
                 left.append(name)
+        elif st == "not checked" and verdict.get(name) == "killed by hand":
+            c["killed by hand"] += 1                  # not reached by the run, applied by hand
     total: collections.Counter = collections.Counter()
     print(f"sample {seed}: the first {len(chosen)} mutants"
           + (f" (statuses from {source})" if source else ""))
