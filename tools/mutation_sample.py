@@ -7,10 +7,12 @@ is therefore estimated from a seeded uniform random sample of the mutants (docs/
 
     python tools/mutation_sample.py generate            # mutmut's own generation step only
     python tools/mutation_sample.py sample --n 300 --seed 20261215
-    mutmut run --max-children 1 $(cat results/mutation/sample_20261215.txt)
-    python tools/mutation_sample.py score --seed 20261215
+    mutmut run --max-children 1 $(head -n 150 results/mutation/sample_20261215.txt)
+    python tools/mutation_sample.py score --seed 20261215 --take 150
+    python tools/mutation_sample.py hand <mutant> tests/test_x.py   # one mutant, by hand
 
-``make mutate-sample`` runs the four steps.  ``generate`` calls mutmut's generation functions
+``make mutate-sample`` runs the first four steps.  The sample file is in draw order, so its
+first K names are a uniform sample of K (``--take``).  ``generate`` calls mutmut's generation functions
 (the ones ``mutmut run`` calls first) without collecting test statistics or running a mutant,
 and writes every mutant name to ``results/mutation/all_mutants.txt`` and the per-module totals
 to ``results/mutation/all_mutants.json``.  ``sample`` draws ``n`` names without replacement with
