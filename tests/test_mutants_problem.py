@@ -362,3 +362,72 @@ def test_hessian_tolerance_is_relative_to_each_state():
     check_problem(_Over(LD, barrier_hess=lambda X: -X[:, :, None], **cubic))
     with pytest.raises(ProblemDefinitionError, match="barrier_hess disagrees"):
         check_problem(_Over(LD, barrier_hess=lambda X: -X[:, :, None] + 3e-3, **cubic))
+
+
+# ------------------------------------------------------------------ sampled mutation run
+# (docs/mutation.md, "Sampled score": survivors of the seeded sample of all mutants)
+SP = problems.make("space")
+
+
+def test_check_problem_finds_a_fused_step_that_swaps_the_inputs():
+    """The space platform's input box is the same on both axes, so its corners and centre all
+    have u_0 = u_1: only the uniformly drawn input of the fast-path check can see a fused step
+    that reads the inputs in the wrong order (`_check_fast_paths` 73: a scalar draw, i.e. an
+    input on the diagonal, would pass it)."""
+    def swapped(X, u, dt, Z):
+        return SP.fused_step(X, np.ascontiguousarray(u[::-1]), dt, Z)
+
+    check_problem(_Over(SP, fused_step=lambda X, u, dt, Z: SP.fused_step(X, u, dt, Z)), n_samples=32)
+    with pytest.raises(ProblemDefinitionError,
+                       match=r"^space: fused_step disagrees with the generic Euler-Maruyama step \+ "
+                             r"constrain \(relative error .+ > .+ at x = \[.+\], u = \[.+\], dt = .+\)$"):
+        check_problem(_Over(SP, fused_step=swapped), n_samples=32)
+
+
+def test_check_problem_names_the_barrier_all_output_and_the_state_that_disagree():
+    """A barrier_all whose h is off by 1e-6 relative: the message names "h" (not grad / hess)
+    and the state (`_check_fast_paths` 159 renamed the output, 171 dropped the state)."""
+    def h_off(X):
+        h, g, H = SP.barrier_all(X)
+        return h * (1 + 1e-6) + 1e-6, g, H
+
+    num = r"-?[0-9.e+-]+"
+    with pytest.raises(ProblemDefinitionError,
+                       match=rf"^space: barrier_all's h disagrees with barrier / barrier_grad / "
+                             rf"barrier_hess \(relative error {num} > {num} at x = "
+                             rf"\[{num}, {num}, {num}, {num}\]\)$"):
+        check_problem(_Over(SP, barrier_all=h_off, barrier_with_trace=_GONE), n_samples=32)
+
+
+def test_a_fixed_field_takes_only_its_own_value():
+    """`with_overrides` on a fixed field: the environment's value (in any spelling: a list for
+    a tuple, "2" for 2) is a no-op, any other value is refused naming the field and both values
+    (`_override_equal` 3 inverted the tuple comparison)."""
+    assert with_overrides(AN, loc_dims=[0, 1]).loc_dims == (0, 1)
+    assert with_overrides(AN, loc_dims=("0", "1"), n="2").n == 2
+    with pytest.raises(InvalidParameterError,
+                       match=r"^antenna: loc_dims is fixed by the environment at \(0, 1\) and cannot "
+                             r"be overridden \(got \(1, 0\)\)$"):
+        with_overrides(AN, loc_dims=(1, 0))
+    with pytest.raises(InvalidParameterError, match=r"^antenna: loc_dims is fixed .* \(got 'xy'\)$"):
+        with_overrides(AN, loc_dims="xy")
+    with pytest.raises(InvalidParameterError,
+                       match=r"^antenna: n is fixed by the environment at 2 and cannot be overridden "
+                             r"\(got 3\)$"):
+        with_overrides(AN, n=3)
+
+
+def test_the_name_given_at_construction_is_checked_and_stripped():
+    """The identity field (the name) is not overridable but a class may be built with one; it is
+    checked like a text field (`clean_value` 51 let it through unchecked)."""
+    from beliefcert.problems import Lightdark
+
+    assert Lightdark(name=" my-ld.2 ").name == "my-ld.2"
+    # (the message's label is the environment's name, here the refused one itself)
+    with pytest.raises(InvalidParameterError,
+                       match=r"^two words: name must be a name of letters, digits and _\.\+- \(at most "
+                             r"64\), got 'two words'$"):
+        Lightdark(name="two words")
+    with pytest.raises(InvalidParameterError, match=r"^3: name must be .*, got 3$"):
+        Lightdark(name=3)
+
