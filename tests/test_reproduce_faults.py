@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -92,6 +93,10 @@ def _outcome(out: Path) -> tuple[dict, dict]:
 
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
+    # a first run fills the compile caches (numba, geometry kernels): on a fresh machine it is
+    # several times slower than the runs the test interrupts, whose delays are drawn as
+    # fractions of ``wall``, so ``wall`` is timed on a second, warm run
+    _run(tmp_path_factory.mktemp("warm"))
     out = tmp_path_factory.mktemp("clean")
     t0 = time.monotonic()
     _run(out)
@@ -115,6 +120,8 @@ def test_killed_and_interrupted_runs_resume_to_the_uninterrupted_result(uninterr
         assert codes[-1] in (0, 130, -signal.SIGKILL, -signal.SIGINT), codes
         if out.exists():
             _check_complete(out, temps_allowed=True)
+        if codes[-1] == 0:          # finished before the signal (a quieter moment): start the
+            shutil.rmtree(out)      # folder over, so that the next signal lands mid-run
     assert any(rc != 0 for rc in codes), codes                # some run was cut short
     _run(out)
     _check_complete(out, temps_allowed=False)
