@@ -515,7 +515,16 @@ class CompiledField:
         return X
 
     def _pick(self, mode, N, S_nz=()):
-        serial, parallel = _kernels(self.expr, mode, S_nz)
+        # the kernels are looked up once per mode: the lookup key is the tree's structure,
+        # a walk over every node (0.15 ms per call on the space platform's tree, as much as a
+        # sixth of a certify at 8000 particles); the tree is fixed once compiled (its
+        # parameters were read in __init__)
+        try:
+            serial, parallel = self._kernels_of[(mode, S_nz)]
+        except (AttributeError, KeyError):
+            if not hasattr(self, "_kernels_of"):
+                self._kernels_of = {}
+            serial, parallel = self._kernels_of[(mode, S_nz)] = _kernels(self.expr, mode, S_nz)
         return parallel if N >= PARALLEL_MIN else serial
 
     def value(self, X) -> np.ndarray:
