@@ -56,14 +56,20 @@ def pf_step_space_N8000() -> dict:
     return rec
 
 
-def evaluate_lightdark_ref_100() -> dict:
-    """100 episodes of `ref` on Lightdark with 2 workers (and 1 worker for the ratio)."""
+def _evaluate_100(env: str, controller: str) -> tuple:
+    """(result, seconds) of 100 episodes on 2 workers, and 20 episodes on 1 worker scaled to
+    100 (the comparison in the same run)."""
     t0 = time.perf_counter()
-    res = evaluate("lightdark", "ref", episodes=100, seed=0, workers=2)
+    res = evaluate(env, controller, episodes=100, seed=0, workers=2)
     t2 = time.perf_counter() - t0
     t0 = time.perf_counter()
-    evaluate("lightdark", "ref", episodes=20, seed=0, workers=1)
-    t1 = (time.perf_counter() - t0) * 5
+    evaluate(env, controller, episodes=20, seed=0, workers=1)
+    return res, t2, (time.perf_counter() - t0) * 5
+
+
+def evaluate_lightdark_ref_100() -> dict:
+    """100 episodes of `ref` on Lightdark with 2 workers (and 1 worker for the ratio)."""
+    res, t2, t1 = _evaluate_100("lightdark", "ref")
     return {"name": "evaluate_lightdark_ref_100", "median_s": t2, "repeats": 1, "goal_s": 30.0,
             "workers": 2, "estimated_1_worker_s": t1, "reach": res.reach, "avoid": res.avoid}
 
@@ -71,12 +77,7 @@ def evaluate_lightdark_ref_100() -> dict:
 def evaluate_antenna_ours_100() -> dict:
     """100 episodes of `ours` on Antenna with 2 workers (issue 11's table: goal 20 s), beside
     20 episodes on 1 worker scaled to 100 (the ratio shows what the pool buys)."""
-    t0 = time.perf_counter()
-    res = evaluate("antenna", "ours", episodes=100, seed=0, workers=2)
-    t2 = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    evaluate("antenna", "ours", episodes=20, seed=0, workers=1)
-    t1 = (time.perf_counter() - t0) * 5
+    res, t2, t1 = _evaluate_100("antenna", "ours")
     return {"name": "evaluate_antenna_ours_100", "median_s": t2, "repeats": 1, "goal_s": 20.0,
             "workers": 2, "estimated_1_worker_s": t1, "ratio_1_vs_2_workers": t1 / t2,
             "success": res.success, "avoid": res.avoid}

@@ -72,6 +72,24 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def json_safe(obj):
+    """``obj`` as strict JSON data: NaN and inf become None, numpy scalars Python numbers;
+    dicts, lists and tuples are walked (tuples become lists)."""
+    import math
+
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
 def atomic_write_json(path: str | os.PathLike, obj, **kw) -> Path:
     """``json.dumps(obj, **kw)`` written atomically (NaN/inf are refused: strict JSON)."""
     kw.setdefault("allow_nan", False)

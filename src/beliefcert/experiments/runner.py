@@ -40,7 +40,8 @@ import numpy as np
 
 from .. import validate
 from ..errors import BeliefCertError, InvalidParameterError, UnknownNameError
-from ..io import FolderLock, atomic_write_json, atomic_write_text, check_output_dir, check_output_path
+from ..io import (FolderLock, atomic_write_json, atomic_write_text, check_output_dir,
+                  check_output_path, json_safe)
 from . import COMPOSITES, FIGURES, TABLES, Figure, Table
 
 #: cell files larger than this are not read (a 100-episode cell is about 30 kB)
@@ -495,17 +496,6 @@ def markdown(result: dict, table: Table | None = None) -> str:
 
 
 # ------------------------------------------------------------------ figures
-def _json_safe(obj):
-    """NaN/inf -> None, so the figure JSON is strict JSON."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    return obj
-
-
 def figure_key(fig: Figure) -> dict:
     """What a figure's episode depends on (stored in its JSON as ``"key"``)."""
     from . import Cell
@@ -559,7 +549,7 @@ def run_figure(fig: Figure, out: Path, echo=print, *, reuse: bool = False) -> di
         animate_episode(traj, str(targets[1]))
         js = json.loads(json.dumps(traj.to_json(), default=str))
         js["key"] = figure_key(fig)
-        js = _json_safe(js)
+        js = json_safe(js)
         atomic_write_json(targets[2], js)
     echo(f"  wrote {out / fig.name}.png/.gif/.json: {traj.metrics}")
     return js

@@ -33,6 +33,7 @@ import numpy as np
 
 from .. import validate
 from ..errors import InvalidParameterError
+from ..io import json_safe
 
 __all__ = ["slack", "admissibility_trace", "AdmissibilityResult"]
 
@@ -80,7 +81,7 @@ class AdmissibilityResult:
 
     def to_dict(self) -> dict:
         """JSON-ready (non-finite numbers as None)."""
-        return _clean({"env": self.env, "controller": self.controller, "options": self.options,
+        return json_safe({"env": self.env, "controller": self.controller, "options": self.options,
                 "seed": self.seed, "episodes": self.episodes, "summary": self.summary,
                 "per_episode": self.per_episode})
 
@@ -99,16 +100,6 @@ class AdmissibilityResult:
             v = s.get(key)
             lines.append(f"| {text} | {v if not isinstance(v, float) else f'{v:.3g}'} |")
         return "\n".join(lines)
-
-
-def _clean(obj):
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    return obj
 
 
 def admissibility_trace(env, controller: str = "ours", *, episodes: int = 20, seed: int = 0,

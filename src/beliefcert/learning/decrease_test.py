@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InvalidParameterError
+from ..io import json_safe
 from .. import validate
 
 DEFAULT_BELIEFS = 40
@@ -201,18 +202,6 @@ def _rate(x: float) -> str:
     return "n/a" if not math.isfinite(x) else f"{x:.3f}"
 
 
-def _plain(obj):
-    if isinstance(obj, dict):
-        return {k: _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    return obj
-
-
 def _bar(progress: bool, total: int, desc: str, unit: str):
     if not progress:
         return None
@@ -232,7 +221,7 @@ class DecreaseTestResult:
     def to_json(self) -> dict:
         """Plain JSON (NaN, e.g. a rate over no clear-cut pair, becomes null)."""
         first = self.views[0].summary
-        return _plain({
+        return json_safe({
             "env": self.env, **self.config,
             "n_beliefs": len(self.beliefs),
             "view": self.views[0].name,
