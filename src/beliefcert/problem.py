@@ -216,11 +216,14 @@ def fast_path(problem, name: str):
     return fn
 
 
+#: the BCBF's class-K function alpha_3(h) = DEFAULT_GAMMA h where a problem declares no
+#: ``cbf_gamma`` (resolved by `beliefcert.spec.cbf_gamma`; `beliefcert.control.barrier`)
+DEFAULT_GAMMA = 10.0
+
 #: optional tuning attributes the library reads with a default: name -> (default, meaning)
 OPTIONAL_ATTRIBUTES: dict[str, tuple[Any, str]] = {
-    "cbf_gamma": (10.0, "BCBF class-K function alpha_3(h) = cbf_gamma h: a number > 0 (at most "
-                        "1e12) or a callable alpha_3; default beliefcert.control.barrier."
-                        "DEFAULT_GAMMA = 10"),
+    "cbf_gamma": (DEFAULT_GAMMA, "BCBF class-K function alpha_3(h) = cbf_gamma h: a number > 0 "
+                                 "(at most 1e12) or a callable alpha_3; default DEFAULT_GAMMA"),
     "ig_hysteresis": (0.0, "BCLF relocalisation margin of RelocalizationGate (>= 0, inf: never "
                            "relocalise); default 0"),
     "bclf_model": (None, "name of the shipped BCLF checkpoint this problem uses; default the "
@@ -762,10 +765,13 @@ def _check_optional_attributes(problem, fail, dz_measured: int) -> None:
             what(problem)
         except (ProblemDefinitionError, InvalidParameterError) as e:
             fail(str(e).split(": ", 1)[-1] if str(e).startswith(f"{problem.name}: ") else str(e))
-    if getattr(problem, "dz", None) is not None:
-        v = problem.dz
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or int(v) != dz_measured:
-            fail(f"dz = {v!r} disagrees with measure(), which returns {dz_measured} entries per state")
+    try:
+        dz = spec.declared_dz(problem)
+    except ProblemDefinitionError:
+        dz = -1                              # not a positive integer: reported below
+    if dz is not None and dz != dz_measured:
+        fail(f"dz = {problem.dz!r} disagrees with measure(), which returns {dz_measured} entries "
+             f"per state")
 
 
 def _check_fast_paths(problem, fail, X: np.ndarray, rng: np.random.Generator) -> None:

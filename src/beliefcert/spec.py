@@ -45,7 +45,8 @@ from typing import TYPE_CHECKING, Any, Callable, Protocol, runtime_checkable
 import numpy as np
 
 from .errors import InvalidParameterError, ProblemDefinitionError
-from .problem import _NAME_RE, FAST_PATHS, ReachAvoidProblem, fast_path, with_overrides
+from .problem import (_NAME_RE, DEFAULT_GAMMA, FAST_PATHS, ReachAvoidProblem, fast_path,
+                      with_overrides)
 
 if TYPE_CHECKING:                                   # pragma: no cover
     from .learning.train import TrainConfig
@@ -54,9 +55,6 @@ __all__ = ["EnvSpec", "Marker", "Block", "Curve1D", "DeclaresTrainConfig",
            "DeclaresMapDecorations", "DEFAULT_GAMMA", "cbf_gamma", "relocalization_margin",
            "bclf_model", "declared_dz", "train_config", "map_decorations", "fast_path", "declarations"]
 
-#: the BCBF's class-K function alpha_3(h) = DEFAULT_GAMMA h where a problem declares no
-#: ``cbf_gamma`` (`beliefcert.control.barrier`)
-DEFAULT_GAMMA = 10.0
 
 
 # --------------------------------------------------------------------------- the registry entry
