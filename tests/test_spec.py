@@ -198,35 +198,39 @@ def _is_problem(node) -> bool:
         and isinstance(node.value, ast.Name) and node.value.id == "self"
 
 
+def _lookups(source: str, where: str, env_names: set) -> list[str]:
+    """Every getattr / hasattr probe of a problem and every comparison, subscript or dict
+    naming an environment in ``source``."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) \
+                and node.func.id in ("getattr", "hasattr") and node.args \
+                and _is_problem(node.args[0]) and not (
+                    len(node.args) > 1 and isinstance(node.args[1], ast.Constant)
+                    and node.args[1].value == "name"):
+            found.append(f"{where}:{node.lineno} {ast.unparse(node)}")
+        if isinstance(node, (ast.Compare, ast.Subscript, ast.Dict)):
+            consts = [c.value for c in ast.walk(node)
+                      if isinstance(c, ast.Constant) and isinstance(c.value, str)]
+            hit = env_names.intersection(consts)
+            if hit:
+                found.append(f"{where}:{node.lineno} names {sorted(hit)}: {ast.unparse(node)[:80]}")
+    return found
+
+
 def test_no_algorithm_probes_a_problem_or_branches_on_an_environment_name():
     env_names = set(problems.names())
-    found = []
-    for path in _algorithm_files():
-        tree = ast.parse(path.read_text())
-        for node in ast.walk(tree):
-            if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) \
-                    and node.func.id in ("getattr", "hasattr") and node.args \
-                    and _is_problem(node.args[0]) and not (
-                        len(node.args) > 1 and isinstance(node.args[1], ast.Constant)
-                        and node.args[1].value == "name"):
-                found.append(f"{path.relative_to(SRC)}:{node.lineno} {ast.unparse(node)}")
-            if isinstance(node, (ast.Compare, ast.Subscript, ast.Dict)):
-                consts = [c.value for c in ast.walk(node)
-                          if isinstance(c, ast.Constant) and isinstance(c.value, str)]
-                hit = env_names.intersection(consts)
-                if hit:
-                    found.append(f"{path.relative_to(SRC)}:{node.lineno} names {sorted(hit)}: "
-                                 f"{ast.unparse(node)[:80]}")
+    found = [hit for path in _algorithm_files()
+             for hit in _lookups(path.read_text(), str(path.relative_to(SRC)), env_names)]
     assert not found, "environment lookups outside beliefcert.spec:\n" + "\n".join(found)
 
 
 def test_the_scan_sees_a_probe():
-    """The scan above is not vacuous: it flags the kind of line it forbids."""
-    src = ("def f(problem):\n    g = getattr(problem, 'cbf_gamma', 10)\n"
+    """The scan above is not vacuous: it flags each kind of line it forbids, and only those."""
+    src = ("def f(problem, self=None):\n    g = getattr(problem, 'cbf_gamma', 10)\n"
+           "    h = hasattr(self.problem, 'light')\n    n = getattr(problem, 'name')\n"
+           "    c = {'antenna': 1}\n"
            "    return 1 if problem.name == 'antenna' else 2\n")
-    tree = ast.parse(src)
-    calls = [n for n in ast.walk(tree) if isinstance(n, ast.Call) and _is_problem(n.args[0])]
-    comps = [n for n in ast.walk(tree) if isinstance(n, ast.Compare)
-             and "antenna" in [c.value for c in ast.walk(n) if isinstance(c, ast.Constant)]]
-    assert len(calls) == 1 and len(comps) == 1
+    hits = _lookups(src, "x.py", {"antenna"})
+    assert [h.split(" ")[0] for h in hits] == ["x.py:2", "x.py:3", "x.py:5", "x.py:6"], hits
     assert sum(1 for _ in _algorithm_files()) > 20
