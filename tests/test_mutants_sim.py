@@ -243,3 +243,4 @@ def test_filter_gets_a_tracked_belief_from_given_particles_too():
     bc.simulate(p, ControlStack("c", ig=_Clock(((math.inf, 1.0),)), filter=flt), seed=0,
                 initial_state=np.array([-5.0]), initial_particles=X0)
     assert flt.calls == 5 and flt.reset_seen
+
