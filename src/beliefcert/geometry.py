@@ -657,6 +657,17 @@ def compile_field(expr: Node, sigma=None):
     return CompiledField(expr, sigma)
 
 
+def tree_trace(method):
+    """Mark a problem's ``barrier_with_trace`` as exactly ``compiled_for(self).with_trace(X)``
+    (the compiled trace kernel of its ``barrier_geometry()`` tree, `beliefcert.geometry_kernel`).
+
+    The BCBF filter then embeds that tree's code in its rows kernel (one pass over the
+    particles for h, grad h, the trace and the rows, no (N, n) temporaries), which computes
+    the same numbers; it does so only for frozen dataclasses (the tree cannot change)."""
+    method.compiled_tree_trace = True
+    return method
+
+
 class GeometricBarrier:
     """Mixin for a problem whose barrier is a geometry tree: define ``barrier_geometry()``.
 
@@ -690,6 +701,7 @@ class GeometricBarrier:
         """(h, grad, hess) in one compiled pass."""
         return self._compiled_barrier().all(X)
 
+    @tree_trace
     def barrier_with_trace(self, X):
         """(h, grad h, tr(sigma sigma^T hess h)) in one compiled pass (the BCBF's fast path)."""
         return self._compiled_barrier().with_trace(X)

@@ -44,6 +44,7 @@ on the workspace's faces, at four inputs and two step sizes):
   ``barrier_hess``;
 * `BarrierWithTrace` ``barrier_with_trace(X) -> (h, grad, tr(sigma sigma^T hess))``: against
   ``barrier``, ``barrier_grad`` and the trace of ``barrier_hess``;
+* `DriftMatrix` ``drift_matrix() -> F (n, n)``: a linear drift, against ``drift(X) = X F^T``;
 * `BarrierGeometry` ``barrier_geometry() -> beliefcert.geometry.Node``: the barrier as a tree
   of geometry primitives, compiled into one kernel (`beliefcert.geometry_kernel`); its
   compiled value, gradient, trace and Hessian against the tree's numpy evaluation, and the
@@ -191,12 +192,24 @@ class BarrierGeometry(Protocol):
     def barrier_geometry(self) -> Any: ...
 
 
+@runtime_checkable
+class DriftMatrix(Protocol):
+    """Optional: ``drift_matrix() -> F (n, n)``, a linear drift ``drift(X) == X @ F.T``.  The
+    BCBF rows kernel then computes ``f(x_i)`` inline for each particle instead of calling
+    ``drift`` on all of them (`beliefcert.control.barrier`; entries that are zero are skipped,
+    so ``f_j = x_k F_jk`` for a single non-zero entry is the drift's own copy, bit for bit).
+    Checked against ``drift`` to `FAST_TOL`."""
+
+    def drift_matrix(self) -> np.ndarray: ...
+
+
 #: the optional fast paths: attribute -> the Protocol that declares it
 FAST_PATHS: dict[str, type] = {
     "fused_step": FusedStep,
     "barrier_all": BarrierAll,
     "barrier_with_trace": BarrierWithTrace,
     "barrier_geometry": BarrierGeometry,
+    "drift_matrix": DriftMatrix,
 }
 
 def fast_path(problem, name: str):
@@ -803,6 +816,14 @@ def _check_fast_paths(problem, fail, X: np.ndarray, rng: np.random.Generator) ->
                     fail(f"fused_step disagrees with the generic Euler-Maruyama step + constrain "
                          f"(relative error {worst:.3g} > {FAST_TOL:g} at x = {S[i].tolist()}, "
                          f"u = {u.tolist()}, dt = {dt:g})")
+    if declared["drift_matrix"]:
+        F = np.asarray(problem.drift_matrix(), dtype=float)
+        if F.shape != (n, n) or not np.isfinite(F).all():
+            fail(f"drift_matrix() must return a finite (n, n) = ({n}, {n}) matrix, got shape {F.shape}")
+        ok, worst, i = _agree(X @ F.T, problem.drift(X))
+        if not ok:
+            fail(f"drift_matrix() disagrees with drift (X F^T vs drift(X): relative error "
+                 f"{worst:.3g} > {FAST_TOL:g} at x = {X[i].tolist() if i >= 0 else '?'})")
     h = problem.barrier(X)
     dh = problem.barrier_grad(X)
     needs_hess = declared["barrier_all"] or declared["barrier_with_trace"]

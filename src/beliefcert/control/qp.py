@@ -321,8 +321,10 @@ def _scan2(Af, b, nrm, x0, x1, vtol):
 
 
 @numba.njit(cache=True)
-def _qp2_kernel(A, b, u_nom, lo, hi, max_iter):
-    """m = 2 working-set cutting-plane method.  Returns (u0, u1, code, active, max_viol, iters)."""
+def _qp2_full(A, b, u_nom, lo, hi, max_iter):
+    """m = 2 working-set cutting-plane method over all rows (the reference of `_qp2_kernel`,
+    which runs the same iterations on the rows that can matter).
+    Returns (u0, u1, code, active, max_viol, iters)."""
     code = _check_vectors(u_nom, lo, hi)
     if code != _OPTIMAL:
         return 0.0, 0.0, code, 0, 0.0, 0
@@ -428,6 +430,236 @@ def _qp2_kernel(A, b, u_nom, lo, hi, max_iter):
         if r > rmax:
             rmax = r
         if abs(r) <= act * nrm[i] and nrm[i] < np.inf:
+            active += 1
+    return x0, x1, code, active, rmax, it
+
+
+#: candidate rows of the screened 2-D solve: those within the guaranteed travel distance of
+#: the iterates (see `_qp2_kernel`) times this factor, plus the margins below
+SCREEN_FACTOR = 1.01
+#: relative margin (of 1 + |b_i|/||A_i|| + ||x0||_1) that covers the rounding of the
+#: normalised residuals at the start point (about 1e-15) many times over
+SCREEN_MARGIN = 2e-9
+
+
+@numba.njit(cache=True)
+def _screen_distance(u_nom, lo, hi):
+    """(s0, s1, D): the start point x0 (u_nom projected onto the box) and the bound D on
+    ``||x - x0||`` over the iterates of a feasible problem (`_qp2_kernel`)."""
+    un0 = u_nom[0]
+    un1 = u_nom[1]
+    s0 = min(max(un0, lo[0]), hi[0])
+    s1 = min(max(un1, lo[1]), hi[1])
+    d0 = max(abs(lo[0] - un0), abs(hi[0] - un0))
+    d1 = max(abs(lo[1] - un1), abs(hi[1] - un1))
+    return s0, s1, math.sqrt(d0 * d0 + d1 * d1) + math.sqrt((un0 - s0) ** 2 + (un1 - s1) ** 2)
+
+
+@numba.njit(cache=True)
+def _screen_rows(Af, b, s0, s1, D, radius, Ac, bc, nc):
+    """One pass over the rows: norms, zero rows, normalised residual at x0 = (s0, s1).
+
+    Copies, in their order, the rows that can matter at an iterate within distance D of x0
+    into ``Ac`` (flat), ``bc``, ``nc`` (norms; +inf for zero rows, which are always kept) and
+    returns ``(k, E, zero_bad, nmin, nmax)``: the number kept, the largest
+    ``s_i(x0) + margin_i`` of a row left out (-inf if none), whether a zero row has b < 0,
+    and the range of the norms (before the zero-row marks, as `_mark_zero_rows`)."""
+    p = b.shape[0]
+    x1n = abs(s0) + abs(s1)
+    xinf = max(abs(s0), abs(s1))
+    thr = -(SCREEN_FACTOR * D + 4.0 * ACTIVE_TOL * (1.0 + D + xinf) + SCREEN_MARGIN * (1.0 + D + x1n))
+    mconst = SCREEN_MARGIN * (1.0 + x1n)
+    # a row is left out when rm = r + SCREEN_MARGIN |b_i| < cut n (then t < thr), tested on
+    # squares (no square root; cut < 0): rm < 0 and rm^2 > cut^2 n^2 (1 + 1e-12), the factor
+    # covering the rounding of the squares.  Norms (sqrt) only for the rows kept, for the
+    # zero-row test where it can hold, and where the largest left-out t may improve.
+    cut = thr - mconst
+    cut2 = cut * cut * (1.0 + 1e-12)
+    rad2 = radius * radius * (1.0 - 1e-10)
+    k = 0
+    E = -np.inf
+    Ec2 = 0.0          # (E - mconst)^2 (1 + 1e-12): a row with rm^2 >= Ec2 n^2 has t <= E
+    zero_bad = False
+    n2min = np.inf
+    n2max = 0.0
+    for i in range(p):
+        a0 = Af[2 * i]
+        a1 = Af[2 * i + 1]
+        bi = b[i]
+        n2 = a0 * a0 + a1 * a1
+        if n2 < n2min:
+            n2min = n2
+        if n2 > n2max:
+            n2max = n2
+        zb = ZERO_ROW_TOL * abs(bi)
+        if not (n2 * rad2 > zb * zb):          # a zero row is possible: the exact test
+            n = math.sqrt(n2)
+            if n * radius <= zb:
+                # a zero row (norm +inf as in _qp2_full: never picked, never active) is
+                # kept: its residual counts in the max violation
+                if bi < 0.0:
+                    zero_bad = True
+                Ac[2 * k] = a0
+                Ac[2 * k + 1] = a1
+                bc[k] = bi
+                nc[k] = np.inf
+                k += 1
+                continue
+        rm = a0 * s0 + a1 * s1 - bi + SCREEN_MARGIN * abs(bi)
+        if rm < 0.0 and rm * rm > cut2 * n2:
+            if rm * rm < Ec2 * n2 or E == -np.inf:
+                n = math.sqrt(n2)
+                t = (a0 * s0 + a1 * s1 - bi) / n + SCREEN_MARGIN * (1.0 + abs(bi) / n + x1n)
+                if t > E:
+                    E = t
+                    Ec2 = (E - mconst) * (E - mconst) * (1.0 + 1e-12) if E < mconst else 0.0
+            continue
+        Ac[2 * k] = a0
+        Ac[2 * k + 1] = a1
+        bc[k] = bi
+        nc[k] = math.sqrt(n2)
+        k += 1
+    nmin = math.sqrt(n2min)
+    nmax = math.sqrt(n2max)
+    return k, E, zero_bad, nmin, nmax
+
+
+@numba.njit(cache=True)
+def _screen_holds(E, x0, x1, s0, s1):
+    """True when no row left out by `_screen_rows` (largest ``s_i(x0) + margin_i`` = E) is
+    violated or active at x = (x0, x1): ``E + ||x - (s0, s1)|| + margins < 0`` (the normalised
+    residual is 1-Lipschitz; the margins cover the active tolerance and the rounding)."""
+    dist = math.sqrt((x0 - s0) ** 2 + (x1 - s1) ** 2)
+    ax = max(abs(x0), abs(x1))
+    return E + 1.000001 * dist + 2.0 * ACTIVE_TOL * (1.0 + ax) + SCREEN_MARGIN * (1.0 + abs(x0) + abs(x1)) < 0.0
+
+
+@numba.njit(cache=True)
+def _qp2_kernel(A, b, u_nom, lo, hi, max_iter):
+    """m = 2 working-set method, the same iterations as `_qp2_full` on the rows that can matter.
+
+    Exact pre-screen.  Every iterate x of the working-set method solves the QP on a subset of
+    the rows, so ``||x - u_nom|| <= ||u* - u_nom|| <= D_u = max over the box of ||u - u_nom||``
+    (u* the optimum, in the box) when the problem is feasible; with x0 the start point (u_nom
+    projected onto the box) ``||x - x0|| <= D = D_u + ||u_nom - x0||``.  A row's normalised
+    residual ``s_i(x) = (A_i x - b_i)/||A_i||`` is 1-Lipschitz in x, so a row with
+    ``s_i(x0) < -D`` (by a margin) is neither violated nor active at any iterate: it is never
+    picked by a scan (a row is picked only when violated), never counted as active and never
+    raises the max violation.  One pass over the rows computes their norms, the zero-row marks
+    and ``s_i(x0)``, and copies the other rows, in their order, into compact arrays; the
+    iterations then scan only those (box rows indexed after them, as in `_qp2_full`), so they
+    are the same iterations with the same numbers.  Before every scan the bound is checked at
+    the actual iterate (``E + ||x - x0|| + margins < 0``, E the largest
+    ``s_i(x0) + margin_i`` of a screened-out row); where it fails (only possible for an
+    infeasible problem) or the norms need the hypot path, the whole solve is redone by
+    `_qp2_full`.  Returns (u0, u1, code, active, max_viol, iters)."""
+    code = _check_vectors(u_nom, lo, hi)
+    if code != _OPTIMAL:
+        return 0.0, 0.0, code, 0, 0.0, 0
+    Af = A.reshape(-1)
+    p = b.shape[0]
+    if _any_nonfinite(Af) or _any_nonfinite(b):
+        return 0.0, 0.0, _NONFINITE, 0, 0.0, 0
+    un0 = u_nom[0]
+    un1 = u_nom[1]
+    s0, s1, D = _screen_distance(u_nom, lo, hi)
+    radius = _box_radius(lo, hi)
+    Ac = np.empty(2 * p)
+    bc = np.empty(p)
+    nc = np.empty(p)
+    k, E, zero_bad, nmin, nmax = _screen_rows(Af, b, s0, s1, D, radius, Ac, bc, nc)
+    if nmax > 1e150 or (nmin < 1e-150 and nmin != 0.0) or 2 * k > p:
+        # squares may over/underflow (hypot norms), or screening saves little
+        return _qp2_full(A, b, u_nom, lo, hi, max_iter)
+
+    wa0 = np.empty(3)
+    wa1 = np.empty(3)
+    wc = np.empty(3)
+    widx = np.empty(3, dtype=np.int64)
+    nw = 0
+    x0 = un0
+    x1 = un1
+    if un0 > hi[0]:
+        x0 = hi[0]
+        widx[nw] = k + 0
+        nw += 1
+    elif un0 < lo[0]:
+        x0 = lo[0]
+        widx[nw] = k + 1
+        nw += 1
+    if un1 > hi[1]:
+        x1 = hi[1]
+        widx[nw] = k + 2
+        nw += 1
+    elif un1 < lo[1]:
+        x1 = lo[1]
+        widx[nw] = k + 3
+        nw += 1
+    for j in range(nw):
+        wa0[j], wa1[j], wc[j] = _row(Ac, bc, nc, k, widx[j], lo, hi)
+
+    code = _HAND_OVER
+    it = 0
+    while it < max_iter:
+        # the screened-out rows are neither violated nor active at x (see the docstring)
+        if not _screen_holds(E, x0, x1, s0, s1):
+            return _qp2_full(A, b, u_nom, lo, hi, max_iter)
+        it += 1
+        vb, jb = _scan2(Ac[:2 * k], bc[:k], nc[:k], x0, x1, 2.0 * FEAS_TOL * (1.0 + max(abs(x0), abs(x1))))
+        v = x0 - hi[0]
+        if v > vb:
+            vb = v
+            jb = k
+        v = lo[0] - x0
+        if v > vb:
+            vb = v
+            jb = k + 1
+        v = x1 - hi[1]
+        if v > vb:
+            vb = v
+            jb = k + 2
+        v = lo[1] - x1
+        if v > vb:
+            vb = v
+            jb = k + 3
+        if jb < 0:
+            code = _OPTIMAL
+            break
+        widx[nw] = jb
+        wa0[nw], wa1[nw], wc[nw] = _row(Ac, bc, nc, k, jb, lo, hi)
+        nw += 1
+        found, y0, y1, mask = _sub_qp(wa0, wa1, wc, nw, un0, un1)
+        if not found:
+            code = _INFEASIBLE
+            break
+        if not (abs(y0) <= _BIG and abs(y1) <= _BIG):
+            code = _HAND_OVER
+            break
+        x0 = y0
+        x1 = y1
+        q = 0
+        for s in range(nw):
+            if mask & (1 << s):
+                widx[q] = widx[s]
+                wa0[q] = wa0[s]
+                wa1[q] = wa1[s]
+                wc[q] = wc[s]
+                q += 1
+        nw = q
+    if code == _HAND_OVER:
+        # the iteration cap or a non-finite iterate: the same outcome as _qp2_full (whose
+        # iterations these are); its last iterate was not checked against the screen
+        return _qp2_full(A, b, u_nom, lo, hi, max_iter)
+    if code == _OPTIMAL and zero_bad:
+        code = _ZERO_ROW_BAD
+    rmax = 0.0
+    active = 0
+    act = ACTIVE_TOL * (1.0 + max(abs(x0), abs(x1)))
+    for i in range(k):
+        r = Ac[2 * i] * x0 + Ac[2 * i + 1] * x1 - bc[i]
+        if r > rmax:
+            rmax = r
+        if abs(r) <= act * nc[i] and nc[i] < np.inf:
             active += 1
     return x0, x1, code, active, rmax, it
 

@@ -124,6 +124,10 @@ class Antenna(geo.GeometricBarrier):
     def drift(self, X):
         return np.zeros_like(X)
 
+    def drift_matrix(self):
+        """No drift (``F = 0``; `beliefcert.problem.DriftMatrix`)."""
+        return np.zeros((self.n, self.n))
+
     def input_matrix(self, X):
         return np.broadcast_to(np.eye(2), (X.shape[0], 2, 2)).copy()
 

@@ -102,6 +102,10 @@ class Lightdark(geo.GeometricBarrier):
     def drift(self, X):
         return np.zeros_like(X)
 
+    def drift_matrix(self):
+        """No drift (``F = 0``; `beliefcert.problem.DriftMatrix`)."""
+        return np.zeros((self.n, self.n))
+
     def input_matrix(self, X):
         return np.ones((X.shape[0], 1, 1))
 

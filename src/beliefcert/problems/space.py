@@ -317,6 +317,13 @@ class SpacePlatform:
         f[:, 0:2] = X[:, 2:4]
         return f
 
+    def drift_matrix(self):
+        """The drift is linear, ``f(x) = F x`` (position' = velocity); the BCBF rows kernel
+        computes it inline (`beliefcert.problem.DriftMatrix`)."""
+        F = np.zeros((4, 4))
+        F[0, 2] = F[1, 3] = 1.0
+        return F
+
     def input_matrix(self, X):
         return np.broadcast_to(self.G, (X.shape[0], 4, 2)).copy()
 
@@ -424,6 +431,7 @@ class SpacePlatform:
         """(h, grad, hess) in one compiled pass."""
         return self._compiled(X, True)
 
+    @geo.tree_trace
     def barrier_with_trace(self, X):
         """(h, grad h, tr(sigma sigma^T hess h)) in one compiled pass: all the stochastic RCBF
         rows need (the noise acts on the velocity only), without the (N, 4, 4) Hessian.
