@@ -47,6 +47,13 @@ class _NoWalls(_Wrap):
         return X + (p.drift(X) + p.G @ u) * dt + Z @ (p.sigma.T * np.sqrt(dt))
 
 
+class _DriftMatrixOff(_Wrap):
+    """A linear-drift declaration that is not the drift (a transposed F)."""
+
+    def drift_matrix(self):
+        return self._inner.drift_matrix().T
+
+
 class _HessOff(_Wrap):
     def barrier_all(self, X):
         h, g, H = self._inner.barrier_all(X)
@@ -58,6 +65,7 @@ class _HessOff(_Wrap):
     (_HessOff, "barrier_all's hess"),
     (_TraceOff, r"barrier_with_trace's tr\(sigma sigma\^T hess\)"),
     (_NoWalls, "fused_step disagrees"),
+    (_DriftMatrixOff, "drift_matrix.. disagrees with drift"),
 ])
 def test_check_rejects_a_fast_path_that_disagrees(wrapper, what):
     with pytest.raises(ProblemDefinitionError, match=what):
@@ -67,7 +75,8 @@ def test_check_rejects_a_fast_path_that_disagrees(wrapper, what):
 def test_fast_paths_of_the_shipped_space_platform_are_checked_and_agree():
     p = problems.make("space")
     assert isinstance(p, FusedStep) and isinstance(p, BarrierAll) and isinstance(p, BarrierWithTrace)
-    assert set(FAST_PATHS) == {"fused_step", "barrier_all", "barrier_with_trace", "barrier_geometry"}
+    assert set(FAST_PATHS) == {"fused_step", "barrier_all", "barrier_with_trace", "barrier_geometry",
+                               "drift_matrix"}
     rng = np.random.default_rng(1)
     X = p.sample_initial(64, rng)
     X[:8, 0] = 1e-3                      # next to the left wall, moving into it

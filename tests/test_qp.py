@@ -403,3 +403,96 @@ def test_bad_box_raises(m):
 def test_shape_mismatch_raises(args):
     with pytest.raises(ValueError):
         solve_safety_qp(*args)
+
+
+# ----------------------------------------------------------------------------- exact pre-screen
+def _kept(A, b, u_nom, lo, hi):
+    """The rows `qp._screen_rows` keeps (as (a0, a1, b) triples) and E."""
+    p = b.shape[0]
+    s0, s1, D = qp._screen_distance(u_nom, lo, hi)
+    Ac, bc, nc = np.empty(2 * p), np.empty(p), np.empty(p)
+    k, E, _, _, _ = qp._screen_rows(np.ascontiguousarray(A).reshape(-1), b, s0, s1, D,
+                                    qp._box_radius(lo, hi), Ac, bc, nc)
+    return {(Ac[2 * i], Ac[2 * i + 1], bc[i]) for i in range(k)}, E, k
+
+
+def _screen_cases(rng, n):
+    for trial in range(n):
+        p = int(rng.choice([3, 40, 400]))
+        kind = trial % 4
+        if kind == 0:      # rows of nearby particles (the filter's case): most are far
+            A = rng.standard_normal(2) + 0.05 * rng.standard_normal((p, 2))
+            b = rng.uniform(-0.2, 5.0, p)
+        elif kind == 1:    # random lines, often infeasible
+            A = rng.standard_normal((p, 2))
+            b = rng.standard_normal(p) - rng.uniform(0.0, 1.0)
+        elif kind == 2:    # rows of all scales, zero rows
+            A = rng.standard_normal((p, 2)) * 10.0 ** rng.uniform(-5, 5, (p, 1))
+            b = rng.standard_normal(p) * 10.0 ** rng.uniform(-3, 3, p)
+            A[rng.random(p) < 0.05] = 0.0
+        else:              # many rows through one vertex (ties, degenerate active sets)
+            v = rng.uniform(-0.5, 0.5, 2)
+            A = rng.standard_normal((p, 2))
+            b = A @ v + rng.choice([0.0, 1e-13, 1.0, 3.0], p)
+        u = rng.uniform(-2.5, 2.5, 2)
+        lo, hi = -rng.uniform(0.1, 1.5, 2), rng.uniform(0.1, 1.5, 2)
+        yield np.ascontiguousarray(A), np.ascontiguousarray(b), u, lo, hi
+
+
+def test_screened_2d_solve_is_the_full_solve_bit_for_bit():
+    """The screened kernel returns exactly what the method over all rows returns (u, code,
+    active count, max violation, iterations), feasible and infeasible, on 4000 instances."""
+    rng = np.random.default_rng(11)
+    screened = 0
+    for A, b, u, lo, hi in _screen_cases(rng, 4000):
+        got = qp._qp2_kernel(A, b, u, lo, hi, qp.MAX_ITER_2D)
+        want = qp._qp2_full(A, b, u, lo, hi, qp.MAX_ITER_2D)
+        assert [np.float64(x).tobytes() for x in got] == [np.float64(x).tobytes() for x in want]
+        screened += 2 * _kept(A, b, u, lo, hi)[2] <= b.shape[0]
+    assert screened >= 100         # the screen is really used (not always the full fallback)
+
+
+def test_screen_keeps_every_row_active_or_violated_at_the_optimum():
+    """A row active (or violated) at the optimum is never screened out; adversarial case
+    first: u_nom at one corner of the box and one row leaving only the opposite corner, so
+    the optimum lies at the largest distance D the screen allows (a screen narrower than D,
+    e.g. SCREEN_FACTOR < 1, drops that row)."""
+    lo, hi = np.array([-1.0, -0.5]), np.array([1.0, 0.5])
+    u = hi.copy()
+    a = np.array([1.0, 1.0]) / np.sqrt(2.0)
+    rng = np.random.default_rng(0)
+    far = rng.standard_normal((300, 2))
+    A = np.vstack([far, a[None, :]])
+    b = np.r_[np.abs(far) @ np.array([1.0, 0.5]) + 3.0 * np.linalg.norm(far, axis=1), a @ lo]  # far
+    kept, E, k = _kept(A, b, u, lo, hi)
+    assert 2 * k <= b.shape[0]                                     # the screen applies
+    assert (A[-1, 0], A[-1, 1], b[-1]) in kept
+    sol = solve_safety_qp(A, b, u, lo, hi)
+    assert np.allclose(sol.u, lo, atol=1e-12) and sol.active == 1
+    for A, b, u, lo, hi in _screen_cases(np.random.default_rng(12), 1500):
+        x0, x1, code = qp._qp2_full(A, b, u, lo, hi, qp.MAX_ITER_2D)[:3]
+        if code != qp._OPTIMAL:
+            continue
+        kept, E, k = _kept(A, b, u, lo, hi)
+        n = np.linalg.norm(A, axis=1)
+        r = A @ np.array([x0, x1]) - b
+        act = qp.ACTIVE_TOL * (1.0 + max(abs(x0), abs(x1)))
+        for i in np.flatnonzero((np.abs(r) <= act * n) | (r > 0)):
+            assert (A[i, 0], A[i, 1], b[i]) in kept, (i, r[i])
+
+
+def test_screen_check_refuses_an_iterate_beyond_the_left_out_rows():
+    """`_screen_holds` is False exactly where a left-out row (largest normalised residual
+    plus margin E at the start point) could be violated or active at x: E + |x - x0| >= 0."""
+    assert qp._screen_holds(-0.5, 0.4, 0.0, 0.0, 0.0)
+    assert not qp._screen_holds(-0.5, 0.5, 0.0, 0.0, 0.0)
+    assert not qp._screen_holds(-0.5, 0.0, -0.6, 0.0, 0.0)
+    assert not qp._screen_holds(-0.5, 0.3, 0.4, 0.0, 0.0)         # |x - x0| = 0.5 (2-norm)
+    assert qp._screen_holds(-0.5, 0.3, 0.39, 0.0, 0.0)
+    assert qp._screen_holds(-np.inf, 1e6, 1e6, 0.0, 0.0)          # nothing left out
+    # an infeasible problem whose iterates travel beyond D: the check sends it to the full
+    # solve, with the full solve's answer
+    A = np.array([[1.0, 0.0], [-1.0, 0.0]] + [[0.0, 1.0]] * 10)
+    b = np.array([-5.0, -5.0] + [10.0] * 10)
+    got = qp._qp2_kernel(A, b, np.zeros(2), -np.ones(2), np.ones(2), qp.MAX_ITER_2D)
+    assert got == qp._qp2_full(A, b, np.zeros(2), -np.ones(2), np.ones(2), qp.MAX_ITER_2D)

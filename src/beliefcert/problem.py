@@ -229,6 +229,23 @@ def fast_path(problem, name: str):
     return fn
 
 
+def marked_tree_trace(problem):
+    """The `beliefcert.geometry_kernel.CompiledField` of ``problem.barrier_geometry()`` where
+    the problem's ``barrier_with_trace`` is marked `beliefcert.geometry.tree_trace` (it
+    returns exactly that field's ``with_trace``) on its class, not replaced on the instance,
+    and the problem is a frozen dataclass (the tree cannot change); else None.  The BCBF
+    filter then embeds the tree's code in its rows kernel (`beliefcert.control.barrier`)."""
+    if fast_path(problem, "barrier_geometry") is None or fast_path(problem, "barrier_with_trace") is None:
+        return None
+    from .geometry_kernel import _frozen, compiled_for
+
+    method = getattr(type(problem), "barrier_with_trace", None)
+    if (getattr(method, "compiled_tree_trace", False) is True and _frozen(problem)
+            and "barrier_with_trace" not in getattr(problem, "__dict__", {})):
+        return compiled_for(problem)
+    return None
+
+
 #: the BCBF's class-K function alpha_3(h) = DEFAULT_GAMMA h where a problem declares no
 #: ``cbf_gamma`` (resolved by `beliefcert.spec.cbf_gamma`; `beliefcert.control.barrier`)
 DEFAULT_GAMMA = 10.0

@@ -70,7 +70,7 @@ from ..conformal import conformal_rank
 from .. import spec
 from ..errors import InvalidParameterError, NonFiniteError
 from ..geometry_kernel import PARALLEL_MIN as _PARALLEL_MIN
-from ..problem import fast_path
+from ..problem import fast_path, marked_tree_trace
 from .qp import solve_safety_qp
 from .options import MAX_GAMMA, MAX_INTERVALS, RefBCBFOptions  # noqa: F401  (re-exported)
 from .types import ControlStack, SafeAction
@@ -369,14 +369,7 @@ class _Dynamics:
         #: without barrier_with_trace, or a barrier_with_trace marked `geometry.tree_trace`
         #: on a frozen dataclass), alpha_3 is linear and G constant; None otherwise
         self.fused = None
-        tree = self.geometry
-        if tree is None and self.has_trace and fast_path(problem, "barrier_geometry") is not None:
-            from ..geometry_kernel import _frozen, compiled_for
-
-            bwt = getattr(type(problem), "barrier_with_trace", None)
-            if (getattr(bwt, "compiled_tree_trace", False) and _frozen(problem)
-                    and "barrier_with_trace" not in getattr(problem, "__dict__", {})):
-                tree = compiled_for(problem)
+        tree = self.geometry if self.geometry is not None else marked_tree_trace(problem)
         if tree is not None and self.linear and not self.var_g and tree.S_nz is not None:
             self.fused = _Fused(problem, tree, self, G_nz, sig_nz)
 
