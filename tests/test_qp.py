@@ -409,10 +409,9 @@ def test_shape_mismatch_raises(args):
 def _kept(A, b, u_nom, lo, hi):
     """The rows `qp._screen_rows` keeps (as (a0, a1, b) triples) and E."""
     p = b.shape[0]
-    s0, s1, D = qp._screen_distance(u_nom, lo, hi)
     Ac, bc, nc = np.empty(2 * p), np.empty(p), np.empty(p)
-    k, E, _, _, _ = qp._screen_rows(np.ascontiguousarray(A).reshape(-1), b, s0, s1, D,
-                                    qp._box_radius(lo, hi), Ac, bc, nc)
+    k, E, _, _, _ = qp._screen_rows(np.ascontiguousarray(A).reshape(-1), b,
+                                    qp._screen_constants(u_nom, lo, hi), Ac, bc, nc)
     return {(Ac[2 * i], Ac[2 * i + 1], bc[i]) for i in range(k)}, E, k
 
 

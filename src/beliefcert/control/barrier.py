@@ -280,8 +280,9 @@ def _fused_source(parts, n: int, m: int, G_nz, sig_nz, F_nz, cache: bool) -> str
            *["    " + line for line in per], "        nus[c] = nu", "    return 0", "", "",
            "@numba.njit(cache=" + str(cache) + ", nogil=True)", "def counts(xi, thr, bounds, offs):",
            "    k = 0", "    for c in range(bounds.shape[0] - 1):", "        offs[c] = k",
-           "        for i in range(bounds[c], bounds[c + 1]):", "            if xi[i] >= thr:",
-           "                k += 1", "    offs[bounds.shape[0] - 1] = k", "    return k", ""]
+           "        for i in range(bounds[c], bounds[c + 1]):",
+           "            k += 1 if xi[i] >= thr else 0",
+           "    offs[bounds.shape[0] - 1] = k", "    return k", ""]
     return "\n".join(src)
 
 

@@ -456,72 +456,98 @@ def _screen_distance(u_nom, lo, hi):
 
 
 @numba.njit(cache=True)
-def _screen_rows(Af, b, s0, s1, D, radius, Ac, bc, nc):
-    """One pass over the rows: norms, zero rows, normalised residual at x0 = (s0, s1).
-
-    Copies, in their order, the rows that can matter at an iterate within distance D of x0
-    into ``Ac`` (flat), ``bc``, ``nc`` (norms; +inf for zero rows, which are always kept) and
-    returns ``(k, E, zero_bad, nmin, nmax)``: the number kept, the largest
-    ``s_i(x0) + margin_i`` of a row left out (-inf if none), whether a zero row has b < 0,
-    and the range of the norms (before the zero-row marks, as `_mark_zero_rows`)."""
-    p = b.shape[0]
+def _screen_constants(u_nom, lo, hi):
+    """The constants of the row screen for u_nom and the box, as one array
+    ``[s0, s1, radius, rad2, cut, cut2, x1n, mconst]`` (`_screen_row`)."""
+    s0, s1, D = _screen_distance(u_nom, lo, hi)
+    radius = _box_radius(lo, hi)
     x1n = abs(s0) + abs(s1)
     xinf = max(abs(s0), abs(s1))
     thr = -(SCREEN_FACTOR * D + 4.0 * ACTIVE_TOL * (1.0 + D + xinf) + SCREEN_MARGIN * (1.0 + D + x1n))
     mconst = SCREEN_MARGIN * (1.0 + x1n)
-    # a row is left out when rm = r + SCREEN_MARGIN |b_i| < cut n (then t < thr), tested on
-    # squares (no square root; cut < 0): rm < 0 and rm^2 > cut^2 n^2 (1 + 1e-12), the factor
-    # covering the rounding of the squares.  Norms (sqrt) only for the rows kept, for the
-    # zero-row test where it can hold, and where the largest left-out t may improve.
     cut = thr - mconst
-    cut2 = cut * cut * (1.0 + 1e-12)
-    rad2 = radius * radius * (1.0 - 1e-10)
+    out = np.empty(8)
+    out[0] = s0
+    out[1] = s1
+    out[2] = radius
+    out[3] = radius * radius * (1.0 - 1e-10)
+    out[4] = cut
+    out[5] = cut * cut * (1.0 + 1e-12)
+    out[6] = x1n
+    out[7] = mconst
+    return out
+
+
+@numba.njit(cache=True, inline="always")
+def _screen_row(a0, a1, bi, s0, s1, radius, rad2, cut2, x1n, mconst, E, Ec2):
+    """The screen of one row (a0, a1) u <= bi with the constants ``sc`` (`_screen_constants`).
+
+    Returns ``(kind, n, n2, E, Ec2)`` (the constants: `_screen_constants`): kind 0 = left out (E, the largest
+    ``t = s_i(x0) + margin_i`` of a left-out row, updated), 1 = kept with norm n,
+    2 = a zero row (kept with norm +inf, as `_qp2_full` marks it: never picked, never
+    active, its residual counts in the max violation), 3 = a zero row with b < 0.
+
+    A row is left out when ``rm = r + SCREEN_MARGIN |b_i| < cut n`` (then t < thr), tested
+    on squares without a square root (cut < 0): ``rm < 0`` and ``rm^2 > cut^2 n^2 (1 +
+    1e-12)``, the factor covering the rounding of the squares.  Norms (sqrt) are taken only
+    for the rows kept, for the zero-row test where it can hold (``n2 rad2 <= (ZERO_ROW_TOL
+    |b|)^2``, rad2 = radius^2 (1 - 1e-10)), and where the largest left-out t may improve
+    (``rm^2 < Ec2 n^2``, Ec2 = (E - mconst)^2 (1 + 1e-12): a row with ``rm^2 >= Ec2 n^2`` has
+    t <= E)."""
+    n2 = a0 * a0 + a1 * a1
+    zb = ZERO_ROW_TOL * abs(bi)
+    if not (n2 * rad2 > zb * zb):          # a zero row is possible: the exact test
+        n = math.sqrt(n2)
+        if n * radius <= zb:
+            return (3 if bi < 0.0 else 2), np.inf, n2, E, Ec2
+    rm = a0 * s0 + a1 * s1 - bi + SCREEN_MARGIN * abs(bi)
+    if rm < 0.0 and rm * rm > cut2 * n2:
+        if rm * rm < Ec2 * n2 or E == -np.inf:
+            n = math.sqrt(n2)
+            t = (a0 * s0 + a1 * s1 - bi) / n + SCREEN_MARGIN * (1.0 + abs(bi) / n + x1n)
+            if t > E:
+                E = t
+                Ec2 = (E - mconst) * (E - mconst) * (1.0 + 1e-12) if E < mconst else 0.0
+        return 0, 0.0, n2, E, Ec2
+    return 1, math.sqrt(n2), n2, E, Ec2
+
+
+@numba.njit(cache=True)
+def _screen_rows(Af, b, sc, Ac, bc, nc):
+    """One pass over the rows: norms, zero rows, normalised residual at x0 = (sc[0], sc[1]).
+
+    Copies, in their order, the rows that can matter at an iterate within distance D of x0
+    (`_screen_row`) into ``Ac`` (flat), ``bc``, ``nc`` (norms; +inf for zero rows, which are
+    always kept) and returns ``(k, E, zero_bad, n2min, n2max)``: the number kept, the largest
+    ``s_i(x0) + margin_i`` of a row left out (-inf if none), whether a zero row has b < 0, and
+    the range of the squared norms (sqrt is monotone: the range of the norms of
+    `_mark_zero_rows` is their square roots)."""
+    s0, s1, radius, rad2, cut2, x1n, mconst = sc[0], sc[1], sc[2], sc[3], sc[5], sc[6], sc[7]
     k = 0
     E = -np.inf
-    Ec2 = 0.0          # (E - mconst)^2 (1 + 1e-12): a row with rm^2 >= Ec2 n^2 has t <= E
+    Ec2 = 0.0
     zero_bad = False
     n2min = np.inf
     n2max = 0.0
-    for i in range(p):
+    for i in range(b.shape[0]):
         a0 = Af[2 * i]
         a1 = Af[2 * i + 1]
         bi = b[i]
-        n2 = a0 * a0 + a1 * a1
+        kind, n, n2, E, Ec2 = _screen_row(a0, a1, bi, s0, s1, radius, rad2, cut2, x1n, mconst, E, Ec2)
         if n2 < n2min:
             n2min = n2
         if n2 > n2max:
             n2max = n2
-        zb = ZERO_ROW_TOL * abs(bi)
-        if not (n2 * rad2 > zb * zb):          # a zero row is possible: the exact test
-            n = math.sqrt(n2)
-            if n * radius <= zb:
-                # a zero row (norm +inf as in _qp2_full: never picked, never active) is
-                # kept: its residual counts in the max violation
-                if bi < 0.0:
-                    zero_bad = True
-                Ac[2 * k] = a0
-                Ac[2 * k + 1] = a1
-                bc[k] = bi
-                nc[k] = np.inf
-                k += 1
-                continue
-        rm = a0 * s0 + a1 * s1 - bi + SCREEN_MARGIN * abs(bi)
-        if rm < 0.0 and rm * rm > cut2 * n2:
-            if rm * rm < Ec2 * n2 or E == -np.inf:
-                n = math.sqrt(n2)
-                t = (a0 * s0 + a1 * s1 - bi) / n + SCREEN_MARGIN * (1.0 + abs(bi) / n + x1n)
-                if t > E:
-                    E = t
-                    Ec2 = (E - mconst) * (E - mconst) * (1.0 + 1e-12) if E < mconst else 0.0
+        if kind == 0:
             continue
+        if kind == 3:
+            zero_bad = True
         Ac[2 * k] = a0
         Ac[2 * k + 1] = a1
         bc[k] = bi
-        nc[k] = math.sqrt(n2)
+        nc[k] = n
         k += 1
-    nmin = math.sqrt(n2min)
-    nmax = math.sqrt(n2max)
-    return k, E, zero_bad, nmin, nmax
+    return k, E, zero_bad, n2min, n2max
 
 
 @numba.njit(cache=True)
@@ -560,18 +586,28 @@ def _qp2_kernel(A, b, u_nom, lo, hi, max_iter):
     p = b.shape[0]
     if _any_nonfinite(Af) or _any_nonfinite(b):
         return 0.0, 0.0, _NONFINITE, 0, 0.0, 0
-    un0 = u_nom[0]
-    un1 = u_nom[1]
-    s0, s1, D = _screen_distance(u_nom, lo, hi)
-    radius = _box_radius(lo, hi)
+    sc = _screen_constants(u_nom, lo, hi)
     Ac = np.empty(2 * p)
     bc = np.empty(p)
     nc = np.empty(p)
-    k, E, zero_bad, nmin, nmax = _screen_rows(Af, b, s0, s1, D, radius, Ac, bc, nc)
+    k, E, zero_bad, n2min, n2max = _screen_rows(Af, b, sc, Ac, bc, nc)
+    return _qp2_screened(A, b, u_nom, lo, hi, max_iter, sc, Ac, bc, nc, k, E, zero_bad, n2min, n2max)
+
+
+@numba.njit(cache=True)
+def _qp2_screened(A, b, u_nom, lo, hi, max_iter, sc, Ac, bc, nc, k, E, zero_bad, n2min, n2max):
+    """`_qp2_kernel` after its screen of the rows (`_screen_rows`); u_nom, lo, hi, A and b
+    are checked (finite, lo <= hi) by the caller."""
+    p = b.shape[0]
+    nmin = math.sqrt(n2min)
+    nmax = math.sqrt(n2max)
     if nmax > 1e150 or (nmin < 1e-150 and nmin != 0.0) or 2 * k > p:
         # squares may over/underflow (hypot norms), or screening saves little
         return _qp2_full(A, b, u_nom, lo, hi, max_iter)
-
+    s0 = sc[0]
+    s1 = sc[1]
+    un0 = u_nom[0]
+    un1 = u_nom[1]
     wa0 = np.empty(3)
     wa1 = np.empty(3)
     wc = np.empty(3)
@@ -889,6 +925,20 @@ def _solution(A, b, u, u_nom, lo, hi, status):
                       modified=bool(np.any(u != u_nom)))
 
 
+def _finish_2d(A, b, u_nom, lo, hi, u0, u1, code, active, rmax) -> QPSolution:
+    """The `QPSolution` of a 2-D kernel result (the m = 2 branch of `solve_safety_qp`)."""
+    if code == _OPTIMAL or code == _ZERO_ROW_BAD:
+        return _make(np.array([u0, u1]), "optimal" if code == _OPTIMAL else "infeasible",
+                     active, rmax, bool(u0 != u_nom[0] or u1 != u_nom[1]))
+    if code >= _NONFINITE:
+        _raise_input_error(code, A, b, u_nom, lo, hi)
+    if code == _INFEASIBLE:
+        u, infeasible = _fallback(A, b, u_nom, lo, hi)
+        return _solution(A, b, u, u_nom, lo, hi, "infeasible" if infeasible else "optimal")
+    u, status = _solve_general(A, b, u_nom, lo, hi)      # _HAND_OVER
+    return _solution(A, b, u, u_nom, lo, hi, status)
+
+
 def solve_safety_qp(A, b, u_nom, lo, hi) -> QPSolution:
     """Solve the BCBF safety-filter QP of Eq. ConformalQP (last step of Algorithm 1) exactly.
 
@@ -928,16 +978,7 @@ def solve_safety_qp(A, b, u_nom, lo, hi) -> QPSolution:
     m = u_nom.shape[0]
     if m == 2:
         u0, u1, code, active, rmax, _ = _qp2_kernel(A, b, u_nom, lo, hi, MAX_ITER_2D)
-        if code == _OPTIMAL or code == _ZERO_ROW_BAD:
-            return _make(np.array([u0, u1]), "optimal" if code == _OPTIMAL else "infeasible",
-                         active, rmax, bool(u0 != u_nom[0] or u1 != u_nom[1]))
-        if code >= _NONFINITE:
-            _raise_input_error(code, A, b, u_nom, lo, hi)
-        if code == _INFEASIBLE:
-            u, infeasible = _fallback(A, b, u_nom, lo, hi)
-            return _solution(A, b, u, u_nom, lo, hi, "infeasible" if infeasible else "optimal")
-        u, status = _solve_general(A, b, u_nom, lo, hi)      # _HAND_OVER
-        return _solution(A, b, u, u_nom, lo, hi, status)
+        return _finish_2d(A, b, u_nom, lo, hi, u0, u1, code, active, rmax)
     if m == 1:
         u1d, code, active, rmax = _qp1_kernel(A, b, u_nom, lo, hi)
         if code >= _NONFINITE:
