@@ -403,3 +403,133 @@ def test_antenna_avoid_rate_100_episodes():
 
     r = evaluate("antenna", "ref+bcbf", episodes=100, workers=1)
     assert r.avoid >= 0.98
+
+
+# ------------------------------------------------------------------ the fused rows kernel
+def _rows_both_ways(P, N, seed, scaled):
+    """(fused rows, field + rows kernel) of the filter of P on N random particles with a
+    random history state and a conformal-like threshold (about 1 % of the particles out)."""
+    from beliefcert.control.barrier import _Dynamics
+
+    dyn = _Dynamics(P, linear_alpha(spec_gamma(P)))
+    rng = np.random.default_rng(seed)
+    X = P.sample_initial(N, rng)
+    X = X + 0.3 * X.std(axis=0) * rng.standard_normal(X.shape)      # some particles unsafe
+    xi = rng.standard_normal(N)
+    thr = float(np.quantile(xi, 0.01))
+    fused = dyn.rows(X, xi, thr, scaled, want_h=True)
+    A, b, index, nu, h = dyn._rows(X, xi, thr, scaled)
+    return dyn, fused, (A, b, index, nu, h[index])
+
+
+def spec_gamma(P):
+    from beliefcert import spec
+
+    return spec.cbf_gamma(P, None)
+
+
+def _same(a, b):
+    return all((np.array_equal(x, y) if isinstance(x, np.ndarray) else x == y) for x, y in zip(a, b))
+
+
+@pytest.mark.parametrize("env", ENVS + ["space-goal"])
+@pytest.mark.parametrize("scaled", [True, False])
+def test_fused_rows_are_field_plus_rows_kernel_bit_for_bit(env, scaled):
+    """Every shipped problem gets the rows kernel with its compiled barrier tree and its
+    linear drift embedded (`_Fused`), and its rows (A, b, index, n_unsafe, h) are the rows of
+    the field + rows kernel path, bit for bit."""
+    P = problems.make(env)
+    dyn, fused, ref = _rows_both_ways(P, 3000, 1, scaled)
+    assert dyn.fused is not None and dyn.fused.inline_drift
+    if env == "antenna":
+        assert ref[3] > 0                    # recovery rows (unsafe particles) among them
+    assert _same(fused, ref)
+
+
+@pytest.mark.parametrize("env", ["space", "antenna"])
+def test_parallel_fused_rows_keep_the_particles_order(env):
+    """From PARALLEL_MIN particles the fused kernel runs over chunks in parallel, each
+    writing from its own offset: the same rows in the same order as the serial path."""
+    from beliefcert.geometry_kernel import PARALLEL_MIN
+
+    P = problems.make(env)
+    _, fused, ref = _rows_both_ways(P, PARALLEL_MIN + 5001, 2, True)
+    assert _same(fused, ref)
+
+
+def test_fused_rows_without_a_drift_matrix_read_the_drift():
+    """A problem with a tree but no ``drift_matrix()``: the fused kernel reads drift(X)."""
+    from dataclasses import dataclass
+
+    from beliefcert.problems.space import SpacePlatform
+
+    @dataclass(frozen=True, eq=False)
+    class NoDriftMatrix(SpacePlatform):
+        drift_matrix = None
+
+    P = NoDriftMatrix()
+    dyn, fused, ref = _rows_both_ways(P, 3000, 3, True)
+    assert dyn.fused is not None and not dyn.fused.inline_drift
+    assert _same(fused, ref)
+
+
+def test_no_fused_rows_where_the_field_is_not_the_marked_tree():
+    """The tree is embedded only where it is exactly the field the filter would use: not for
+    a non-linear alpha_3, not where barrier_with_trace is the problem's own (unmarked)."""
+    from dataclasses import dataclass
+
+    from beliefcert.control.barrier import _Dynamics
+    from beliefcert.problems.space import SpacePlatform
+
+    P = problems.make("space")
+    assert _Dynamics(P, lambda h: 3.0 * h).fused is None
+
+    @dataclass(frozen=True, eq=False)
+    class OwnTrace(SpacePlatform):
+        def barrier_with_trace(self, X):            # e.g. a hand-written kernel
+            return super().barrier_with_trace(X)
+
+    assert _Dynamics(OwnTrace(), linear_alpha(10.0)).fused is None
+    X = P.sample_initial(500, np.random.default_rng(4))
+    A, b, h = rcbf_rows(OwnTrace(), X)
+    A0, b0, h0 = rcbf_rows(P, X)
+    assert np.array_equal(A, A0) and np.array_equal(b, b0) and np.array_equal(h, h0)
+
+
+def test_fused_rows_of_a_tree_with_every_node_kind_and_a_dense_diffusion():
+    """A user's problem (geometry only, no fast paths of its own): a 4-D tree with every
+    node kind, dense G and sigma (off-diagonal sigma sigma^T), a dense linear drift."""
+    from beliefcert import geometry as geo
+    from beliefcert.control.barrier import _Dynamics
+
+    disc = geo.Disc([0.5, -0.2], 0.3)
+    box = geo.box_superellipse([-1.0, -0.5], [-0.2, 0.4], 6)
+    tree = geo.PolySmoothMin(geo.lookahead(disc, 1.5, (0, 1), (2, 3), 4, 10.0, poly=False),
+                             geo.Lift(box, (1, 0), 4), 0.3)
+    rng = np.random.default_rng(5)
+    F = rng.uniform(0.5, 1.5, (4, 4)) * rng.choice([-1.0, 1.0], (4, 4))
+
+    class User:
+        name, n, m = "user", 4, 2
+        G = rng.standard_normal((4, 2))
+        sigma = 0.05 * rng.standard_normal((4, 2))
+        barrier_with_trace = None
+        barrier_all = None
+
+        def barrier_geometry(self):
+            return tree
+
+        def drift_matrix(self):
+            return F
+
+        def drift(self, X):                 # X F^T, summed in the kernel's order
+            return np.column_stack([((X[:, 0] * F[j, 0] + X[:, 1] * F[j, 1]) + X[:, 2] * F[j, 2])
+                                    + X[:, 3] * F[j, 3] for j in range(4)])
+
+    dyn = _Dynamics(User(), linear_alpha(5.0))
+    assert dyn.fused is not None and dyn.fused.inline_drift
+    X = rng.uniform(-1.5, 1.5, (4000, 4))
+    xi = rng.standard_normal(4000)
+    fused = dyn.rows(X, xi, 0.0, True, want_h=True)
+    A, b, index, nu, h = dyn._rows(X, xi, 0.0, True)
+    assert _same(fused, (A, b, index, nu, h[index]))
