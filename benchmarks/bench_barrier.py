@@ -2,10 +2,14 @@
 
 One call of ``BeliefCBF.certify`` is what runs at 50 Hz: conformal scores and top-p
 selection (rho = -xi), the barrier field of the problem, the RCBF rows (Eq. ConformalQP) and
-the QP.  Each record splits the median into ``field_s`` (the barrier field the filter uses:
-the problem's ``barrier_with_trace``, else its compiled geometry tree, else ``barrier_all``),
-``select_s`` and ``qp_s``, so ``filter_overhead_s = median - field_s`` is the cost of the
-filter itself.
+the QP.  Each record splits the median into ``field_s`` (the barrier field alone: the
+problem's ``barrier_with_trace``, else its compiled geometry tree, else ``barrier_all``),
+``rows_s`` (the rows; where the field is a compiled tree, the fused kernel that computes the
+field, the drift and the rows in one pass), ``select_s`` and ``qp_s``;
+``filter_overhead_s = median - field_s``.  The two space records also run, interleaved call
+by call (same load), the pipeline as it was before the fused kernel and the QP's row screen
+(``previous_*``: field, drift(X), rows kernel, the 2-D method over all rows), with wall and
+CPU medians (``cpu_median_s``), their ratios, ``same_u_as_previous`` and the load average.
 
 ``certify_antenna_N8000`` / ``certify_bumper_N8000``: the initial belief of 8000 particles,
 5 filtered reference steps in; the problem as shipped (its barrier a compiled geometry tree)
@@ -32,11 +36,15 @@ parametrised problem could not be reused as is) with ``sum_squares(u - u_nom)``,
 """
 from __future__ import annotations
 
+import os
+import time
+
 import numba
 import numpy as np
 
 from beliefcert import ParticleBelief, make
 from beliefcert.bench import measure
+from beliefcert.control import qp
 from beliefcert.control.barrier import BeliefCBF
 from beliefcert.control.qp import solve_safety_qp
 from beliefcert.control.reference import reference_input
@@ -57,15 +65,51 @@ def space_belief(N: int, seed: int = 0):
 
 
 def _split(P, b, f, u_nom, repeat):
-    """Medians of the parts of one call (field, selection, QP)."""
+    """Medians of the parts of one call: the barrier field alone (the tree's compiled trace
+    kernel, for scale), the rows (the fused kernel: field, drift and rows in one pass), the
+    selection and the QP."""
     con = f.constraints(b)
+    xi = f._history(b)
+    x_p = f._threshold(xi)[0]
     return {
         "field_s": measure(lambda: f._dyn.field(b.X), repeat=repeat)["median_s"],
+        "rows_s": measure(lambda: f._dyn.rows(b.X, xi, x_p, True), repeat=repeat)["median_s"],
         "select_s": measure(lambda: f._threshold(b.xi), repeat=repeat)["median_s"],
         "qp_s": measure(lambda: solve_safety_qp(con.A, con.b, u_nom, P.u_low, P.u_high),
                         repeat=repeat)["median_s"],
         "rows": int(con.A.shape[0]),
     }
+
+
+def _interleaved(fa, fb, repeat):
+    """Wall and CPU medians of fa and fb, called in turn (the machine is shared: same load)."""
+    for _ in range(3):
+        fa()
+        fb()
+    t = {"a": [], "b": [], "a_cpu": [], "b_cpu": []}
+    for _ in range(repeat):
+        for key, fn in (("a", fa), ("b", fb)):
+            w, c = time.perf_counter(), time.process_time()
+            fn()
+            t[key].append(time.perf_counter() - w)
+            t[key + "_cpu"].append(time.process_time() - c)
+    return {k: float(np.median(v)) for k, v in t.items()}
+
+
+def _previous_certify(P, b, u_nom):
+    """certify as it ran before the fused rows kernel and the QP's row screen: the barrier
+    field (its compiled trace kernel), drift(X), the rows kernel, the 2-D working-set method
+    over all rows (`qp._qp2_full`).  Returns the filtered input."""
+    g = BeliefCBF(P)
+    g._dyn.fused = None
+    lo, hi = np.ascontiguousarray(P.u_low, dtype=float), np.ascontiguousarray(P.u_high, dtype=float)
+
+    def run():
+        con = g.constraints(b)
+        u0, u1, code, active, rmax, _ = qp._qp2_full(con.A, con.b, u_nom, lo, hi, qp.MAX_ITER_2D)
+        return qp._finish_2d(con.A, con.b, u_nom, lo, hi, u0, u1, code, active, rmax).u
+
+    return run
 
 
 def _record(name, N, repeat):
@@ -76,16 +120,23 @@ def _record(name, N, repeat):
     rec.update(name=name, N=N, p=act.p, status=act.status, active=act.active,
                bound=act.bound, **parts)
     rec["filter_overhead_s"] = rec["median_s"] - parts["field_s"]
+    prev = _previous_certify(P, b, u_nom)
+    ab = _interleaved(lambda: f.certify(b, u_nom), prev, repeat)
+    rec.update(interleaved_median_s=ab["a"], cpu_median_s=ab["a_cpu"], previous_median_s=ab["b"],
+               previous_cpu_median_s=ab["b_cpu"], ratio_previous_vs_this=ab["b"] / ab["a"],
+               cpu_ratio_previous_vs_this=ab["b_cpu"] / ab["a_cpu"],
+               same_u_as_previous=bool(np.array_equal(prev(), act.u)),
+               loadavg_1min=os.getloadavg()[0])
     return rec
 
 
 def certify_space_N8000() -> dict:
-    """One certify call, space platform, N = 8000 (goal: <= 1 ms median)."""
+    """One certify call, space platform, N = 8000 (goal: <= 0.5 ms median, issue 11)."""
     return _record("certify_space_N8000", 8000, 200)
 
 
 def certify_space_N100000() -> dict:
-    """One certify call, space platform, N = 100,000 (goal: <= 10 ms median)."""
+    """One certify call, space platform, N = 100,000 (goal: <= 4 ms median, issue 11)."""
     return _record("certify_space_N100000", 100_000, 30)
 
 

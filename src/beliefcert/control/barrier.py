@@ -21,7 +21,9 @@ One call of `BeliefCBF.certify` (at every fine step, e.g. 50 Hz):
 
    computed for all selected particles at once (matrix products / einsum, no Python loop);
    ``tr(sigma^T hess sigma) = sum_ab (sigma sigma^T)_ab hess_ab`` uses only the non-zero
-   entries of ``sigma sigma^T``.  `rcbf_rows` gives the rows in both forms.
+   entries of ``sigma sigma^T``.  `rcbf_rows` gives the rows in both forms.  Where the
+   barrier is a compiled geometry tree the tree's code is embedded in the rows kernel (one
+   pass: field, drift, rows; `_Fused`), with the same numbers.
 4. **QP** (Eq. ConformalQP): ``min ||u - u_nom||^2`` over the input box subject to the rows,
    solved exactly by `beliefcert.control.qp.solve_safety_qp` (closed form for m = 1, compiled
    2-D working-set method for m = 2, daqp for m >= 3).

@@ -29,6 +29,11 @@ components in every environment of the paper.  The solver is therefore specialis
   the ``p`` rows, i.e. O(p) work, no O(p^2).  If the three-row sub-QP has no feasible
   candidate, those three rows are a certificate that the whole problem is infeasible.
   A (never observed) iteration limit or non-finite iterate hands the problem to daqp.
+  The scans run over only the rows that can matter: an exact pre-screen (one pass) leaves
+  out the rows that no iterate can violate or make active (every iterate lies within a
+  distance D of the start point, the normalised residual is 1-Lipschitz; checked at every
+  iterate, else the solve is redone over all rows), so the iterations and the answer are
+  those of the method over all rows, bit for bit (`_qp2_kernel`, `_qp2_full`).
   Implementation notes for speed: rows are normalised lazily (the scan compares
   ``r_i > v * ||A_i||`` and divides only when the running maximum improves), ``A`` is read
   through a flat view (about 2x faster than ``A[i, k]`` in numba), finiteness is checked on
