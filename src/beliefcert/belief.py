@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import resampling, validate
+from . import particle_stats, resampling, validate
 from .conformal import localization_radius, min_samples
 from .errors import InvalidParameterError, NonFiniteError, require_finite
 from .problem import ReachAvoidProblem, em_step
@@ -215,7 +215,14 @@ class ParticleBelief:
 
     @property
     def mean(self) -> np.ndarray:
-        return self.X.mean(axis=0)
+        """``X.mean(axis=0)`` (compiled, the same numbers: `beliefcert.particle_stats`)."""
+        return particle_stats.column_mean(self.X)
+
+    @property
+    def std(self) -> np.ndarray:
+        """``X.std(axis=0)``, the empirical standard deviation of each coordinate (compiled,
+        the same numbers)."""
+        return particle_stats.column_std(self.X)
 
     @property
     def cov(self) -> np.ndarray:

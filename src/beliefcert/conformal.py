@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 
+from . import particle_stats
 from .errors import InvalidParameterError, require_finite
 
 
@@ -78,13 +79,20 @@ def localization_radius(particles: np.ndarray, delta_l: float, dims=None, *,
     """
     delta_l = _check_delta(delta_l, "delta_l")
     X = np.asarray(particles, dtype=float)
-    require_finite("particles", X)
+    # the compiled scores (`beliefcert.particle_stats`, the same numbers) where they apply;
+    # None for non-finite particles, which the numpy path below refuses
+    fast = particle_stats.localization_scores(X, dims)
+    if fast is None:
+        require_finite("particles", X)
     N = X.shape[0]
     if strict and N < min_samples(delta_l):
         raise InvalidParameterError(
             f"{N} particles are too few for delta_l={delta_l}: Lemma 1 needs "
             f"N >= (1 - delta_l)/delta_l = {min_samples(delta_l)}")
-    return conformal_quantile(localization_scores(X, dims), delta_l)
+    if fast is None:
+        return conformal_quantile(localization_scores(X, dims), delta_l)
+    r = conformal_rank(N, delta_l)       # (the scores of finite particles are finite)
+    return math.inf if r > N else float(np.partition(fast, r - 1)[r - 1])
 
 
 def uncertainty(particles: np.ndarray, eps: float, delta_l: float, dims=None) -> float:

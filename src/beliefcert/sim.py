@@ -180,7 +180,7 @@ def simulate(problem: ReachAvoidProblem, controller: ControlStack | str = "ref",
         rec_t.append(t)
         rec_x.append(x.copy())
         rec_mean.append(belief.mean)
-        rec_std.append(belief.X.std(axis=0))
+        rec_std.append(belief.std)
         rec_R.append(belief.uncertainty())
         rec_u.append(u.copy())
         rec_W.append(decision.value)

@@ -18,9 +18,52 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import numba
 import numpy as np
 import torch
 from torch import nn
+
+
+@numba.njit(cache=True, nogil=True)
+def _max_over_particles(x, out):
+    """out[b, l] = max_i x[b, i, l] for a float32 (B, N, L) array, NaN propagating (as torch's
+    ``amax``); the maximum of a set of floats is exact, so the order of the scan is free."""
+    B, N, L = x.shape
+    for b in range(B):
+        for l in range(L):
+            out[b, l] = x[b, 0, l]
+        for i in range(1, N):
+            for l in range(L):
+                v = x[b, i, l]
+                if v > out[b, l] or v != v:
+                    out[b, l] = v
+
+
+@numba.njit(cache=True, nogil=True)
+def _affine_f32(X, scale, shift, out):
+    """out = float32(X) * scale + shift, each operation in float32 (as `Normaliser`)."""
+    N, n = X.shape
+    for i in range(N):
+        for j in range(n):
+            out[i, j] = np.float32(X[i, j]) * scale[j] + shift[j]
+
+
+def _particle_max(x: torch.Tensor) -> torch.Tensor:
+    """``x.amax(dim=-2)``: compiled for a contiguous float32 CPU tensor outside autograd
+    (the torch reduction over the particle axis took 0.2 ms of a 0.76 ms forward pass at 8000
+    particles); the same values (a maximum is exact; NaN propagates).  Signed zeros: torch
+    may return either zero where +0 and -0 tie for the maximum; an encoder output is -0.0 only
+    where its bias is -0.0 (a sum is -0 only if both addends are), which the shipped models'
+    biases are not (`tests/test_network.py` checks the Q-values bit for bit)."""
+    if (x.requires_grad or x.dtype != torch.float32 or x.device.type != "cpu"
+            or x.dim() < 2 or x.shape[-2] < 1 or not x.is_contiguous()):
+        return x.amax(dim=-2)
+    a = x.detach().numpy()
+    lead = a.shape[:-2]
+    a3 = a.reshape((-1,) + a.shape[-2:])
+    out = np.empty((a3.shape[0], a3.shape[2]), dtype=np.float32)
+    _max_over_particles(a3, out)
+    return torch.from_numpy(out.reshape(lead + (a3.shape[2],)))
 
 
 def mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
@@ -49,11 +92,12 @@ class SetQNet(nn.Module):
         The ReLUs run in place on the fresh outputs of the linear layers (never on ``x``):
         with 8000 particles, allocating a new (N, 32) tensor per activation costs more than
         the matrix products (measured 1.1 ms vs 2-5 ms per encoder pass, one thread).  This is
-        autograd-safe: a linear layer's backward does not need its output.
+        autograd-safe: a linear layer's backward does not need its output.  Outside autograd
+        the maximum over the particles is compiled (`_particle_max`, the same values).
         """
         for layer in self.encoder:
             x = x.relu_() if isinstance(layer, nn.ReLU) else layer(x)
-        return x.amax(dim=-2)
+        return _particle_max(x) if not torch.is_grad_enabled() else x.amax(dim=-2)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.embed(x))
@@ -125,7 +169,13 @@ class Normaliser:
         self.shift = (-self.center / self.half).astype(np.float32)
 
     def __call__(self, X: np.ndarray) -> np.ndarray:
-        """float32 (N, n) normalised particles."""
+        """float32 (N, n) normalised particles: ``float32(X) * scale + shift`` in float32
+        (compiled for a float64 (N, n) array, the same numbers; 0.1 ms in numpy at 8000 x 4)."""
+        if (type(X) is np.ndarray and X.dtype == np.float64 and X.ndim == 2
+                and X.shape[1] == self.scale.shape[0]):
+            out = np.empty(X.shape, dtype=np.float32)
+            _affine_f32(X, self.scale, self.shift, out)
+            return out
         out = np.asarray(X, dtype=np.float32) * self.scale
         out += self.shift
         return out
