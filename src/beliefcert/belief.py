@@ -199,12 +199,17 @@ class ParticleBelief:
         w = np.exp(ll - lmax)
         sw = float(w.sum())
         ess = sw * sw / float(np.dot(w, w))
-        idx = resampling.systematic(w, self.rng)
-        self.X = np.take(self.X, idx, axis=0)
-        if self.track_history:
-            # xi restarts at h of the resampled particles: h was computed at propagation
-            self._h = np.take(self._h, idx)
-            self.xi = self._h.copy()
+        if (self.track_history and isinstance(self._h, np.ndarray) and self._h.dtype == np.float64
+                and self._h.shape == w.shape):
+            # xi restarts at h of the resampled particles (h was computed at propagation):
+            # the indices, the rows and h gathered in one compiled pass
+            self.X, self._h, self.xi = resampling.systematic_gather(w, self.rng, self.X, self._h)
+        else:
+            idx = resampling.systematic(w, self.rng)
+            self.X = np.take(self.X, idx, axis=0)
+            if self.track_history:
+                self._h = np.take(self._h, idx)
+                self.xi = self._h.copy()
         return UpdateInfo(ess=ess, recovered=False,
                           log_evidence=lmax + math.log(sw / w.shape[0]))
 

@@ -30,6 +30,48 @@ def _systematic_kernel(w: np.ndarray, u0: float, out: np.ndarray) -> None:
         pos += step
 
 
+@numba.njit(cache=True)
+def _systematic_gather_kernel(w, u0, X, h, Xout, hout, xiout):
+    """`_systematic_kernel`'s indices (the same scan), with the rows of X and entries of h
+    copied as they are found: Xout = X[idx], hout = xiout = h[idx]."""
+    N = w.shape[0]
+    M = Xout.shape[0]
+    n = X.shape[1]
+    total = 0.0
+    for i in range(N):
+        total += w[i]
+    step = total / M
+    pos = u0 * step
+    c = w[0]
+    j = 0
+    for i in range(M):
+        while pos > c and j < N - 1:
+            j += 1
+            c += w[j]
+        for d in range(n):
+            Xout[i, d] = X[j, d]
+        hout[i] = h[j]
+        xiout[i] = h[j]
+        pos += step
+
+
+def systematic_gather(weights: np.ndarray, rng: np.random.Generator, X: np.ndarray,
+                      h: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(X[idx], h[idx], h[idx].copy())`` for ``idx = systematic(weights, rng)`` in one pass:
+    the same draw from ``rng`` and the same indices, without materialising them (the
+    particle filter's resampling of the particles and of their barrier values; 8000 x 4
+    float64 ``X``, (N,) ``h``)."""
+    w = np.ascontiguousarray(weights, dtype=np.float64)
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    h = np.ascontiguousarray(h, dtype=np.float64)
+    M = w.shape[0]
+    Xout = np.empty((M, X.shape[1]))
+    hout = np.empty(M)
+    xiout = np.empty(M)
+    _systematic_gather_kernel(w, float(rng.random()), X, h, Xout, hout, xiout)
+    return Xout, hout, xiout
+
+
 def systematic(weights: np.ndarray, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
     """Indices of a systematic (low-variance) resample of ``n`` (default len(weights)) draws.
 

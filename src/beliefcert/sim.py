@@ -171,7 +171,6 @@ def simulate(problem: ReachAvoidProblem, controller: ControlStack | str = "ref",
     xs = np.empty((n_steps + 1, problem.n))
     xs[0] = x
     loc = list(problem.loc_dims)
-    unsafe = bool(problem.in_unsafe(x[None])[0])
     path = 0.0
     decision = Decision(np.zeros(problem.m))
     u = np.zeros(problem.m)
@@ -209,7 +208,6 @@ def simulate(problem: ReachAvoidProblem, controller: ControlStack | str = "ref",
             u = np.clip(u_nom, problem.u_low, problem.u_high)
         z = loop.step(u)                    # true state, belief, and a measurement if due
         x = loop.x
-        unsafe = unsafe or bool(problem.in_unsafe(x[None])[0])
         k += 1
         xs[k] = x
         if z is not None:
@@ -220,7 +218,10 @@ def simulate(problem: ReachAvoidProblem, controller: ControlStack | str = "ref",
 
     reached = bool(problem.in_goal(x[None])[0])
     path_x = xs[: k + 1]
+    # avoided: the true state was in S_a at no fine step (the initial state included); one
+    # batched ``in_unsafe`` over the fine path (a row-wise test) instead of one call per step
     in_goal, in_bad = problem.in_goal(path_x), problem.in_unsafe(path_x)
+    unsafe = bool(np.any(in_bad))
     first_goal = int(np.argmax(in_goal)) if in_goal.any() else None
     first_bad = int(np.argmax(in_bad)) if in_bad.any() else None
     entered = first_goal is not None and (first_bad is None or first_goal < first_bad)

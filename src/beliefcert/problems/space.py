@@ -94,6 +94,17 @@ def _fused_step(X, u0, u1, dt, Z, sv, width, height):
     return out
 
 
+@numba.njit(cache=True)
+def _drift_kernel(X):
+    out = np.empty((X.shape[0], 4))
+    for i in range(X.shape[0]):
+        out[i, 0] = X[i, 2]
+        out[i, 1] = X[i, 3]
+        out[i, 2] = 0.0
+        out[i, 3] = 0.0
+    return out
+
+
 # --------------------------------------------------------------------------- compiled barrier
 # A 2-D field is the 6-tuple (h, g0, g1, H00, H01, H11).  The operators are the polynomial
 # C^2 smooth min / max of `beliefcert.geometry` (poly_smooth_min / poly_smooth_max), which
@@ -172,6 +183,47 @@ def _barrier_h_kernel(X, boxes, k, tau, H):
         a = _position_h(X[i, 0], X[i, 1], boxes, k)
         b = _position_h(X[i, 0] + tau * X[i, 2], X[i, 1] + tau * X[i, 3], boxes, k)
         H[i] = _smin1(a, b, k)
+
+
+@numba.njit(cache=True, inline="always")
+def _box_h(px, py, x0, x1, y0, y1, k):
+    """`_position_h`'s value of one box (the same operations in the same order)."""
+    return _smax1(_smax1(x0 - px, px - x1, k), _smax1(y0 - py, py - y1, k), k)
+
+
+@numba.njit(cache=True)
+def _barrier_h_kernel_1box(X, boxes, k, tau, H):
+    """`_barrier_h_kernel` for one avoid box, its corners held in registers (same numbers)."""
+    a0, a1, a2, a3 = boxes[0, 0], boxes[0, 1], boxes[0, 2], boxes[0, 3]
+    for i in range(X.shape[0]):
+        px = X[i, 0]
+        py = X[i, 1]
+        qx = px + tau * X[i, 2]
+        qy = py + tau * X[i, 3]
+        H[i] = _smin1(_box_h(px, py, a0, a1, a2, a3, k), _box_h(qx, qy, a0, a1, a2, a3, k), k)
+
+
+@numba.njit(cache=True)
+def _barrier_h_kernel_2box(X, boxes, k, tau, H):
+    """`_barrier_h_kernel` for two avoid boxes (the corridor), unrolled: the same numbers, about
+    1.5x faster (the loop over the boxes array and its first-box branch were the cost)."""
+    a0, a1, a2, a3 = boxes[0, 0], boxes[0, 1], boxes[0, 2], boxes[0, 3]
+    b0, b1, b2, b3 = boxes[1, 0], boxes[1, 1], boxes[1, 2], boxes[1, 3]
+    for i in range(X.shape[0]):
+        px = X[i, 0]
+        py = X[i, 1]
+        qx = px + tau * X[i, 2]
+        qy = py + tau * X[i, 3]
+        now = _smin1(_box_h(px, py, a0, a1, a2, a3, k), _box_h(px, py, b0, b1, b2, b3, k), k)
+        ahead = _smin1(_box_h(qx, qy, a0, a1, a2, a3, k), _box_h(qx, qy, b0, b1, b2, b3, k), k)
+        H[i] = _smin1(now, ahead, k)
+
+
+def _barrier_h(X, boxes, k, tau, H):
+    """h of every row of X into H: the unrolled kernel for one or two boxes, else the loop."""
+    nb = boxes.shape[0]
+    kern = _barrier_h_kernel_2box if nb == 2 else _barrier_h_kernel_1box if nb == 1 else _barrier_h_kernel
+    kern(X, boxes, k, tau, H)
 
 
 @numba.njit(cache=True, inline="always")
@@ -313,6 +365,10 @@ class SpacePlatform:
         return g
 
     def drift(self, X):
+        """f(x) = [v; 0] (compiled for a float64 (N, 4) array: the BCBF rows read it at every
+        fine step, and the numpy version took 0.05 ms at 8000 particles)."""
+        if type(X) is np.ndarray and X.dtype == np.float64 and X.ndim == 2 and X.shape[1] == 4:
+            return _drift_kernel(X)
         f = np.zeros_like(X)
         f[:, 0:2] = X[:, 2:4]
         return f
@@ -407,7 +463,7 @@ class SpacePlatform:
         """h(x) = smin(h_p(p), h_p(p + tau v)), compiled (`_field` is the numpy reference)."""
         X = np.ascontiguousarray(X, dtype=float)
         h = np.empty(X.shape[0])
-        _barrier_h_kernel(X, self._boxes, float(self.blend), float(self.lookahead), h)
+        _barrier_h(X, self._boxes, float(self.blend), float(self.lookahead), h)
         return h
 
     @property
