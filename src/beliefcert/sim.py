@@ -175,22 +175,27 @@ def simulate(problem: ReachAvoidProblem, controller: ControlStack | str = "ref",
     decision = Decision(np.zeros(problem.m))
     u = np.zeros(problem.m)
 
-    def record(t: float) -> None:
+    def record(t: float) -> bool:
+        """Append a record; returns whether the belief is in S_b (`ParticleBelief.in_goal_set`,
+        decided from the mean and R_eps just recorded rather than computing them again)."""
+        mean, R = belief.mean, belief.uncertainty()
         rec_t.append(t)
         rec_x.append(x.copy())
-        rec_mean.append(belief.mean)
+        rec_mean.append(mean)
         rec_std.append(belief.std)
-        rec_R.append(belief.uncertainty())
+        rec_R.append(R)
         rec_u.append(u.copy())
         rec_W.append(decision.value)
         rec_mode.append(decision.mode)
         if record_particles:
             step = max(1, belief.N // record_particles)
             snaps.append(belief.X[::step][:record_particles].copy())
+        if R > 0:
+            return False
+        return bool(problem.goal_margin(mean[None])[0] >= problem.eps)
 
     loop = ClosedLoop(problem, x, belief, r_true, r_meas)
-    record(0.0)
-    terminated = "goal" if belief.in_goal_set() else "timeout"
+    terminated = "goal" if record(0.0) else "timeout"
     k = 0
     while terminated != "goal" and k < n_steps:
         t = k * dt
@@ -212,8 +217,7 @@ def simulate(problem: ReachAvoidProblem, controller: ControlStack | str = "ref",
         xs[k] = x
         if z is not None:
             path += float(np.linalg.norm(x[loc] - rec_x[-1][loc]))
-            record(k * dt)
-            if belief.in_goal_set():
+            if record(k * dt):
                 terminated = "goal"
 
     reached = bool(problem.in_goal(x[None])[0])
