@@ -16,6 +16,9 @@ problem without compiled kernels gets: ``ratio_generic_vs_fast``.
 """
 from __future__ import annotations
 
+import os
+import time
+
 import numpy as np
 
 from beliefcert import ParticleBelief, make, simulate
@@ -40,7 +43,8 @@ class GenericPaths:
         return getattr(self._p, name)
 
 
-def _cycle_rate(problem, repeat: int) -> tuple[float, int]:
+def _cycle_rate(problem, repeat: int) -> tuple[float, int, float]:
+    """(wall seconds per cycle, cycles per episode, CPU seconds per cycle), medians."""
     stack = registry.make("ours", problem)
     steps = round(problem.horizon / problem.dt)
 
@@ -48,7 +52,7 @@ def _cycle_rate(problem, repeat: int) -> tuple[float, int]:
         simulate(problem, stack, seed=0, n_particles=N)
 
     rec = measure(episode, repeat=repeat, warmup=1, max_time=30.0)
-    return rec["median_s"] / steps, steps
+    return rec["median_s"] / steps, steps, rec["cpu_median_s"] / steps
 
 
 def _parts(problem) -> dict:
@@ -76,14 +80,55 @@ def _parts(problem) -> dict:
 def control_cycle_space_N8000() -> dict:
     """Closed-loop cycles per second of `ours` on the space platform with 8000 particles."""
     problem = make("space", horizon=HORIZON)
-    per_cycle, steps = _cycle_rate(problem, repeat=5)
-    generic, _ = _cycle_rate(GenericPaths(problem), repeat=3)
+    load = os.getloadavg()[0]
+    per_cycle, steps, cpu = _cycle_rate(problem, repeat=7)
+    generic, _, generic_cpu = _cycle_rate(GenericPaths(problem), repeat=3)
     rec = {"name": "control_cycle_space_N8000", "median_s": per_cycle,
            "value": 1.0 / per_cycle, "unit": "Hz", "goal_value": 1000.0, "N": N,
-           "cycles_per_episode": steps, "generic_median_s": generic,
-           "generic_value": 1.0 / generic, "ratio_generic_vs_fast": generic / per_cycle}
+           "cycles_per_episode": steps, "cpu_median_s": cpu, "cpu_value": 1.0 / cpu,
+           "generic_median_s": generic, "generic_cpu_median_s": generic_cpu,
+           "generic_value": 1.0 / generic, "ratio_generic_vs_fast": generic / per_cycle,
+           "load_average_1min": load}
     rec.update(_parts(problem))
+    rec["in_loop_cpu_s"] = _in_loop_parts(problem)
     return rec
+
+
+def _in_loop_parts(problem, episodes: int = 5) -> dict:
+    """CPU time of the main thread per cycle in each part, measured inside real episodes (the
+    parts above run on a fixed belief with warm caches; inside the loop they share the caches
+    with each other), and ``rest``: the loop itself, the records, the goal test."""
+    stack = registry.make("ours", problem)
+    steps = round(problem.horizon / problem.dt)
+    spent: dict = {}
+
+    def timed(fn, label):
+        def call(*a, **k):
+            t0 = time.thread_time()
+            try:
+                return fn(*a, **k)
+            finally:
+                spent[label] = spent.get(label, 0.0) + time.thread_time() - t0
+        return call
+
+    saved = (ParticleBelief.propagate, ParticleBelief.update)
+    stack.filter.certify = timed(stack.filter.certify, "certify")
+    stack.ig.act = timed(stack.ig.act, "ig_act")
+    ParticleBelief.propagate = timed(saved[0], "propagate")
+    ParticleBelief.update = timed(saved[1], "update")
+    try:
+        simulate(problem, stack, seed=0, n_particles=N)          # warm-up
+        spent.clear()
+        t0 = time.thread_time()
+        for _ in range(episodes):
+            simulate(problem, stack, seed=0, n_particles=N)
+        total = time.thread_time() - t0
+    finally:
+        ParticleBelief.propagate, ParticleBelief.update = saved
+    out = {k: v / (episodes * steps) for k, v in spent.items()}
+    out["total"] = total / (episodes * steps)
+    out["rest"] = out["total"] - sum(v for k, v in out.items() if k != "total")
+    return out
 
 
 BENCHMARKS = {"control_cycle_space_N8000": control_cycle_space_N8000}

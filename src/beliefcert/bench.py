@@ -21,22 +21,28 @@ from .errors import UnknownNameError
 
 def measure(fn: Callable[[], object], *, repeat: int = 50, warmup: int = 3,
             max_time: float = 10.0) -> dict:
-    """Median / min / mean wall time of ``fn()`` over ``repeat`` calls after ``warmup`` calls.
+    """Median / min / mean wall time of ``fn()`` over ``repeat`` calls after ``warmup`` calls,
+    and the median CPU time of the process per call (``cpu_median_s``, all threads: on a
+    shared machine the wall time grows with the other jobs, the CPU time much less).
 
     Stops early after ``max_time`` seconds (at least 5 timed calls).
     """
     for _ in range(warmup):
         fn()
     times: list[float] = []
+    cpu: list[float] = []
     t_end = time.perf_counter() + max_time
     for i in range(repeat):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         if i >= 4 and time.perf_counter() > t_end:
             break
     return {"median_s": statistics.median(times), "min_s": min(times),
-            "mean_s": statistics.fmean(times), "repeats": len(times)}
+            "mean_s": statistics.fmean(times), "repeats": len(times),
+            "cpu_median_s": statistics.median(cpu)}
 
 
 def benchmark_dir() -> Path:
