@@ -4,6 +4,7 @@ Run with ``beliefcert bench --only pf_step evaluate_lightdark``.
 """
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -23,8 +24,15 @@ def _space_belief(N: int, track_history: bool):
 def pf_step_space_N8000() -> dict:
     """One fine propagation step + one measurement update with resampling, N = 8000.
 
-    Measured with the history state on (what the BCBF needs) and off; as the obvious
-    alternative, resampling with numpy searchsorted instead of the compiled kernel."""
+    Measured with the history state on (what the BCBF needs) and off.  Beside it, in the same
+    run: the parts (the 8000 x 2 standard normals alone, the compiled barrier value of the
+    history state, the update alone) and two alternatives: the barrier value through the
+    kernel that loops over the avoid boxes (what ran before the unrolled two-box kernel; the
+    same numbers) and resampling with numpy searchsorted instead of the compiled kernel.
+    Issue 11's goal is 0.35 ms; the normals alone take about 0.2 ms of it and the random
+    stream must not change (float32 normals would save ~10 %, and are not used)."""
+    from beliefcert.problems import space as space_mod
+
     p, b, z = _space_belief(8000, True)
     u = np.array([0.1, -0.05])
 
@@ -39,7 +47,20 @@ def pf_step_space_N8000() -> dict:
         b2.propagate(u)
         b2.update(z)
 
-    rec["median_s_without_history"] = measure(step_nohist, repeat=300, warmup=20)["median_s"]
+    nohist = measure(step_nohist, repeat=300, warmup=20)
+    rec["median_s_without_history"] = nohist["median_s"]
+    rec["cpu_median_s_without_history"] = nohist["cpu_median_s"]
+    rng0 = np.random.default_rng(3)
+    rec["normals_s"] = measure(lambda: rng0.standard_normal((8000, 2)), repeat=300)["median_s"]
+    X = b.X.copy()
+    H = np.empty(8000)
+    boxes, k, tau = p._boxes, float(p.blend), float(p.lookahead)
+    rec["barrier_value_s"] = measure(lambda: p.barrier(X), repeat=300)["median_s"]
+    rec["barrier_value_box_loop_s"] = measure(
+        lambda: space_mod._barrier_h_kernel(X, boxes, k, tau, H), repeat=300)["median_s"]
+    rec["barrier_value_ratio_loop_vs_unrolled"] = rec["barrier_value_box_loop_s"] / rec["barrier_value_s"]
+    b3 = b.copy(rng=np.random.default_rng(4))
+    rec["update_s"] = measure(lambda: b3.update(z), repeat=300)["median_s"]
     w = np.random.default_rng(1).random(8000)
     rng = np.random.default_rng(2)
 
@@ -50,9 +71,9 @@ def pf_step_space_N8000() -> dict:
 
     ours = measure(lambda: resampling.systematic(w, rng), repeat=500, warmup=20)["median_s"]
     alt = measure(numpy_systematic, repeat=500, warmup=20)["median_s"]
-    rec.update(name="pf_step_space_N8000", N=8000, goal_s=1e-3,
+    rec.update(name="pf_step_space_N8000", N=8000, goal_s=0.35e-3,
                resample_median_s=ours, resample_numpy_searchsorted_s=alt,
-               resample_ratio_numpy_vs_ours=alt / ours)
+               resample_ratio_numpy_vs_ours=alt / ours, load_average_1min=os.getloadavg()[0])
     return rec
 
 

@@ -10,7 +10,15 @@ amortised share.
 
 The comparison in the same run is the same cycle with the problem's declared fast paths hidden
 (``fused_step``, ``barrier_with_trace``, ``barrier_all``), i.e. the generic numpy paths a
-problem without compiled kernels gets: ``ratio_generic_vs_fast``.
+problem without compiled kernels gets: ``ratio_generic_vs_fast``.  ``cpu_median_s`` is the
+process CPU time per cycle (the machine is shared: the wall time grows with the other jobs),
+``in_loop_cpu_s`` the main thread's CPU time per cycle in each part *inside* the episodes
+(``rest``: the loop, the records, the goal test, the true state's step), and
+``load_average_1min`` the load when the run started.
+
+Measured (2-core shared machine, `tools/compare_episodes.py` shows the episodes unchanged):
+the cycle went from 1.98 ms (506 Hz, commit cd28f9b, load ~0.7) to see the README speed table
+for the current figure; the before/after pair there was run alternately in one session.
 
     beliefcert bench --only control_cycle
 """
