@@ -191,13 +191,15 @@ def test_particle_max_equals_torch_amax_and_keeps_autograd():
     # catches: a max over the wrong axis, NaN not propagated, the compiled path used under
     # autograd (no gradient would reach the encoder)
     g = torch.Generator().manual_seed(0)
-    x = torch.randn(3, 500, 8, generator=g)
-    x[1, 17, 5] = float("nan")
-    with torch.inference_mode():
-        got = network._particle_max(x)
-    ref = x.amax(dim=-2)
-    assert torch.equal(got.isnan(), ref.isnan())
-    assert torch.equal(torch.nan_to_num(got), torch.nan_to_num(ref))
+    for N in (1, 2, 3, 4, 5, 8, 501):       # every remainder of the four-way scan
+        x = torch.randn(3, N, 8, generator=g)
+        x[1, N // 2, 5] = float("nan")
+        x[2, N - 1, 0] = 1e30                 # the maximum in the tail
+        with torch.inference_mode():
+            got = network._particle_max(x)
+        ref = x.amax(dim=-2)
+        assert torch.equal(got.isnan(), ref.isnan())
+        assert torch.equal(torch.nan_to_num(got), torch.nan_to_num(ref))
     net = network.SetQNet(4, 9)
     xs = torch.randn(1, 200, 4, generator=g)
     net(xs).sum().backward()

@@ -26,17 +26,35 @@ from torch import nn
 
 @numba.njit(cache=True, nogil=True)
 def _max_over_particles(x, out):
-    """out[b, l] = max_i x[b, i, l] for a float32 (B, N, L) array, NaN propagating (as torch's
-    ``amax``); the maximum of a set of floats is exact, so the order of the scan is free."""
+    """out[b, l] = max_i x[b, i, l] for a float32 (B, N, L) array, NaN where a NaN occurs (as
+    torch's ``amax``).  The maximum of a set of floats is exact, so the scan may run in any
+    order: four running maxima per column hide the latency of the compare-select chain."""
     B, N, L = x.shape
     for b in range(B):
         for l in range(L):
-            out[b, l] = x[b, 0, l]
-        for i in range(1, N):
-            for l in range(L):
-                v = x[b, i, l]
-                if v > out[b, l] or v != v:
-                    out[b, l] = v
+            m0 = m1 = m2 = m3 = x[b, 0, l]
+            nan = False
+            i = 1
+            while i + 3 < N:
+                a0 = x[b, i, l]
+                a1 = x[b, i + 1, l]
+                a2 = x[b, i + 2, l]
+                a3 = x[b, i + 3, l]
+                m0 = a0 if a0 > m0 else m0
+                m1 = a1 if a1 > m1 else m1
+                m2 = a2 if a2 > m2 else m2
+                m3 = a3 if a3 > m3 else m3
+                nan |= (a0 != a0) | (a1 != a1) | (a2 != a2) | (a3 != a3)
+                i += 4
+            while i < N:
+                a0 = x[b, i, l]
+                m0 = a0 if a0 > m0 else m0
+                nan |= a0 != a0
+                i += 1
+            m0 = m1 if m1 > m0 else m0
+            m2 = m3 if m3 > m2 else m2
+            m0 = m2 if m2 > m0 else m0
+            out[b, l] = np.float32(np.nan) if (nan or m0 != m0) else m0
 
 
 @numba.njit(cache=True, nogil=True)
