@@ -16,9 +16,12 @@ process CPU time per cycle (the machine is shared: the wall time grows with the 
 (``rest``: the loop, the records, the goal test, the true state's step), and
 ``load_average_1min`` the load when the run started.
 
-Measured (2-core shared machine, `tools/compare_episodes.py` shows the episodes unchanged):
-the cycle went from 1.98 ms (506 Hz, commit cd28f9b, load ~0.7) to see the README speed table
-for the current figure; the before/after pair there was run alternately in one session.
+Measured on the shared 2-core machine, 2026-12-15 (README speed table): at commit cd28f9b the
+cycle took 1.98 ms (506 Hz) at load ~0.7.  The compiled summaries, the unrolled space barrier,
+the one-pass resampling and the compiled parts of the BCLF inference (issue 11; episodes
+bit-identical, `tools/compare_episodes.py`) were measured against that commit alternately in
+one session at load 6-8 (no quiet window): CPU per cycle 2.72-2.98 ms before, 2.11-2.39 ms
+after.  What remains per cycle is listed in ``in_loop_cpu_s`` and in the README.
 
     beliefcert bench --only control_cycle
 """
