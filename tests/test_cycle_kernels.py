@@ -66,6 +66,15 @@ def test_localization_scores_are_the_numpy_scores():
             assert got is not None and _same(got, localization_scores(X, dims))
 
 
+def test_localization_scores_leave_masks_and_odd_dims_to_numpy():
+    # catches: a boolean mask read as the column indices 0/1, more than 3 columns compiled
+    X = np.random.default_rng(14).standard_normal((300, 4))
+    assert particle_stats.localization_scores(X, [True, False, True, False]) is None
+    assert particle_stats.localization_scores(X, [0, 1, 2, 3]) is None
+    assert particle_stats.localization_scores(X, [0]) is None
+    assert _same(particle_stats.localization_scores(X, (-1, 0)), localization_scores(X, (-1, 0)))
+
+
 def test_localization_radius_still_refuses_non_finite_particles():
     # catches: the compiled path skipping the finiteness check
     X = np.random.default_rng(3).standard_normal((500, 4))

@@ -105,10 +105,12 @@ def localization_scores(X: np.ndarray, dims) -> np.ndarray | None:
     numpy path, which also raises the error for non-finite particles."""
     if dims is None or not _compiled_ok(X):
         return None
-    idx = np.asarray(dims, dtype=np.int64).ravel()
+    idx = np.asarray(dims).ravel()
+    if idx.dtype.kind not in "iu":        # (a boolean mask or floats: numpy's indexing rules)
+        return None
     if not 2 <= idx.shape[0] <= 3 or idx.min() < -X.shape[1] or idx.max() >= X.shape[1]:
         return None
-    idx = idx % X.shape[1]
+    idx = idx.astype(np.int64) % X.shape[1]
     if not np.isfinite(X).all():
         return None
     # the mean exactly as numpy takes it: ``X[:, dims]`` is a column-major copy, so each
