@@ -10,11 +10,25 @@ amortised share.
 
 The comparison in the same run is the same cycle with the problem's declared fast paths hidden
 (``fused_step``, ``barrier_with_trace``, ``barrier_all``), i.e. the generic numpy paths a
-problem without compiled kernels gets: ``ratio_generic_vs_fast``.
+problem without compiled kernels gets: ``ratio_generic_vs_fast``.  ``cpu_median_s`` is the
+process CPU time per cycle (the machine is shared: the wall time grows with the other jobs),
+``in_loop_cpu_s`` the main thread's CPU time per cycle in each part *inside* the episodes
+(``rest``: the loop, the records, the goal test, the true state's step), and
+``load_average_1min`` the load when the run started.
+
+Measured on the shared 2-core machine, 2026-12-15 (README speed table): at commit cd28f9b the
+cycle took 1.98 ms (506 Hz) at load ~0.7.  The compiled summaries, the unrolled space barrier,
+the one-pass resampling and the compiled parts of the BCLF inference (issue 11; episodes
+bit-identical, `tools/compare_episodes.py`) were measured against that commit alternately in
+one session at load 6-8 (no quiet window): CPU per cycle 2.72-2.98 ms before, 2.11-2.39 ms
+after.  What remains per cycle is listed in ``in_loop_cpu_s`` and in the README.
 
     beliefcert bench --only control_cycle
 """
 from __future__ import annotations
+
+import os
+import time
 
 import numpy as np
 
@@ -40,7 +54,8 @@ class GenericPaths:
         return getattr(self._p, name)
 
 
-def _cycle_rate(problem, repeat: int) -> tuple[float, int]:
+def _cycle_rate(problem, repeat: int) -> tuple[float, int, float]:
+    """(wall seconds per cycle, cycles per episode, CPU seconds per cycle), medians."""
     stack = registry.make("ours", problem)
     steps = round(problem.horizon / problem.dt)
 
@@ -48,7 +63,7 @@ def _cycle_rate(problem, repeat: int) -> tuple[float, int]:
         simulate(problem, stack, seed=0, n_particles=N)
 
     rec = measure(episode, repeat=repeat, warmup=1, max_time=30.0)
-    return rec["median_s"] / steps, steps
+    return rec["median_s"] / steps, steps, rec["cpu_median_s"] / steps
 
 
 def _parts(problem) -> dict:
@@ -76,14 +91,55 @@ def _parts(problem) -> dict:
 def control_cycle_space_N8000() -> dict:
     """Closed-loop cycles per second of `ours` on the space platform with 8000 particles."""
     problem = make("space", horizon=HORIZON)
-    per_cycle, steps = _cycle_rate(problem, repeat=5)
-    generic, _ = _cycle_rate(GenericPaths(problem), repeat=3)
+    load = os.getloadavg()[0]
+    per_cycle, steps, cpu = _cycle_rate(problem, repeat=7)
+    generic, _, generic_cpu = _cycle_rate(GenericPaths(problem), repeat=3)
     rec = {"name": "control_cycle_space_N8000", "median_s": per_cycle,
            "value": 1.0 / per_cycle, "unit": "Hz", "goal_value": 1000.0, "N": N,
-           "cycles_per_episode": steps, "generic_median_s": generic,
-           "generic_value": 1.0 / generic, "ratio_generic_vs_fast": generic / per_cycle}
+           "cycles_per_episode": steps, "cpu_median_s": cpu, "cpu_value": 1.0 / cpu,
+           "generic_median_s": generic, "generic_cpu_median_s": generic_cpu,
+           "generic_value": 1.0 / generic, "ratio_generic_vs_fast": generic / per_cycle,
+           "load_average_1min": load}
     rec.update(_parts(problem))
+    rec["in_loop_cpu_s"] = _in_loop_parts(problem)
     return rec
+
+
+def _in_loop_parts(problem, episodes: int = 5) -> dict:
+    """CPU time of the main thread per cycle in each part, measured inside real episodes (the
+    parts above run on a fixed belief with warm caches; inside the loop they share the caches
+    with each other), and ``rest``: the loop itself, the records, the goal test."""
+    stack = registry.make("ours", problem)
+    steps = round(problem.horizon / problem.dt)
+    spent: dict = {}
+
+    def timed(fn, label):
+        def call(*a, **k):
+            t0 = time.thread_time()
+            try:
+                return fn(*a, **k)
+            finally:
+                spent[label] = spent.get(label, 0.0) + time.thread_time() - t0
+        return call
+
+    saved = (ParticleBelief.propagate, ParticleBelief.update)
+    stack.filter.certify = timed(stack.filter.certify, "certify")
+    stack.ig.act = timed(stack.ig.act, "ig_act")
+    ParticleBelief.propagate = timed(saved[0], "propagate")
+    ParticleBelief.update = timed(saved[1], "update")
+    try:
+        simulate(problem, stack, seed=0, n_particles=N)          # warm-up
+        spent.clear()
+        t0 = time.thread_time()
+        for _ in range(episodes):
+            simulate(problem, stack, seed=0, n_particles=N)
+        total = time.thread_time() - t0
+    finally:
+        ParticleBelief.propagate, ParticleBelief.update = saved
+    out = {k: v / (episodes * steps) for k, v in spent.items()}
+    out["total"] = total / (episodes * steps)
+    out["rest"] = out["total"] - sum(v for k, v in out.items() if k != "total")
+    return out
 
 
 BENCHMARKS = {"control_cycle_space_N8000": control_cycle_space_N8000}

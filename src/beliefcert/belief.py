@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import resampling, validate
+from . import particle_stats, resampling, validate
 from .conformal import localization_radius, min_samples
 from .errors import InvalidParameterError, NonFiniteError, require_finite
 from .problem import ReachAvoidProblem, em_step
@@ -199,12 +199,17 @@ class ParticleBelief:
         w = np.exp(ll - lmax)
         sw = float(w.sum())
         ess = sw * sw / float(np.dot(w, w))
-        idx = resampling.systematic(w, self.rng)
-        self.X = np.take(self.X, idx, axis=0)
-        if self.track_history:
-            # xi restarts at h of the resampled particles: h was computed at propagation
-            self._h = np.take(self._h, idx)
-            self.xi = self._h.copy()
+        if (self.track_history and isinstance(self._h, np.ndarray) and self._h.dtype == np.float64
+                and self._h.shape == w.shape):
+            # xi restarts at h of the resampled particles (h was computed at propagation):
+            # the indices, the rows and h gathered in one compiled pass
+            self.X, self._h, self.xi = resampling.systematic_gather(w, self.rng, self.X, self._h)
+        else:
+            idx = resampling.systematic(w, self.rng)
+            self.X = np.take(self.X, idx, axis=0)
+            if self.track_history:
+                self._h = np.take(self._h, idx)
+                self.xi = self._h.copy()
         return UpdateInfo(ess=ess, recovered=False,
                           log_evidence=lmax + math.log(sw / w.shape[0]))
 
@@ -215,7 +220,14 @@ class ParticleBelief:
 
     @property
     def mean(self) -> np.ndarray:
-        return self.X.mean(axis=0)
+        """``X.mean(axis=0)`` (compiled, the same numbers: `beliefcert.particle_stats`)."""
+        return particle_stats.column_mean(self.X)
+
+    @property
+    def std(self) -> np.ndarray:
+        """``X.std(axis=0)``, the empirical standard deviation of each coordinate (compiled,
+        the same numbers)."""
+        return particle_stats.column_std(self.X)
 
     @property
     def cov(self) -> np.ndarray:

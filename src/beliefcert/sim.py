@@ -171,27 +171,31 @@ def simulate(problem: ReachAvoidProblem, controller: ControlStack | str = "ref",
     xs = np.empty((n_steps + 1, problem.n))
     xs[0] = x
     loc = list(problem.loc_dims)
-    unsafe = bool(problem.in_unsafe(x[None])[0])
     path = 0.0
     decision = Decision(np.zeros(problem.m))
     u = np.zeros(problem.m)
 
-    def record(t: float) -> None:
+    def record(t: float) -> bool:
+        """Append a record; returns whether the belief is in S_b (`ParticleBelief.in_goal_set`,
+        decided from the mean and R_eps just recorded rather than computing them again)."""
+        mean, R = belief.mean, belief.uncertainty()
         rec_t.append(t)
         rec_x.append(x.copy())
-        rec_mean.append(belief.mean)
-        rec_std.append(belief.X.std(axis=0))
-        rec_R.append(belief.uncertainty())
+        rec_mean.append(mean)
+        rec_std.append(belief.std)
+        rec_R.append(R)
         rec_u.append(u.copy())
         rec_W.append(decision.value)
         rec_mode.append(decision.mode)
         if record_particles:
             step = max(1, belief.N // record_particles)
             snaps.append(belief.X[::step][:record_particles].copy())
+        if R > 0:
+            return False
+        return bool(problem.goal_margin(mean[None])[0] >= problem.eps)
 
     loop = ClosedLoop(problem, x, belief, r_true, r_meas)
-    record(0.0)
-    terminated = "goal" if belief.in_goal_set() else "timeout"
+    terminated = "goal" if record(0.0) else "timeout"
     k = 0
     while terminated != "goal" and k < n_steps:
         t = k * dt
@@ -209,18 +213,19 @@ def simulate(problem: ReachAvoidProblem, controller: ControlStack | str = "ref",
             u = np.clip(u_nom, problem.u_low, problem.u_high)
         z = loop.step(u)                    # true state, belief, and a measurement if due
         x = loop.x
-        unsafe = unsafe or bool(problem.in_unsafe(x[None])[0])
         k += 1
         xs[k] = x
         if z is not None:
             path += float(np.linalg.norm(x[loc] - rec_x[-1][loc]))
-            record(k * dt)
-            if belief.in_goal_set():
+            if record(k * dt):
                 terminated = "goal"
 
     reached = bool(problem.in_goal(x[None])[0])
     path_x = xs[: k + 1]
+    # avoided: the true state was in S_a at no fine step (the initial state included); one
+    # batched ``in_unsafe`` over the fine path (a row-wise test) instead of one call per step
     in_goal, in_bad = problem.in_goal(path_x), problem.in_unsafe(path_x)
+    unsafe = bool(np.any(in_bad))
     first_goal = int(np.argmax(in_goal)) if in_goal.any() else None
     first_bad = int(np.argmax(in_bad)) if in_bad.any() else None
     entered = first_goal is not None and (first_bad is None or first_goal < first_bad)
