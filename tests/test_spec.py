@@ -162,6 +162,8 @@ def test_figures_draw_the_declared_decorations(tmp_path):
     ("map_decorations", lambda self: ("antenna",), "map_decorations"),
     ("cbf_gamma", -1.0, "cbf_gamma"),
     ("ig_hysteresis", float("nan"), "ig_hysteresis"),
+    ("roughening", -0.1, "roughening"),
+    ("roughening", float("inf"), "roughening"),
     ("bclf_model", "../../etc/passwd", "bclf_model"),
     ("barrier_all", 5, "barrier_all must be a method"),
 ])

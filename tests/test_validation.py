@@ -133,11 +133,12 @@ def test_primary_fields_drive_the_derived_ones():
 
 #: sha256 prefixes of every dataclass field of every registered problem (json, arrays as
 #: lists; the recipe of `experiments.runner.fingerprint`), recorded before the validation
-#: was added: the defaults must come out exactly as before (lightdark: since its field
-#: ig_hysteresis = 0.5 was added, issue 10 item 7; it was 1760c52529920594, and the shipped
-#: table cells were recomputed for the new hash)
+#: was added: the defaults must come out exactly as before (lightdark: since its fields
+#: ig_hysteresis = 0.5 and then roughening = 0.25 were added, issue 10 item 7; it was
+#: 1760c52529920594, then 692a0816528fdd36, and the shipped table cells were recomputed for
+#: each new hash)
 DEFAULT_HASHES = {
-    "toy1d": "aeaea2245a4b3d22", "lightdark": "692a0816528fdd36", "antenna": "07c9f04311192685",
+    "toy1d": "aeaea2245a4b3d22", "lightdark": "4d1d81026ef29d71", "antenna": "07c9f04311192685",
     "bumper": "4d79d1490d496c0e", "space": "08802537fdfac239", "space-goal": "028195a24e5b7d2e",
 }
 
@@ -326,7 +327,8 @@ def test_readme_bcbf_example_certifies_its_steps():
 def test_valid_inputs_keep_their_results():
     """Closed loops with valid inputs are unchanged by the checks: the exact numbers below
     were recorded on the code before the validation was added."""
-    tr = bc.simulate(bc.make("lightdark", horizon=2.0), "ref", seed=3, n_particles=300)
+    # (roughening off: the numbers predate it; Lightdark declares it since issue 10 item 7)
+    tr = bc.simulate(bc.make("lightdark", horizon=2.0, roughening=0.0), "ref", seed=3, n_particles=300)
     m = tr.metrics
     assert (m.n_measurements, m.reached, m.avoided) == (10, True, True)
     assert float(tr.R_eps[-1]) == 3.402057469189779 and float(tr.mean[-1][0]) == 0.6919199687027197

@@ -165,7 +165,8 @@ def test_same_transitions_as_single_envs_on_a_problem_of_the_test():
     assert terms > 0 and truncs > 0 and recov > 0     # resets of both kinds, skipped updates
 
 
-@pytest.mark.parametrize("name,B,kw", [("bumper", 4, {}), ("antenna", 3, {"n_particles": 300})])
+@pytest.mark.parametrize("name,B,kw", [("bumper", 4, {}), ("antenna", 3, {"n_particles": 300}),
+                                       ("lightdark", 3, {"n_particles": 300})])   # roughening
 def test_same_transitions_as_single_envs_on_shipped_problems(name, B, kw):
     terms, truncs, _ = _compare(bc.make(name), B, 3, 120, **kw)
     assert terms + truncs > 0                           # auto-resets were compared

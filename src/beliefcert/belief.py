@@ -3,9 +3,13 @@
 Between measurements every particle follows the SDE with independent noise (Eq.
 BeliefDynamics, integrated by Euler-Maruyama); at a measurement the particles are weighted by
 the likelihood (Eq. Bayes, in log space) and resampled with the low-variance scheme, giving
-the discrete map Delta of Eq. hybridsys.  The belief also carries the per-particle history
-state ``xi`` (running minimum of the barrier h since the last measurement, Section "Belief
-Space Safety Filter") that the BCBF needs for its horizon guarantee.
+the discrete map Delta of Eq. hybridsys.  A problem that declares ``roughening`` > 0
+(`beliefcert.spec.roughening`; Lightdark) has its resampled particles jittered apart after
+every resampling (`beliefcert.resampling.roughen`, Gordon et al. 1993; the regularised
+particle filter's kernel, Musso et al. 2001), then passed through its walls (``constrain``).
+The belief also carries the per-particle history state ``xi`` (running minimum of the barrier
+h since the last measurement, Section "Belief Space Safety Filter") that the BCBF needs for
+its horizon guarantee.
 
 Impossible measurements
 -----------------------
@@ -27,7 +31,7 @@ from . import resampling, validate
 from .conformal import localization_radius, min_samples
 from .errors import InvalidParameterError, NonFiniteError, require_finite
 from .problem import ReachAvoidProblem, em_step
-from .spec import declared_dz
+from .spec import declared_dz, roughening
 
 
 _DZ_CACHE: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
@@ -109,6 +113,8 @@ class ParticleBelief:
         self.xi = self._h.copy() if track_history else np.full(X.shape[0], np.inf)
         self.n_updates = 0
         self.n_recoveries = 0
+        #: roughening scale after each resampling (the problem's ``roughening``; 0: off)
+        self.roughening = roughening(problem)
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -136,6 +142,7 @@ class ParticleBelief:
         b.track_history = self.track_history
         b.n_updates, b.n_recoveries = self.n_updates, self.n_recoveries
         b._dz = self._dz
+        b.roughening = self.roughening
         return b
 
     # ------------------------------------------------------------------ verbs
@@ -167,7 +174,8 @@ class ParticleBelief:
             np.minimum(self.xi, self._h, out=self.xi)
 
     def update(self, z) -> UpdateInfo:
-        """Bayes weighting by p(z | x) in log space, then systematic resampling (Eq. Bayes).
+        """Bayes weighting by p(z | x) in log space, then systematic resampling (Eq. Bayes),
+        then roughening where the problem declares it (`beliefcert.resampling.roughen`).
 
         ``z`` must hold exactly dz finite numbers, dz being the problem's measurement
         dimension (`measurement_dim`; shape (dz,), or a scalar when dz = 1); an empty or
@@ -201,7 +209,14 @@ class ParticleBelief:
         ess = sw * sw / float(np.dot(w, w))
         idx = resampling.systematic(w, self.rng)
         self.X = np.take(self.X, idx, axis=0)
-        if self.track_history:
+        if self.roughening > 0.0:
+            # roughening (the problem's declaration): jitter the copies apart, then the walls
+            self.X = np.ascontiguousarray(self.problem.constrain(
+                resampling.roughen(self.X, self.roughening, self.rng)), dtype=float)
+            if self.track_history:
+                self._h = self.problem.barrier(self.X)
+                self.xi = self._h.copy()
+        elif self.track_history:
             # xi restarts at h of the resampled particles: h was computed at propagation
             self._h = np.take(self._h, idx)
             self.xi = self._h.copy()

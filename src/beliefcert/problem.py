@@ -29,7 +29,9 @@ Required (a problem without them fails `check_problem`, naming what is missing):
 
 Optional tuning attributes (`OPTIONAL_ATTRIBUTES`, read with a default; checked where present):
 ``cbf_gamma`` (BCBF alpha_3(h) = gamma h, a number in (0, 1e12] or a callable; default 10),
-``ig_hysteresis`` (BCLF relocalisation margin >= 0 or inf; default 0), ``bclf_model`` (name of
+``ig_hysteresis`` (BCLF relocalisation margin >= 0 or inf; default 0), ``roughening`` (jitter
+of the belief's particles after each resampling, in units of the optimal kernel bandwidth,
+`beliefcert.resampling.roughen`; a finite number >= 0, default 0: off), ``bclf_model`` (name of
 the shipped BCLF checkpoint; default the problem's name), ``dz`` (measurement width; default
 measured from ``measure``; must agree with it).
 
@@ -226,6 +228,8 @@ OPTIONAL_ATTRIBUTES: dict[str, tuple[Any, str]] = {
                                  "(at most 1e12) or a callable alpha_3; default DEFAULT_GAMMA"),
     "ig_hysteresis": (0.0, "BCLF relocalisation margin of RelocalizationGate (>= 0, inf: never "
                            "relocalise); default 0"),
+    "roughening": (0.0, "particle-filter roughening after each resampling, in units of the "
+                        "optimal kernel bandwidth (resampling.roughen; finite >= 0); default 0: off"),
     "bclf_model": (None, "name of the shipped BCLF checkpoint this problem uses; default the "
                          "problem's name"),
     "dz": (None, "measurement dimension; default: the width of measure() on one initial "
@@ -759,7 +763,8 @@ def _check_optional_attributes(problem, fail, dz_measured: int) -> None:
     from . import spec
     from .planners.settings import planner_settings
 
-    for what in (spec.cbf_gamma, spec.relocalization_margin, spec.bclf_model, spec.train_config,
+    for what in (spec.cbf_gamma, spec.relocalization_margin, spec.roughening, spec.bclf_model,
+                 spec.train_config,
                  spec.map_decorations, planner_settings):
         try:
             what(problem)

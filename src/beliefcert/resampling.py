@@ -53,3 +53,33 @@ def normalized_weights(loglik: np.ndarray) -> np.ndarray:
     """exp(loglik - max) normalised; the caller handles the all -inf case."""
     w = np.exp(loglik - loglik.max())
     return w / w.sum()
+
+
+def rpf_bandwidth(n_particles: int, dim: int) -> float:
+    """The optimal bandwidth of a Gaussian kernel for N samples of a d-dimensional Gaussian,
+    ``h_opt = (4 / (d + 2))^(1 / (d + 4)) N^(-1 / (d + 4))`` (Silverman 1986; the regularised
+    particle filter of Musso, Oudjane & Le Gland 2001, Eq. 2.3), in units of the sample's
+    standard deviation: 0.266 for N = 1000, d = 1."""
+    d = int(dim)
+    return (4.0 / (d + 2)) ** (1.0 / (d + 4)) * float(n_particles) ** (-1.0 / (d + 4))
+
+
+def roughen(X: np.ndarray, scale: float, rng: np.random.Generator) -> np.ndarray:
+    """Roughening of a resampled particle set (Gordon, Salmond & Smith 1993, Sec. 4): every
+    particle moves by an independent Gaussian jitter whose standard deviation, per coordinate
+    j, is ``scale * rpf_bandwidth(N, n) * sd_j``, sd_j being the particles' own standard
+    deviation along j (the regularised particle filter's kernel with a diagonal bandwidth,
+    Musso et al. 2001; ``scale = 1``: the optimal bandwidth).
+
+    The jitter has mean zero, so the mean of the set is kept in expectation, and it spreads
+    the copies of a resampled particle apart: a set depleted to a few distinct values becomes
+    a cloud again, and a cloud that measurements pull towards its edge can move past it.  The
+    variance grows by the factor ``1 + (scale * h_opt)^2`` per call; a coordinate on which all
+    particles agree (sd_j = 0) is left alone.  ``scale = 0`` returns X itself, drawing nothing.
+    Returns a new (N, n) array (X is not modified)."""
+    if not scale > 0.0:
+        return X
+    N, n = X.shape
+    sd = X.std(axis=0)
+    width = float(scale) * rpf_bandwidth(N, n) * sd
+    return X + rng.standard_normal(X.shape) * width

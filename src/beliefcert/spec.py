@@ -9,7 +9,8 @@ what                                      where it is declared (in the environme
 factory, name, one-line summary           ``SPEC = EnvSpec(name, factory, summary)``
 physics, sensor, goal / avoid sets        the problem class (`ReachAvoidProblem`)
 tuning: BCBF gamma, relocalisation        fields ``cbf_gamma``, ``ig_hysteresis``,
-margin, default BCLF checkpoint           ``bclf_model`` (overridable, validated)
+margin, default BCLF checkpoint,          ``bclf_model``, ``roughening`` (overridable,
+belief-filter roughening                  validated)
 reference controller and its gains        by structure (`problem.reference_law`): fields
                                           ``ref_gain`` (n == m) or ``kp``, ``kd`` (n == 2m)
 BCLF training config                      ``train_config() -> TrainConfig``
@@ -53,7 +54,7 @@ if TYPE_CHECKING:                                   # pragma: no cover
 
 __all__ = ["EnvSpec", "Marker", "Block", "Curve1D", "DeclaresTrainConfig",
            "DeclaresMapDecorations", "DEFAULT_GAMMA", "cbf_gamma", "relocalization_margin",
-           "bclf_model", "declared_dz", "train_config", "map_decorations", "fast_path", "declarations"]
+           "roughening", "bclf_model", "declared_dz", "train_config", "map_decorations", "fast_path", "declarations"]
 
 
 
@@ -179,6 +180,22 @@ def relocalization_margin(problem, given=None) -> float:
     return f
 
 
+def roughening(problem) -> float:
+    """The belief filter's roughening scale (`beliefcert.resampling.roughen`, applied by
+    `ParticleBelief.update` after every resampling): the problem's ``roughening`` field, a
+    finite number >= 0 in units of the regularised particle filter's optimal bandwidth, else 0
+    (off: the plain bootstrap filter, no extra random draws)."""
+    v = getattr(problem, "roughening", 0.0)
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        f = math.nan
+    if isinstance(v, bool) or not (0.0 <= f < math.inf):
+        raise ProblemDefinitionError(
+            f"{_label(problem)}: roughening must be a finite number >= 0 (0: off), got {v!r}")
+    return f
+
+
 def bclf_model(problem) -> str:
     """The name of the shipped BCLF checkpoint the problem uses (``models/<name>.pt``): its
     ``bclf_model`` field (a second task on the same dynamics shares one), else its name."""
@@ -243,6 +260,7 @@ def declarations(problem) -> dict[str, Any]:
     out: dict[str, Any] = {
         "cbf_gamma": cbf_gamma(problem),
         "ig_hysteresis": relocalization_margin(problem),
+        "roughening": roughening(problem),
         "bclf_model": bclf_model(problem),
         "train_config": train_config(problem),
         "planner_settings": planner_settings(problem),
@@ -264,6 +282,8 @@ def describe_declarations(problem) -> list[tuple[str, str]]:
         ("module", f"{type(problem).__module__}.{type(problem).__qualname__}"),
         ("cbf_gamma", f"{gamma:g}" if not callable(gamma) else repr(gamma)),
         ("ig_hysteresis", f"{d['ig_hysteresis']:g}"),
+        ("roughening", f"{d['roughening']:g}" + (" (off)" if d["roughening"] == 0 else
+                       " x the optimal bandwidth, after every resampling")),
         ("bclf_model", f"models/{d['bclf_model']}.pt"),
         ("train_config", f"{cfg.steps:,} steps, Q head {list(cfg.head_hidden)}, n_steps {cfg.n_steps}"
                          + (f", guide {cfg.guide}" if cfg.guide else "")),

@@ -11,7 +11,9 @@
   state and its likelihood over its own particles (``measure`` and ``log_likelihood`` take one
   measurement each, so these are B calls; they are O(N) numpy), then the weights of all
   beliefs are exponentiated together and **resampled in one compiled kernel** (systematic,
-  per belief, one uniform offset each) that also gathers the particles;
+  per belief, one uniform offset each) that also gathers the particles (then, where the
+  problem declares ``roughening``, each resampled belief is roughened with its own generator,
+  as `ParticleBelief.update` does);
 * ``R_eps(b)`` (the conformal localisation radius minus eps, Lemma 1) is evaluated once per
   IG decision per belief, with the library's own `conformal.localization_radius`.
 
@@ -46,6 +48,8 @@ from ..belief import measurement_dim
 from ..conformal import localization_radius
 from ..errors import InvalidParameterError, NonFiniteError, require_finite
 from ..problem import fast_path
+from ..resampling import roughen
+from ..spec import roughening
 from .. import validate
 from .belief_env import DEFAULT_OBS_PARTICLES, BeliefEnv, bclf_reward
 
@@ -133,6 +137,7 @@ class BatchedBeliefEnv(VecEnv):
         self._actions = np.zeros(B, dtype=np.int64)
         self._fused = fast_path(problem, "fused_step")
         self.dz = measurement_dim(problem)
+        self.roughening = roughening(problem)        # the belief filter's (`ParticleBelief`)
         G = problem.G
         self._effects = None if G is None else np.stack(
             [np.asarray(G @ u, dtype=float) for u in self.actions])     # g u per action
@@ -353,3 +358,7 @@ class BatchedBeliefEnv(VecEnv):
             out = self.S.copy()              # the new state (inactive beliefs: unchanged)
             _resample_batch(X, W, u0, active, out[B:].reshape(B, N, self.n))
             self.S = out
+            if self.roughening > 0.0:            # as `ParticleBelief.update`: jitter, then walls
+                Xo = self.X
+                for i in np.flatnonzero(active):
+                    Xo[i] = p.constrain(roughen(Xo[i], self.roughening, self.rngs[i]))

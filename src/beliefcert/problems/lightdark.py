@@ -58,6 +58,7 @@ class Lightdark(geo.GeometricBarrier):
     delta_l: float = probability(0.01)
     delta_a_bar: float = probability(0.01)     #: per-interval safety 0.99 (paper)
     ig_hysteresis: float = nonnegative(0.5, inf_ok=True)   #: BCLF relocalisation margin (m; inf: never), module doc
+    roughening: float = nonnegative(0.25)      #: belief-filter roughening (x the optimal bandwidth), module doc
     u_max: float = positive(10.0)              #: input bound |u| <= u_max (> 0)
     ref_gain: float = nonnegative(1.0)
     init_low: float = real_param(-10.0)        #: initial belief U(init_low, init_high) inside bounds
