@@ -49,7 +49,8 @@ def test_seed_iterator_is_lazy_for_any_count():
 
 
 def test_valid_results_are_unchanged_by_the_guards():
-    res = bc.evaluate("lightdark", "ref", episodes=5, seed=0)
+    # (roughening off: the numbers predate it; Lightdark declares it since issue 10 item 7)
+    res = bc.evaluate("lightdark", "ref", episodes=5, seed=0, env_overrides={"roughening": 0.0})
     got = [(e.seed, e.reached, e.avoided, e.path_length, e.t_goal) for e in res.per_episode]
     assert [g[:3] for g in got] == [b[:3] for b in BEFORE]
     assert [g[3] for g in got] == pytest.approx([b[3] for b in BEFORE], rel=1e-12)

@@ -5,7 +5,9 @@ above eps in the dark (on the way to the goal, or while the mean settles) restar
 information gathering: the robot drives back to the light and the episode times out.  The
 problem's ``ig_hysteresis`` keeps the reference in charge until the radius exceeds the goal
 radius.  The starts below are two such formerly failing episodes of the tuning seed 6000
-(`beliefcert.evaluate.episode_seeds(6000, 100)`; no reported seed).
+(`beliefcert.evaluate.episode_seeds(6000, 100)`; no reported seed), replayed with the filter
+they were found with (the plain bootstrap filter, ``roughening = 0``: roughening, added later,
+changes the belief's random stream, so the same seeds are other episodes under it).
 """
 import numpy as np
 import pytest
@@ -42,7 +44,7 @@ def _after_first_localisation(tr):
 
 @pytest.mark.parametrize("seed", [1482802389, 2415803082])
 def test_formerly_failing_lightdark_start_stays_with_the_reference(seed):
-    p = bc.make("lightdark")
+    p = bc.make("lightdark", roughening=0.0)
     tr = bc.simulate(p, "ours", seed=seed)
     after = _after_first_localisation(tr)
     # localised once, the robot follows the reference to the goal and never turns back

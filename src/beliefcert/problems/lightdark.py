@@ -21,6 +21,18 @@ Choices the paper leaves open (documented in the README):
   light and the episode timed out.  Tuning seeds 6000, 6100, 6200, 6300 (400 episodes of
   ``ours``): success 0.9725 at margin 0, 0.99 at 0.3, 0.995 at 0.5 and at inf (the two
   failures left are avoid failures before the first localisation); docs/bclf.md.
+* ``roughening = 0.25`` (`beliefcert.resampling.roughen`, applied by `ParticleBelief.update`
+  after every resampling): each particle is jittered by N(0, (0.25 h_opt sd)^2), sd the
+  particles' spread and h_opt = 0.266 the regularised particle filter's optimal bandwidth for
+  N = 1000 in 1-D (Musso et al. 2001), i.e. 6.7 % of the spread.  Why: with process noise
+  0.01 m / sqrt(s) the copies of a resampled particle stay together, the bootstrap filter
+  loses the posterior's tails (a measurement far in its tail, e.g. -3.7 sd at the first one,
+  leaves no particle within 0.9 m of the true state), cannot regrow them, and then
+  "localises" next to the light metres from the true state: every one of the 9 filter
+  failures of 1400 tuning episodes (seeds 6000-6900).  Against a 50,000-particle reference
+  filter on the same 200 logged episodes the median spread ratio was 0.996 (p10 0.90) without
+  roughening, 1.02 (p10 0.97) at 0.25, 1.07 (p10 1.02) at 0.5; closed loop ``ours``, the
+  same 1400 episodes: success 0.993 without, 0.9986 with 0.25 (docs/bclf.md).
 """
 from __future__ import annotations
 
@@ -58,7 +70,7 @@ class Lightdark(geo.GeometricBarrier):
     delta_l: float = probability(0.01)
     delta_a_bar: float = probability(0.01)     #: per-interval safety 0.99 (paper)
     ig_hysteresis: float = nonnegative(0.5, inf_ok=True)   #: BCLF relocalisation margin (m; inf: never), module doc
-    roughening: float = nonnegative(0.25)      #: belief-filter roughening (x the optimal bandwidth), module doc
+    roughening: float = nonnegative(0.25)      #: filter roughening after resampling (x the optimal bandwidth), module doc
     u_max: float = positive(10.0)              #: input bound |u| <= u_max (> 0)
     ref_gain: float = nonnegative(1.0)
     init_low: float = real_param(-10.0)        #: initial belief U(init_low, init_high) inside bounds
