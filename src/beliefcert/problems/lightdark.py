@@ -32,7 +32,7 @@ Choices the paper leaves open (documented in the README):
   failures of 1400 tuning episodes (seeds 6000-6900).  Against a 50,000-particle reference
   filter on the same 200 logged episodes the median spread ratio was 0.996 (p10 0.90) without
   roughening, 1.02 (p10 0.97) at 0.25, 1.07 (p10 1.02) at 0.5; closed loop ``ours``, the
-  same 1400 episodes: success 0.993 without, 0.9986 with 0.25 (docs/bclf.md).
+  same 1400 episodes: success 0.9929 without, 0.9986 with 0.25 (docs/bclf.md).
 """
 from __future__ import annotations
 
