@@ -54,7 +54,8 @@ if TYPE_CHECKING:                                   # pragma: no cover
 
 __all__ = ["EnvSpec", "Marker", "Block", "Curve1D", "DeclaresTrainConfig",
            "DeclaresMapDecorations", "DEFAULT_GAMMA", "cbf_gamma", "relocalization_margin",
-           "roughening", "bclf_model", "declared_dz", "train_config", "map_decorations", "fast_path", "declarations"]
+           "roughening", "bclf_model", "declared_dz", "train_config", "map_decorations", "fast_path",
+           "declarations"]
 
 
 
