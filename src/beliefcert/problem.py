@@ -29,7 +29,9 @@ Required (a problem without them fails `check_problem`, naming what is missing):
 
 Optional tuning attributes (`OPTIONAL_ATTRIBUTES`, read with a default; checked where present):
 ``cbf_gamma`` (BCBF alpha_3(h) = gamma h, a number in (0, 1e12] or a callable; default 10),
-``ig_hysteresis`` (BCLF relocalisation margin >= 0 or inf; default 0), ``bclf_model`` (name of
+``ig_hysteresis`` (BCLF relocalisation margin >= 0 or inf; default 0), ``roughening`` (jitter
+of the belief's particles after each resampling, in units of the optimal kernel bandwidth,
+`beliefcert.resampling.roughen`; a finite number >= 0, default 0: off), ``bclf_model`` (name of
 the shipped BCLF checkpoint; default the problem's name), ``dz`` (measurement width; default
 measured from ``measure``; must agree with it).
 
@@ -44,6 +46,7 @@ on the workspace's faces, at four inputs and two step sizes):
   ``barrier_hess``;
 * `BarrierWithTrace` ``barrier_with_trace(X) -> (h, grad, tr(sigma sigma^T hess))``: against
   ``barrier``, ``barrier_grad`` and the trace of ``barrier_hess``;
+* `DriftMatrix` ``drift_matrix() -> F (n, n)``: a linear drift, against ``drift(X) = X F^T``;
 * `BarrierGeometry` ``barrier_geometry() -> beliefcert.geometry.Node``: the barrier as a tree
   of geometry primitives, compiled into one kernel (`beliefcert.geometry_kernel`); its
   compiled value, gradient, trace and Hessian against the tree's numpy evaluation, and the
@@ -191,12 +194,24 @@ class BarrierGeometry(Protocol):
     def barrier_geometry(self) -> Any: ...
 
 
+@runtime_checkable
+class DriftMatrix(Protocol):
+    """Optional: ``drift_matrix() -> F (n, n)``, a linear drift ``drift(X) == X @ F.T``.  The
+    BCBF rows kernel then computes ``f(x_i)`` inline for each particle instead of calling
+    ``drift`` on all of them (`beliefcert.control.barrier`; entries that are zero are skipped,
+    so ``f_j = x_k F_jk`` for a single non-zero entry is the drift's own copy, bit for bit).
+    Checked against ``drift`` to `FAST_TOL`."""
+
+    def drift_matrix(self) -> np.ndarray: ...
+
+
 #: the optional fast paths: attribute -> the Protocol that declares it
 FAST_PATHS: dict[str, type] = {
     "fused_step": FusedStep,
     "barrier_all": BarrierAll,
     "barrier_with_trace": BarrierWithTrace,
     "barrier_geometry": BarrierGeometry,
+    "drift_matrix": DriftMatrix,
 }
 
 def fast_path(problem, name: str):
@@ -216,6 +231,23 @@ def fast_path(problem, name: str):
     return fn
 
 
+def marked_tree_trace(problem):
+    """The `beliefcert.geometry_kernel.CompiledField` of ``problem.barrier_geometry()`` where
+    the problem's ``barrier_with_trace`` is marked `beliefcert.geometry.tree_trace` (it
+    returns exactly that field's ``with_trace``) on its class, not replaced on the instance,
+    and the problem is a frozen dataclass (the tree cannot change); else None.  The BCBF
+    filter then embeds the tree's code in its rows kernel (`beliefcert.control.barrier`)."""
+    if fast_path(problem, "barrier_geometry") is None or fast_path(problem, "barrier_with_trace") is None:
+        return None
+    from .geometry_kernel import _frozen, compiled_for
+
+    method = getattr(type(problem), "barrier_with_trace", None)
+    if (getattr(method, "compiled_tree_trace", False) is True and _frozen(problem)
+            and "barrier_with_trace" not in getattr(problem, "__dict__", {})):
+        return compiled_for(problem)
+    return None
+
+
 #: the BCBF's class-K function alpha_3(h) = DEFAULT_GAMMA h where a problem declares no
 #: ``cbf_gamma`` (resolved by `beliefcert.spec.cbf_gamma`; `beliefcert.control.barrier`)
 DEFAULT_GAMMA = 10.0
@@ -226,6 +258,8 @@ OPTIONAL_ATTRIBUTES: dict[str, tuple[Any, str]] = {
                                  "(at most 1e12) or a callable alpha_3; default DEFAULT_GAMMA"),
     "ig_hysteresis": (0.0, "BCLF relocalisation margin of RelocalizationGate (>= 0, inf: never "
                            "relocalise); default 0"),
+    "roughening": (0.0, "particle-filter roughening after each resampling, in units of the "
+                        "optimal kernel bandwidth (resampling.roughen; finite >= 0); default 0: off"),
     "bclf_model": (None, "name of the shipped BCLF checkpoint this problem uses; default the "
                          "problem's name"),
     "dz": (None, "measurement dimension; default: the width of measure() on one initial "
@@ -759,7 +793,8 @@ def _check_optional_attributes(problem, fail, dz_measured: int) -> None:
     from . import spec
     from .planners.settings import planner_settings
 
-    for what in (spec.cbf_gamma, spec.relocalization_margin, spec.bclf_model, spec.train_config,
+    for what in (spec.cbf_gamma, spec.relocalization_margin, spec.roughening, spec.bclf_model,
+                 spec.train_config,
                  spec.map_decorations, planner_settings):
         try:
             what(problem)
@@ -803,6 +838,14 @@ def _check_fast_paths(problem, fail, X: np.ndarray, rng: np.random.Generator) ->
                     fail(f"fused_step disagrees with the generic Euler-Maruyama step + constrain "
                          f"(relative error {worst:.3g} > {FAST_TOL:g} at x = {S[i].tolist()}, "
                          f"u = {u.tolist()}, dt = {dt:g})")
+    if declared["drift_matrix"]:
+        F = np.asarray(problem.drift_matrix(), dtype=float)
+        if F.shape != (n, n) or not np.isfinite(F).all():
+            fail(f"drift_matrix() must return a finite (n, n) = ({n}, {n}) matrix, got shape {F.shape}")
+        ok, worst, i = _agree(X @ F.T, problem.drift(X))
+        if not ok:
+            fail(f"drift_matrix() disagrees with drift (X F^T vs drift(X): relative error "
+                 f"{worst:.3g} > {FAST_TOL:g} at x = {X[i].tolist() if i >= 0 else '?'})")
     h = problem.barrier(X)
     dh = problem.barrier_grad(X)
     needs_hess = declared["barrier_all"] or declared["barrier_with_trace"]
