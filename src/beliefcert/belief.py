@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import particle_stats, resampling, validate
-from .conformal import localization_radius, min_samples
+from .conformal import goal_test, localization_radius, min_samples
 from .errors import InvalidParameterError, NonFiniteError, require_finite
 from .problem import ReachAvoidProblem, em_step
 from .spec import declared_dz, roughening
@@ -261,9 +261,7 @@ class ParticleBelief:
 
     def in_goal_set(self) -> bool:
         """b in S_b: R_eps(b) <= 0 and goal_margin(mean) >= eps."""
-        if self.uncertainty() > 0:
-            return False
-        return bool(self.problem.goal_margin(self.mean[None])[0] >= self.problem.eps)
+        return goal_test(self.problem, self.mean, self.uncertainty())
 
     def __repr__(self) -> str:
         return f"ParticleBelief({self.problem.name}, N={self.N}, mean={np.round(self.mean, 3)})"

@@ -109,11 +109,17 @@ def in_belief_goal(particles: np.ndarray, problem) -> bool:
     problem's signed goal margin at the mean: ``goal_margin(mean) >= eps``.
     """
     X = np.asarray(particles, dtype=float)
-    R = uncertainty(X, problem.eps, problem.delta_l, problem.loc_dims)
+    return goal_test(problem, X.mean(axis=0),
+                     uncertainty(X, problem.eps, problem.delta_l, problem.loc_dims))
+
+
+def goal_test(problem, mean: np.ndarray, R: float) -> bool:
+    """S_b from a belief's mean (n,) and R_eps(b) already computed: ``R <= 0`` and
+    ``goal_margin(mean) >= eps`` (the one test behind `in_belief_goal`,
+    `ParticleBelief.in_goal_set` and the goal check of `beliefcert.sim.simulate`)."""
     if R > 0:
         return False
-    mean = X.mean(axis=0, keepdims=True)
-    return bool(problem.goal_margin(mean)[0] >= problem.eps)
+    return bool(problem.goal_margin(np.asarray(mean, dtype=float)[None])[0] >= problem.eps)
 
 
 def top_p(scores, delta: float) -> tuple[np.ndarray, float, int]:

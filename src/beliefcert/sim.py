@@ -34,6 +34,7 @@ from .control.types import ControlStack, Decision
 from . import resources, validate
 from .errors import InvalidParameterError
 from .closed_loop import ClosedLoop
+from .conformal import goal_test
 from .problem import ReachAvoidProblem, rate_steps
 
 
@@ -190,9 +191,7 @@ def simulate(problem: ReachAvoidProblem, controller: ControlStack | str = "ref",
         if record_particles:
             step = max(1, belief.N // record_particles)
             snaps.append(belief.X[::step][:record_particles].copy())
-        if R > 0:
-            return False
-        return bool(problem.goal_margin(mean[None])[0] >= problem.eps)
+        return goal_test(problem, mean, R)
 
     loop = ClosedLoop(problem, x, belief, r_true, r_meas)
     terminated = "goal" if record(0.0) else "timeout"

@@ -325,30 +325,16 @@ def _scan2(Af, b, nrm, x0, x1, vtol):
     return vb, jb
 
 
-@numba.njit(cache=True)
-def _qp2_full(A, b, u_nom, lo, hi, max_iter):
-    """m = 2 working-set cutting-plane method over all rows (the reference of `_qp2_kernel`,
-    which runs the same iterations on the rows that can matter).
-    Returns (u0, u1, code, active, max_viol, iters)."""
-    code = _check_vectors(u_nom, lo, hi)
-    if code != _OPTIMAL:
-        return 0.0, 0.0, code, 0, 0.0, 0
-    Af = A.reshape(-1)        # flat indexing is ~2x faster than A[i, k] here
-    p = b.shape[0]
-    if _any_nonfinite(Af) or _any_nonfinite(b):
-        return 0.0, 0.0, _NONFINITE, 0, 0.0, 0
-    nrm = np.empty(p)
-    for i in range(p):
-        a0 = Af[2 * i]
-        a1 = Af[2 * i + 1]
-        nrm[i] = math.sqrt(a0 * a0 + a1 * a1)
-    radius = _box_radius(lo, hi)
-    zero_bad, nmin, nmax = _mark_zero_rows(nrm, b, radius)
-    if nmax > 1e150 or (nmin < 1e-150 and nmin != 0.0):   # squares may over/underflow
-        for i in range(p):
-            nrm[i] = math.hypot(Af[2 * i], Af[2 * i + 1])
-        zero_bad, nmin, nmax = _mark_zero_rows(nrm, b, radius)
+@numba.njit(cache=True, inline="always")
+def _working_set(Af, b, nrm, p, u_nom, lo, hi, max_iter, check, E, s0, s1):
+    """The working-set iterations of the m = 2 method over the rows ``Af`` (flat), ``b``,
+    ``nrm`` (p rows; the four box rows are indexed p..p+3), from the box projection of u_nom.
 
+    ``check``: before each iteration, test that the rows screened out by `_screen_rows` stay
+    neither violated nor active at the iterate (`_screen_holds` with E, s0, s1); where that
+    fails, ``held`` is False and the caller solves over all rows instead.
+    Returns (u0, u1, code, active, max_viol, iters, held); code is _OPTIMAL, _INFEASIBLE or
+    _HAND_OVER (the zero-row verdict is the caller's)."""
     un0 = u_nom[0]
     un1 = u_nom[1]
     wa0 = np.empty(3)
@@ -356,7 +342,6 @@ def _qp2_full(A, b, u_nom, lo, hi, max_iter):
     wc = np.empty(3)
     widx = np.empty(3, dtype=np.int64)
     nw = 0
-    # start: projection onto the box; the clipped bounds are the working set
     x0 = un0
     x1 = un1
     if un0 > hi[0]:
@@ -381,6 +366,8 @@ def _qp2_full(A, b, u_nom, lo, hi, max_iter):
     code = _HAND_OVER
     it = 0
     while it < max_iter:
+        if check and not _screen_holds(E, x0, x1, s0, s1):
+            return x0, x1, code, 0, 0.0, it, False
         it += 1
         # most violated row (normalised distance), box rows last
         vb, jb = _scan2(Af, b, nrm, x0, x1, 2.0 * FEAS_TOL * (1.0 + max(abs(x0), abs(x1))))
@@ -424,8 +411,6 @@ def _qp2_full(A, b, u_nom, lo, hi, max_iter):
                 wc[k] = wc[s]
                 k += 1
         nw = k
-    if code == _OPTIMAL and zero_bad:
-        code = _ZERO_ROW_BAD
     # raw max residual and active count at the returned point
     rmax = 0.0
     active = 0
@@ -436,6 +421,38 @@ def _qp2_full(A, b, u_nom, lo, hi, max_iter):
             rmax = r
         if abs(r) <= act * nrm[i] and nrm[i] < np.inf:
             active += 1
+    return x0, x1, code, active, rmax, it, True
+
+
+
+@numba.njit(cache=True)
+def _qp2_full(A, b, u_nom, lo, hi, max_iter):
+    """m = 2 working-set cutting-plane method over all rows (the reference of `_qp2_kernel`,
+    which runs the same iterations on the rows that can matter).
+    Returns (u0, u1, code, active, max_viol, iters)."""
+    code = _check_vectors(u_nom, lo, hi)
+    if code != _OPTIMAL:
+        return 0.0, 0.0, code, 0, 0.0, 0
+    Af = A.reshape(-1)        # flat indexing is ~2x faster than A[i, k] here
+    p = b.shape[0]
+    if _any_nonfinite(Af) or _any_nonfinite(b):
+        return 0.0, 0.0, _NONFINITE, 0, 0.0, 0
+    nrm = np.empty(p)
+    for i in range(p):
+        a0 = Af[2 * i]
+        a1 = Af[2 * i + 1]
+        nrm[i] = math.sqrt(a0 * a0 + a1 * a1)
+    radius = _box_radius(lo, hi)
+    zero_bad, nmin, nmax = _mark_zero_rows(nrm, b, radius)
+    if nmax > 1e150 or (nmin < 1e-150 and nmin != 0.0):   # squares may over/underflow
+        for i in range(p):
+            nrm[i] = math.hypot(Af[2 * i], Af[2 * i + 1])
+        zero_bad, nmin, nmax = _mark_zero_rows(nrm, b, radius)
+
+    x0, x1, code, active, rmax, it, _ = _working_set(Af, b, nrm, p, u_nom, lo, hi, max_iter,
+                                                     False, 0.0, 0.0, 0.0)
+    if code == _OPTIMAL and zero_bad:
+        code = _ZERO_ROW_BAD
     return x0, x1, code, active, rmax, it
 
 
@@ -609,99 +626,15 @@ def _qp2_screened(A, b, u_nom, lo, hi, max_iter, sc, Ac, bc, nc, k, E, zero_bad,
     if nmax > 1e150 or (nmin < 1e-150 and nmin != 0.0) or 2 * k > p:
         # squares may over/underflow (hypot norms), or screening saves little
         return _qp2_full(A, b, u_nom, lo, hi, max_iter)
-    s0 = sc[0]
-    s1 = sc[1]
-    un0 = u_nom[0]
-    un1 = u_nom[1]
-    wa0 = np.empty(3)
-    wa1 = np.empty(3)
-    wc = np.empty(3)
-    widx = np.empty(3, dtype=np.int64)
-    nw = 0
-    x0 = un0
-    x1 = un1
-    if un0 > hi[0]:
-        x0 = hi[0]
-        widx[nw] = k + 0
-        nw += 1
-    elif un0 < lo[0]:
-        x0 = lo[0]
-        widx[nw] = k + 1
-        nw += 1
-    if un1 > hi[1]:
-        x1 = hi[1]
-        widx[nw] = k + 2
-        nw += 1
-    elif un1 < lo[1]:
-        x1 = lo[1]
-        widx[nw] = k + 3
-        nw += 1
-    for j in range(nw):
-        wa0[j], wa1[j], wc[j] = _row(Ac, bc, nc, k, widx[j], lo, hi)
-
-    code = _HAND_OVER
-    it = 0
-    while it < max_iter:
-        # the screened-out rows are neither violated nor active at x (see the docstring)
-        if not _screen_holds(E, x0, x1, s0, s1):
-            return _qp2_full(A, b, u_nom, lo, hi, max_iter)
-        it += 1
-        vb, jb = _scan2(Ac[:2 * k], bc[:k], nc[:k], x0, x1, 2.0 * FEAS_TOL * (1.0 + max(abs(x0), abs(x1))))
-        v = x0 - hi[0]
-        if v > vb:
-            vb = v
-            jb = k
-        v = lo[0] - x0
-        if v > vb:
-            vb = v
-            jb = k + 1
-        v = x1 - hi[1]
-        if v > vb:
-            vb = v
-            jb = k + 2
-        v = lo[1] - x1
-        if v > vb:
-            vb = v
-            jb = k + 3
-        if jb < 0:
-            code = _OPTIMAL
-            break
-        widx[nw] = jb
-        wa0[nw], wa1[nw], wc[nw] = _row(Ac, bc, nc, k, jb, lo, hi)
-        nw += 1
-        found, y0, y1, mask = _sub_qp(wa0, wa1, wc, nw, un0, un1)
-        if not found:
-            code = _INFEASIBLE
-            break
-        if not (abs(y0) <= _BIG and abs(y1) <= _BIG):
-            code = _HAND_OVER
-            break
-        x0 = y0
-        x1 = y1
-        q = 0
-        for s in range(nw):
-            if mask & (1 << s):
-                widx[q] = widx[s]
-                wa0[q] = wa0[s]
-                wa1[q] = wa1[s]
-                wc[q] = wc[s]
-                q += 1
-        nw = q
-    if code == _HAND_OVER:
-        # the iteration cap or a non-finite iterate: the same outcome as _qp2_full (whose
-        # iterations these are); its last iterate was not checked against the screen
+    x0, x1, code, active, rmax, it, held = _working_set(Ac[:2 * k], bc[:k], nc[:k], k, u_nom, lo,
+                                                        hi, max_iter, True, E, sc[0], sc[1])
+    if not held or code == _HAND_OVER:
+        # a screened-out row could matter at an iterate, or the iteration cap / a non-finite
+        # iterate (the same outcome as _qp2_full, whose iterations these are; its last
+        # iterate was not checked against the screen): solve over all rows
         return _qp2_full(A, b, u_nom, lo, hi, max_iter)
     if code == _OPTIMAL and zero_bad:
         code = _ZERO_ROW_BAD
-    rmax = 0.0
-    active = 0
-    act = ACTIVE_TOL * (1.0 + max(abs(x0), abs(x1)))
-    for i in range(k):
-        r = Ac[2 * i] * x0 + Ac[2 * i + 1] * x1 - bc[i]
-        if r > rmax:
-            rmax = r
-        if abs(r) <= act * nc[i] and nc[i] < np.inf:
-            active += 1
     return x0, x1, code, active, rmax, it
 
 
