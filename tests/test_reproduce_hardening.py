@@ -441,3 +441,64 @@ def test_run_figure_writes_complete_files(tmp_path):
     assert (tmp_path / "fig-tiny.gif").read_bytes()[:3] == b"GIF"
     assert sorted(p.name for p in tmp_path.iterdir()) == [".lock", "fig-tiny.gif", "fig-tiny.json",
                                                           "fig-tiny.png"]
+
+
+# ------------------------------------------------------------------ option defaults in the key
+def _patch_default(monkeypatch, cls, name, value):
+    """Change the default of option ``name`` of ``cls`` as an edit of options.py would."""
+    import dataclasses
+
+    from beliefcert.control import options as O
+    table = cls.table()
+    monkeypatch.setitem(O._TABLES, cls, {**table, name: dataclasses.replace(table[name], default=value)})
+
+
+def test_changing_an_option_default_makes_the_cells_that_use_it_stale(reference, fresh, monkeypatch):
+    """The key holds every resolved option, defaults included: a default changed in code
+    recomputes the cells that ran under the old one (they give no explicit value) and keeps
+    the others."""
+    from beliefcert.control.options import RefBCBFOptions
+    _patch_default(monkeypatch, RefBCBFOptions, "gamma", 7.0)
+    lines = []
+    run_table(TINY, fresh, echo=lines.append)
+    assert [("(cached)" in ln) for ln in lines] == [True, False]       # ref cached, ref+bcbf not
+    data = json.loads(_cell_file(fresh, 1).read_text())
+    assert data["key"]["resolved"]["gamma"] == 7.0 and data["key"]["options"] == {}
+    assert data["result"]["options"]["gamma"] == 7.0
+
+
+def test_cells_keyed_before_the_resolved_options_count_while_their_recorded_options_match(
+        reference, fresh, monkeypatch):
+    """A cell file whose key has no ``resolved`` (every cell shipped under results/ before it
+    was added) is judged by the resolved options its result records: reused while they equal
+    today's, recomputed once a default it relied on changes."""
+    for i in range(2):
+        path = _cell_file(fresh, i)
+        data = json.loads(path.read_text())
+        del data["key"]["resolved"]
+        path.write_text(json.dumps(data))
+    lines = []
+    run_table(TINY, fresh, echo=lines.append)
+    assert all("(cached)" in ln for ln in lines) and len(lines) == 2
+    from beliefcert.control.options import RefBCBFOptions
+    _patch_default(monkeypatch, RefBCBFOptions, "delta_a_bar", 0.2)
+    lines.clear()
+    run_table(TINY, fresh, echo=lines.append)
+    assert [("(cached)" in ln) for ln in lines] == [True, False]
+
+
+def test_old_option_records_read_under_renames_and_options_added_since():
+    """`from_record` maps a record of an earlier version onto today's options: ``c`` of a
+    planner became ``ucb_c``, ``kernel`` and ``subsets`` did not exist (their 'before' values
+    are auto and 0); a record under another value of an existing option stays different."""
+    from beliefcert.control.options import CPOMCPOWOptions, OursOptions
+    plan = CPOMCPOWOptions().as_dict()
+    old = {("c" if k == "ucb_c" else k): v for k, v in plan.items() if k != "kernel"}
+    assert CPOMCPOWOptions.from_record(old) == plan
+    assert CPOMCPOWOptions.from_record({**old, "c": 50.0}) != plan
+    ours = OursOptions().as_dict()
+    old = {k: v for k, v in ours.items() if k != "subsets"}
+    assert OursOptions.from_record(old) == ours                 # c is the BCLF's here, kept
+    assert OursOptions.from_record({**old, "eta": 2.0}) != ours
+    without_eta = {k: v for k, v in old.items() if k != "eta"}  # not declared as added
+    assert OursOptions.from_record(without_eta) != ours

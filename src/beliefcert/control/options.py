@@ -197,6 +197,10 @@ class ControllerOptions:
     controller: ClassVar[str] = "?"
     #: old option name -> new name: refused with a message naming the new one
     renamed: ClassVar[dict] = {}
+    #: option added after results were first recorded -> the value that gives the behaviour
+    #: from before it existed (NOT necessarily its default: if the default changes later, this
+    #: stays), so `from_record` can read an older record that lacks it
+    added: ClassVar[dict] = {}
 
     def __post_init__(self):
         table = self.table()
@@ -272,6 +276,24 @@ class ControllerOptions:
         """The resolved options, a plain dict in field order."""
         return {k: getattr(self, k) for k in self.table()}
 
+    @classmethod
+    def from_record(cls, recorded: dict) -> dict:
+        """The resolved options that ``recorded`` (an `as_dict` written by an earlier version,
+        e.g. a cached cell's ``result.options``) stands for today: a renamed option under its
+        new name (`renamed`), an option added since at the value that reproduces the behaviour
+        from before it existed (`added`, merged over the class hierarchy).  Nothing else is
+        filled in, so a record made under other defaults still differs from today's `as_dict`
+        (`beliefcert.experiments.runner.cell_key` relies on that)."""
+        renamed, added = {}, {}
+        for k in reversed(cls.__mro__):
+            renamed.update(k.__dict__.get("renamed", {}))
+            added.update(k.__dict__.get("added", {}))
+        out = {renamed.get(k, k): v for k, v in recorded.items()}
+        for name, value in added.items():
+            if name in cls.table():
+                out.setdefault(name, value)
+        return out
+
 
 @dataclass(frozen=True)
 class RefOptions(ControllerOptions):
@@ -329,6 +351,8 @@ class BCLFViewOptions(ControllerOptions):
         None, "hysteresis in metres, >= 0 or inf: once localised, gather information again only "
         "when R_eps > relocalize (0: the per-step rule of Eq. LyapControl; inf: never; default: "
         "the problem's ig_hysteresis)", lo=0.0, inf_ok=True)
+    #: subsets (b276e07): 0, one pass on all particles, was the only view before
+    added: ClassVar[dict] = {"subsets": 0}
 
     def bclf_kwargs(self) -> dict:
         """Keywords of `LearnedBCLF` (besides the checkpoint ``model``)."""
@@ -381,6 +405,9 @@ class PlannerOptions(ControllerOptions):
     the problem's `PlannerSettings`."""
 
     renamed: ClassVar[dict] = {"c": "ucb_c"}
+    #: kernel (7da0759): before it, the planners ran the compiled kernel where a problem had
+    #: one, else the generic model, which is what "auto" does
+    added: ClassVar[dict] = {"kernel": "auto"}
     dt: float = option(DEFAULT_DT, "planning time step [s] > 0, a whole multiple of the "
                        "problem's dt (the paper compares 1 and 0.1); the planner re-plans every "
                        "dt, the outer filter still updates at the sensor rate", lo=0.0, hi=1e6,

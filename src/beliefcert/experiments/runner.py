@@ -12,8 +12,8 @@ What a run guarantees (issue 12):
   overwrite each other's cells.  The older name ``<slug>.json`` is still read when its stored
   key matches, so caches written before the rename still count.
 * **Nothing trusted blindly.**  A cached cell is used only when its key (episodes, seed,
-  options, problem fingerprint, ...) matches and its result passes `check_cell_result`
-  (the right types, finite rates in [0, 1] that agree with the per-episode records, the
+  options as given and with every default resolved, problem fingerprint, ...) matches and
+  its result passes `check_cell_result` (the right types, finite rates in [0, 1] that agree with the per-episode records, the
   per-episode seeds of ``SeedSequence(seed)``).  A file that is not such a cell (truncated,
   empty, not JSON, NaN, the wrong shape) is reported by path in one line, moved aside to
   ``<file>.corrupt-<n>`` and recomputed.
@@ -148,12 +148,51 @@ def fingerprint(cell) -> dict:
     return fp
 
 
+def resolved_options(controller: str, options: dict) -> dict:
+    """Every option of ``controller`` as a run with ``options`` uses it: the given ones over
+    the defaults of its options dataclass (`beliefcert.control.registry.resolve_options`), as
+    JSON data."""
+    from ..control import registry
+    return json.loads(json.dumps(registry.resolve_options(controller, **options), default=str))
+
+
 def cell_key(cell, episodes: int, seed: int) -> dict:
-    """The key stored with a cell: a cached result is reused only when it is equal (as JSON)."""
+    """The key stored with a cell: a cached result is reused only when it is equal (as JSON).
+
+    ``options`` are the cell's own (as given), ``resolved`` every option of the controller
+    with the defaults filled in (`resolved_options`), so changing a default in code (say
+    ``OursOptions.eta``) makes every cell that relied on it stale instead of reusing numbers
+    computed under the old default.  Cells written before ``resolved`` was part of the key
+    still count when the options their result records (``result.options``, the resolved
+    options of that run) stand for today's (`stored_key`)."""
     key = {"episodes": episodes, "seed": seed, "options": cell.options,
+           "resolved": resolved_options(cell.controller, cell.options),
            "env_overrides": cell.env_overrides, "controller": cell.controller,
            "fingerprint": fingerprint(cell)}
     return json.loads(json.dumps(key, default=str))
+
+
+def stored_key(data: dict, controller: str) -> dict:
+    """The key of the cell file ``data`` (``{"key": ..., "result": ...}``) in today's format.
+
+    A key written before ``resolved`` was part of it (every cell shipped under ``results/``
+    up to this change) gets it from the options the result records, which `evaluate` has
+    always stored fully resolved; `ControllerOptions.from_record` maps options renamed since
+    to their new names and fills options added since with the value that reproduces the
+    behaviour from before they existed.  So such a cell matches exactly when it was computed
+    with the option values a run would use today."""
+    key = data["key"]
+    if "resolved" in key:
+        return key
+    recorded = data["result"].get("options") if isinstance(data["result"], dict) else None
+    if not isinstance(recorded, dict):
+        return key                        # not comparable: stays unequal to today's key
+    from ..control import registry
+    try:
+        cls = registry.spec(controller).options_class
+    except BeliefCertError:
+        return key
+    return {**key, "resolved": cls.from_record(recorded)}
 
 
 # ------------------------------------------------------------------ cell files
@@ -260,7 +299,7 @@ def read_cell(path: Path, cell, key: dict) -> tuple[str, dict | None, str]:
         if not isinstance(data, dict) or not isinstance(data.get("key"), dict) \
                 or "result" not in data:
             raise _Unusable("not a cell file (expected an object with 'key' and 'result')")
-        if data["key"] != key:
+        if stored_key(data, cell.controller) != key:
             return "stale", None, "written for another configuration"
         try:
             check_cell_result(data["result"], cell, key)
