@@ -112,7 +112,7 @@ def test_safe_episode_reaching_the_goal_mid_run_terminates_on_the_belief_goal_se
     X0 = np.full((300, 1), 2.0) + np.random.default_rng(0).normal(0, 0.01, (300, 1))
     tr = bc.simulate(p, "ref", seed=0, initial_state=np.array([2.0]), initial_particles=X0)
     m = tr.metrics
-    assert m.terminated == "goal" and 0.5 < m.duration < 6.0
+    assert m.terminated == "belief-goal" and 0.5 < m.duration < 6.0
     assert m.reached and m.avoided and m.success and m.entered_goal and m.t_goal <= m.duration
     k = round(m.duration / p.meas_period)
     assert m.duration == pytest.approx(k * p.meas_period) and m.n_measurements == k

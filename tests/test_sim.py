@@ -60,7 +60,29 @@ def test_episode_ends_when_belief_enters_goal_set():
     p = bc.make("lightdark")
     X0 = np.random.default_rng(0).normal(0.0, 0.01, (500, 1))
     tr = bc.simulate(p, "ref", seed=0, initial_state=np.array([0.0]), initial_particles=X0)
-    assert tr.metrics.terminated == "goal" and tr.metrics.duration == 0.0 and tr.metrics.success
+    assert tr.metrics.terminated == "belief-goal" and tr.metrics.duration == 0.0 and tr.metrics.success
+
+
+def test_a_false_localisation_stops_as_belief_goal_and_is_not_reached():
+    """The stop is decided on the belief, the score on the true state: a belief in S_b around
+    the goal while the true state is 5 m away ends the episode at once as "belief-goal"
+    (not "goal", which read as if the goal were reached) with ``reached`` false."""
+    p = bc.make("lightdark")
+    X0 = np.random.default_rng(0).normal(0.0, 0.01, (500, 1))
+    tr = bc.simulate(p, "ref", seed=0, initial_state=np.array([5.0]), initial_particles=X0)
+    m = tr.metrics
+    assert m.terminated == "belief-goal" and m.duration == 0.0
+    assert not m.reached and not m.success and not bool(p.in_goal(np.array([[5.0]]))[0])
+
+
+def test_a_stream_line_written_before_the_rename_reads_as_belief_goal():
+    from beliefcert.stream import metrics_from, plain_metrics
+    m = bc.simulate(bc.make("lightdark"), "ref", seed=0, initial_state=np.array([0.0]),
+                    initial_particles=np.random.default_rng(0).normal(0.0, 0.01, (500, 1))).metrics
+    d = plain_metrics(m)
+    old = metrics_from({**d, "terminated": "goal"}, "line 2")
+    assert old.terminated == "belief-goal" and old == m         # one label in a resumed cell
+    assert metrics_from({**d, "terminated": "timeout"}, "line 2").terminated == "timeout"
 
 
 def test_evaluate_same_seed_same_json_and_workers_do_not_matter():

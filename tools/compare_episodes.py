@@ -10,6 +10,9 @@ Run the dump once with each tree on ``PYTHONPATH`` (e.g. an old commit checked o
     PYTHONPATH=$PWD/src     python tools/compare_episodes.py dump /tmp/new.pkl
     python tools/compare_episodes.py compare /tmp/old.pkl /tmp/new.pkl   # exit 1 on a difference
 
+The termination label "goal" of trees before 2026-12-22 compares equal to its new name
+"belief-goal" (the belief entered S_b; `_relabel`).
+
 The episodes: the space platform (20-s horizon; 8000 particles) with ``ours`` (seeds 0-3, one
 with particle snapshots), ``ref+bcbf`` (0, 1), ``sc``, ``ref+bclf``, ``ref``; the goal-avoid
 scenario with ``ours``; one full 60-s ``ours`` episode that reaches the goal (seed 4); and
@@ -70,11 +73,22 @@ def dump(path: str, quick: bool) -> None:
         pickle.dump(out, f)
 
 
+def _relabel(dump: dict) -> dict:
+    """A dump of a tree from before 2026-12-22 with its termination value "goal" under the
+    name the same event has since ("belief-goal": the belief entered S_b); nothing else
+    changes, so episodes that differ in anything but the label still differ."""
+    for d in dump.values():
+        m = d["json"]["metrics"]
+        if m.get("terminated") == "goal":
+            m["terminated"] = "belief-goal"
+    return dump
+
+
 def compare(a_path: str, b_path: str) -> int:
     with open(a_path, "rb") as f:
-        a = pickle.load(f)
+        a = _relabel(pickle.load(f))
     with open(b_path, "rb") as f:
-        b = pickle.load(f)
+        b = _relabel(pickle.load(f))
     if a.keys() != b.keys():
         print("the dumps hold different episodes")
         return 1

@@ -8,7 +8,9 @@ Time is owned here.  With fine step ``dt`` (the safety-filter rate), at fine ste
 3. the true state takes an Euler-Maruyama step of the SDE under u (its own noise), the
    belief propagates every particle under the same u;
 4. every ``meas_period``: a measurement of the true state updates the belief; the episode
-   ends as soon as the belief is in the belief goal set S_b, or at the timeout.
+   ends as soon as the belief is in the belief goal set S_b (``terminated = "belief-goal"``),
+   or at the timeout (``"timeout"``).  Stopping is decided on the belief, scoring on the true
+   state (below), so a "belief-goal" episode can still be not *reached*.
 
 Steps 3 and 4 are `beliefcert.closed_loop.ClosedLoop.step`, shared with the BCLF's RL
 environment (`beliefcert.learning.belief_env.BeliefEnv`).
@@ -38,6 +40,12 @@ from .conformal import goal_test
 from .problem import ReachAvoidProblem, rate_steps
 
 
+#: `EpisodeMetrics.terminated` when the belief entered S_b (not: the true state reached S_g)
+BELIEF_GOAL = "belief-goal"
+#: the same event's value in records written before it was renamed (2026-12-22)
+BELIEF_GOAL_LEGACY = "goal"
+
+
 @dataclass(frozen=True)
 class EpisodeMetrics:
     seed: int
@@ -46,7 +54,12 @@ class EpisodeMetrics:
     success: bool
     path_length: float
     duration: float              #: simulated time at the end [s]
-    terminated: str              #: "goal" (belief entered S_b) or "timeout"
+    #: why the episode stopped: "belief-goal" (the *belief* entered S_b, the paper's stopping
+    #: rule) or "timeout".  It says nothing about the true state: a "belief-goal" episode with
+    #: ``reached`` false is a false localisation (S_b holds the true state in S_g only with
+    #: probability about 1 - eps).  Records written before 2026-12-22 say "goal" for
+    #: "belief-goal" (`BELIEF_GOAL_LEGACY`; `beliefcert.stream` reads it as "belief-goal").
+    terminated: str
     n_measurements: int
     n_recoveries: int            #: impossible measurements (update skipped)
     n_infeasible: int            #: safety-filter QPs that were infeasible
@@ -194,9 +207,9 @@ def simulate(problem: ReachAvoidProblem, controller: ControlStack | str = "ref",
         return goal_test(problem, mean, R)
 
     loop = ClosedLoop(problem, x, belief, r_true, r_meas)
-    terminated = "goal" if record(0.0) else "timeout"
+    terminated = BELIEF_GOAL if record(0.0) else "timeout"
     k = 0
-    while terminated != "goal" and k < n_steps:
+    while terminated != BELIEF_GOAL and k < n_steps:
         t = k * dt
         if k % k_ig == 0:
             u_ref = stack.reference_input(problem, belief.mean, t)
@@ -217,7 +230,7 @@ def simulate(problem: ReachAvoidProblem, controller: ControlStack | str = "ref",
         if z is not None:
             path += float(np.linalg.norm(x[loc] - rec_x[-1][loc]))
             if record(k * dt):
-                terminated = "goal"
+                terminated = BELIEF_GOAL
 
     reached = bool(problem.in_goal(x[None])[0])
     path_x = xs[: k + 1]

@@ -35,7 +35,7 @@ import warnings
 from pathlib import Path
 
 from .errors import InvalidParameterError
-from .sim import EpisodeMetrics
+from .sim import BELIEF_GOAL, BELIEF_GOAL_LEGACY, EpisodeMetrics
 
 FORMAT = "beliefcert-episodes"
 VERSION = 1
@@ -95,6 +95,8 @@ def metrics_from(d, where: str) -> EpisodeMetrics:
     if d["success"] != (d["reached"] and d["avoided"]):
         raise _Bad(f"{where}: success != reached and avoided")
     vals = dict(d)
+    if vals["terminated"] == BELIEF_GOAL_LEGACY:   # a line written before the rename
+        vals["terminated"] = BELIEF_GOAL
     for k in _FLOAT:
         vals[k] = float(vals[k])
     if vals["t_goal"] is not None:
