@@ -11,7 +11,8 @@ import pytest
 import beliefcert as bc
 from beliefcert.errors import InvalidParameterError
 from beliefcert.learning.belief_env import BeliefEnv
-from beliefcert.learning.vec_env import BatchedBeliefEnv
+from beliefcert.evaluate import episode_seeds
+from beliefcert.learning.vec_env import BatchedBeliefEnv, sub_env_seeds
 
 
 def _a(*v):
@@ -105,12 +106,14 @@ class Skid:
 
 
 def _pair(problem, B, seed, **kw):
+    """DummyVecEnv over B `BeliefEnv`s reset with `sub_env_seeds` and the batched env seeded
+    ``seed`` (SB3's own ``DummyVecEnv.seed`` would give them ``seed + i``)."""
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     ref = DummyVecEnv([lambda: BeliefEnv(problem, **kw) for _ in range(B)])
     vec = BatchedBeliefEnv(problem, B, **kw)
-    ref.seed(seed)
-    vec.seed(seed)
+    ref._seeds = sub_env_seeds(seed, B)         # what DummyVecEnv.reset passes to env i
+    assert vec.seed(seed) == ref._seeds
     return ref, vec
 
 
@@ -183,11 +186,30 @@ def test_sub_environments_are_independent_streams():
     vec = BatchedBeliefEnv(p, 3, obs_particles=40)
     vec.seed(0)
     vec.reset()
-    # sub-env i is seeded seed + i (SB3's convention): distinct beliefs
+    # sub-env i is reset with child i of SeedSequence(0): distinct beliefs
     assert not np.array_equal(vec.X[0], vec.X[1])
     single = BeliefEnv(p, obs_particles=40)
-    single.reset(seed=2)
+    single.reset(seed=episode_seeds(0, 3)[2])
     assert np.array_equal(single.belief.X, vec.X[2])
+
+
+def test_neighbouring_training_seeds_share_no_episode_stream():
+    """Training seeds 21 and 22 with 16 environments: no sub-environment of one starts from a
+    seed, an initial belief or a true state of the other (SB3's ``seed + i`` shared 15 of 16:
+    env i + 1 of seed 21 was env i of seed 22)."""
+    p = Skid()
+    runs = {}
+    for s in (21, 22):
+        vec = BatchedBeliefEnv(p, 16, obs_particles=40)
+        seeds = vec.seed(s)
+        vec.reset()
+        runs[s] = (seeds, vec.x.copy(), vec.X.copy())
+    (sa, xa, Xa), (sb, xb, Xb) = runs[21], runs[22]
+    assert len(set(sa) | set(sb)) == 32
+    assert len({tuple(r) for r in np.concatenate([xa, xb])}) == 32
+    assert not any(np.array_equal(Xa[i], Xb[j]) for i in range(16) for j in range(16))
+    # the streams are the children of SeedSequence(seed), as for evaluation episodes
+    assert sa == episode_seeds(21, 16) and sub_env_seeds(21, 4) == sa[:4]
 
 
 def test_bad_arguments():
@@ -265,7 +287,7 @@ def test_the_vec_guide_asks_about_each_sub_environment_in_turn():
     # what the guide answers for sub-env i is what it answers for a BeliefEnv in its state
     for i in range(3):
         single = BeliefEnv(p, n_particles=200)
-        single.reset(seed=4 + i)
+        single.reset(seed=sub_env_seeds(4, 3)[i])
         assert acts[i] == acts[i + 3] == range_descent(single)
     state = space.state_dict()
     space.sample()

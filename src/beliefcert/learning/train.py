@@ -412,7 +412,7 @@ def _train(problem, seed, out, work, cfg, state, say, env_overrides) -> TrainRes
                                         f"(batched training is for belief problems); use n_envs=1")
         from stable_baselines3.common.vec_env import VecMonitor
 
-        guide_env = task.make_vec_env(B)          # sub-env i: seed + i (SB3's convention)
+        guide_env = task.make_vec_env(B)          # sub-env i: child i of SeedSequence(seed)
         guide_env.seed(int(seed))
         guide_env.reset()                         # learn() resets again with the same seeds
         guide_env.seed(int(seed))

@@ -20,14 +20,21 @@
 It works for any problem of the contract (`beliefcert.problem.ReachAvoidProblem`): nothing
 here reads a problem's name or a shipped class.
 
+**Independent streams per training seed.**  After ``seed(seed)`` sub-environment ``i`` is
+reset with ``sub_env_seeds(seed, B)[i]``, the ``i``-th child of
+``np.random.SeedSequence(seed)`` (the rule of `beliefcert.evaluate.episode_seeds`), not with
+SB3's ``seed + i``: under ``seed + i`` the training seeds s and s + 1 share B - 1 of their B
+episode streams (s + 1 .. s + B - 1), so two "independent" training runs see mostly the same
+episodes; children of different SeedSequences share none.
+
 **Same transitions as B single environments.**  Each sub-environment ``i`` keeps its own
-numpy Generator (``seed + i`` after ``seed(seed)``, SB3's convention, seeded as gymnasium
-seeds ``BeliefEnv``) and draws, in the order a single `BeliefEnv` does, its true state's and
-its particles' normals, its measurement noise, its resampling offset and its observation
-subset.  The stacked computation is row-wise, so the batched environment gives exactly (bit
-for bit) the observations, rewards, dones and infos of ``DummyVecEnv`` over B `BeliefEnv`
-with the same seeds, auto-resets included (``tests/test_vec_env.py`` checks this on shipped
-problems and on a problem defined in the test).
+numpy Generator (seeded from its reset seed as gymnasium seeds ``BeliefEnv``) and draws, in
+the order a single `BeliefEnv` does, its true state's and its particles' normals, its
+measurement noise, its resampling offset and its observation subset.  The stacked
+computation is row-wise, so the batched environment gives exactly (bit for bit) the
+observations, rewards, dones and infos of ``DummyVecEnv`` over B `BeliefEnv` reset with the
+same seeds (``sub_env_seeds``), auto-resets included (``tests/test_vec_env.py`` checks this
+on shipped problems and on a problem defined in the test).
 
 VecEnv semantics (as SB3's ``DummyVecEnv``): ``step`` returns ``(obs, rewards, dones,
 infos)`` with float32 rewards; a finished episode (terminated in ``{R_eps <= 0}`` or truncated
@@ -79,6 +86,15 @@ def _resample_batch(X, W, u0, active, out):
             for d in range(n):
                 out[b, i, d] = X[b, j, d]
             pos += step
+
+
+def sub_env_seeds(seed: int, n_envs: int) -> list[int]:
+    """The reset seeds of the ``n_envs`` sub-environments of a batched run seeded ``seed``:
+    the first ``n_envs`` children of ``np.random.SeedSequence(seed)`` as integers
+    (`beliefcert.evaluate.episode_seeds`), so different training seeds give unrelated
+    episode streams (SB3's ``seed + i`` makes seeds s and s + 1 share all but one)."""
+    from ..evaluate import episode_seeds
+    return episode_seeds(seed, n_envs)
 
 
 class _ParticleView:
@@ -160,6 +176,16 @@ class BatchedBeliefEnv(VecEnv):
         return SubEnvView(self, int(i))
 
     # ------------------------------------------------------------------ VecEnv API
+    def seed(self, seed: int | None = None) -> list[int]:
+        """Set the seeds of the next `reset`: sub-environment ``i`` gets
+        ``sub_env_seeds(seed, B)[i]`` (a child of ``SeedSequence(seed)``) instead of SB3's
+        ``seed + i``, with which training seeds s and s + 1 would share B - 1 of their B
+        episode streams.  ``seed`` None: a random one, as SB3 does.  Returns the seeds."""
+        if seed is None:
+            seed = int(np.random.randint(0, np.iinfo(np.uint32).max, dtype=np.uint32))
+        self._seeds = sub_env_seeds(seed, self.num_envs)
+        return list(self._seeds)
+
     def reset(self):
         for i in range(self.num_envs):
             seed = self._seeds[i]
