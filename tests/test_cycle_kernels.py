@@ -154,6 +154,85 @@ def test_systematic_gather_is_systematic_then_take():
         assert r1.random() == r2.random()                     # same stream consumed
 
 
+class _FixedDraw:
+    """A generator stand-in whose one uniform draw is ``u``."""
+
+    def __init__(self, u):
+        self.u = u
+
+    def random(self):
+        return self.u
+
+
+def _numpy_systematic(w, u0, M):
+    """Systematic resampling written in numpy with the kernel's arithmetic: weights summed in
+    index order (``cumsum``, not the pairwise ``sum``), pointers ``u0 * step`` advanced by
+    repeated addition of ``step``, each the first particle whose cumulative weight reaches it
+    (the last particle for a pointer past the total)."""
+    cw = np.cumsum(np.asarray(w, dtype=float))
+    step = cw[-1] / M
+    pos = np.cumsum(np.r_[u0 * step, np.full(M - 1, step)])
+    return np.minimum(np.searchsorted(cw, pos, side="left"), len(cw) - 1)
+
+
+def _weight_cases(rng):
+    yield rng.random(8000) ** 4                       # the particle filter's size
+    yield rng.random(17)
+    yield np.ones(1)                                  # one particle
+    yield np.full(1000, 0.25)                         # equal weights: every particle once
+    one = np.zeros(500)
+    one[321] = 2.5
+    yield one                                         # one particle carries all the weight
+    first = np.zeros(64)
+    first[0] = 1.0
+    yield first
+    last = np.zeros(64)
+    last[-1] = 1e-300
+    yield last                                        # all on the last, tiny total
+    z = rng.random(300)
+    z[rng.random(300) < 0.7] = 0.0
+    yield z                                           # most weights zero
+
+
+def test_both_systematic_resamplers_are_the_numpy_reference():
+    # catches: a scan that drifts from the reference (a different comparison, step, offset or
+    # order of summation) in either public function or in the batched environment's per-row
+    # resampling, which all share one kernel
+    from beliefcert.learning.vec_env import _resample_batch
+
+    rng = np.random.default_rng(21)
+    for w in _weight_cases(rng):
+        N = len(w)
+        X, h = rng.standard_normal((N, 3)), rng.standard_normal(N)
+        s = int(rng.integers(1 << 30))
+        u0 = np.random.default_rng(s).random()
+        ref = _numpy_systematic(w, u0, N)
+        idx = resampling.systematic(w, np.random.default_rng(s))
+        assert idx.dtype == np.int64 and np.array_equal(idx, ref)
+        Xg, hg, xig = resampling.systematic_gather(w, np.random.default_rng(s), X, h)
+        assert _same(Xg, X[ref]) and _same(hg, h[ref]) and _same(xig, h[ref])
+        for M in (1, 3, 2 * N + 1):                   # n draws other than len(weights)
+            assert np.array_equal(resampling.systematic(w, np.random.default_rng(s), M),
+                                  _numpy_systematic(w, u0, M))
+        out = np.zeros((2, N, 3))
+        _resample_batch(np.stack([X, X]), np.stack([w, w]), np.array([u0, u0]),
+                        np.array([True, False]), out)
+        assert _same(out[0], X[ref]) and not out[1].any()     # inactive rows untouched
+    assert np.array_equal(resampling.systematic(np.full(1000, 0.25), np.random.default_rng(0)),
+                          np.arange(1000))
+    # pointers exactly on a cumulative weight (offset 0, dyadic weights: exact arithmetic)
+    # stay on the particle whose interval they close, as searchsorted's "left" does
+    w = np.full(64, 0.125)
+    ref = _numpy_systematic(w, 0.0, 128)
+    assert list(ref[:5]) == [0, 0, 0, 1, 1]
+    assert np.array_equal(resampling.systematic(w, _FixedDraw(0.0), 128), ref)
+    _, hg, _ = resampling.systematic_gather(w, _FixedDraw(0.0), np.eye(64), np.arange(64.0))
+    assert list(hg) == [0.0] + list(np.arange(63.0))
+    one = np.zeros(500)
+    one[321] = 2.5
+    assert set(resampling.systematic(one, np.random.default_rng(0))) == {321}
+
+
 def test_belief_update_resamples_particles_and_history_together():
     # the gathered update against the index path, step by step on the space platform
     p = make("space")

@@ -11,21 +11,39 @@ import numba
 import numpy as np
 
 
-@numba.njit(cache=True)
-def _systematic_kernel(w: np.ndarray, u0: float, out: np.ndarray) -> None:
-    N = w.shape[0]
-    M = out.shape[0]
+@numba.njit(cache=True, inline="always")
+def _scan_start(w: np.ndarray, u0: float, M: int):
+    """The state of the systematic scan before its first pointer: ``(pos, step, c, j)`` with
+    the pointer spacing ``step = total / M`` (weights summed in index order), the first
+    pointer ``u0 * step`` and particle 0's cumulative weight."""
     total = 0.0
-    for i in range(N):
+    for i in range(w.shape[0]):
         total += w[i]
     step = total / M
-    pos = u0 * step
-    c = w[0]
-    j = 0
+    return u0 * step, step, w[0], 0
+
+
+@numba.njit(cache=True, inline="always")
+def _scan_to(w: np.ndarray, pos: float, c: float, j: int):
+    """Advance the scan to the particle that holds the pointer ``pos``: the first ``j`` (from
+    the current one) whose cumulative weight ``c`` reaches ``pos``, or the last particle.
+    Returns ``(c, j)``."""
+    N = w.shape[0]
+    while pos > c and j < N - 1:
+        j += 1
+        c += w[j]
+    return c, j
+
+
+@numba.njit(cache=True)
+def _systematic_kernel(w: np.ndarray, u0: float, out: np.ndarray) -> None:
+    """``out[i]`` = the particle holding pointer ``i`` (`_scan_start`, `_scan_to`: the one
+    copy of the arithmetic, shared with `_systematic_gather_kernel` and the batched training
+    environment's resampling, so their indices agree bit for bit)."""
+    M = out.shape[0]
+    pos, step, c, j = _scan_start(w, u0, M)
     for i in range(M):
-        while pos > c and j < N - 1:
-            j += 1
-            c += w[j]
+        c, j = _scan_to(w, pos, c, j)
         out[i] = j
         pos += step
 
@@ -33,21 +51,14 @@ def _systematic_kernel(w: np.ndarray, u0: float, out: np.ndarray) -> None:
 @numba.njit(cache=True)
 def _systematic_gather_kernel(w, u0, X, h, Xout, hout, xiout):
     """`_systematic_kernel`'s indices (the same scan), with the rows of X and entries of h
-    copied as they are found: Xout = X[idx], hout = xiout = h[idx]."""
-    N = w.shape[0]
+    copied as they are found: Xout = X[idx], hout = xiout = h[idx].  (Indices first, then the
+    copy, made the space platform's 8000-particle update about 5 us slower in
+    ``pf_step_space_N8000``, six alternating runs.)"""
     M = Xout.shape[0]
     n = X.shape[1]
-    total = 0.0
-    for i in range(N):
-        total += w[i]
-    step = total / M
-    pos = u0 * step
-    c = w[0]
-    j = 0
+    pos, step, c, j = _scan_start(w, u0, M)
     for i in range(M):
-        while pos > c and j < N - 1:
-            j += 1
-            c += w[j]
+        c, j = _scan_to(w, pos, c, j)
         for d in range(n):
             Xout[i, d] = X[j, d]
         hout[i] = h[j]
