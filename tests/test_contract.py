@@ -215,7 +215,8 @@ def test_check_rejects_invalid_optional_attributes():
         check_problem(_BadGamma(problems.make("antenna")))
     with pytest.raises(ProblemDefinitionError, match="dz = 3 disagrees with measure"):
         check_problem(_BadDz(problems.make("antenna")))
-    assert set(OPTIONAL_ATTRIBUTES) == {"cbf_gamma", "ig_hysteresis", "roughening", "bclf_model", "dz"}
+    assert set(OPTIONAL_ATTRIBUTES) == {"cbf_gamma", "ig_hysteresis", "departure_slack", "roughening",
+                                        "bclf_model", "dz"}
 
 
 # ------------------------------------------------------------------ (d) ignored overrides

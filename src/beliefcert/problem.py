@@ -258,6 +258,9 @@ OPTIONAL_ATTRIBUTES: dict[str, tuple[Any, str]] = {
                                  "(at most 1e12) or a callable alpha_3; default DEFAULT_GAMMA"),
     "ig_hysteresis": (0.0, "BCLF relocalisation margin of RelocalizationGate (>= 0, inf: never "
                            "relocalise); default 0"),
+    "departure_slack": (math.inf, "horizon-aware information gathering of the BCLF controllers "
+                                  "(control.lyapunov.DepartureRule): seconds >= 0 of slack beyond "
+                                  "the reference's travel time; default inf: off"),
     "roughening": (0.0, "particle-filter roughening after each resampling, in units of the "
                         "optimal kernel bandwidth (resampling.roughen; finite >= 0); default 0: off"),
     "bclf_model": (None, "name of the shipped BCLF checkpoint this problem uses; default the "
@@ -793,7 +796,8 @@ def _check_optional_attributes(problem, fail, dz_measured: int) -> None:
     from . import spec
     from .planners.settings import planner_settings
 
-    for what in (spec.cbf_gamma, spec.relocalization_margin, spec.roughening, spec.bclf_model,
+    for what in (spec.cbf_gamma, spec.relocalization_margin, spec.departure_slack,
+                 spec.roughening, spec.bclf_model,
                  spec.train_config,
                  spec.map_decorations, planner_settings):
         try:

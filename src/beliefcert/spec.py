@@ -9,8 +9,8 @@ what                                      where it is declared (in the environme
 factory, name, one-line summary           ``SPEC = EnvSpec(name, factory, summary)``
 physics, sensor, goal / avoid sets        the problem class (`ReachAvoidProblem`)
 tuning: BCBF gamma, relocalisation        fields ``cbf_gamma``, ``ig_hysteresis``,
-margin, default BCLF checkpoint,          ``bclf_model``, ``roughening`` (overridable,
-belief-filter roughening                  validated)
+margin, departure slack, default BCLF     ``departure_slack``, ``bclf_model``,
+checkpoint, belief-filter roughening      ``roughening`` (overridable, validated)
 reference controller and its gains        by structure (`problem.reference_law`): fields
                                           ``ref_gain`` (n == m) or ``kp``, ``kd`` (n == 2m)
 BCLF training config                      ``train_config() -> TrainConfig``
@@ -181,6 +181,22 @@ def relocalization_margin(problem, given=None) -> float:
     return f
 
 
+def departure_slack(problem, given=None) -> float:
+    """The slack (seconds) of the horizon-aware `DepartureRule` of the BCLF controllers:
+    ``given`` when not None, else the problem's ``departure_slack``, else inf (off: Eq.
+    LyapControl as written)."""
+    v = getattr(problem, "departure_slack", math.inf) if given is None else given
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        f = math.nan
+    if isinstance(v, bool) or not (f >= 0.0):
+        raise ProblemDefinitionError(
+            f"{_label(problem)}: departure_slack must be a number of seconds >= 0 (inf: off), "
+            f"got {v!r}")
+    return f
+
+
 def roughening(problem) -> float:
     """The belief filter's roughening scale (`beliefcert.resampling.roughen`, applied by
     `ParticleBelief.update` after every resampling): the problem's ``roughening`` field, a
@@ -261,6 +277,7 @@ def declarations(problem) -> dict[str, Any]:
     out: dict[str, Any] = {
         "cbf_gamma": cbf_gamma(problem),
         "ig_hysteresis": relocalization_margin(problem),
+        "departure_slack": departure_slack(problem),
         "roughening": roughening(problem),
         "bclf_model": bclf_model(problem),
         "train_config": train_config(problem),
@@ -283,6 +300,10 @@ def describe_declarations(problem) -> list[tuple[str, str]]:
         ("module", f"{type(problem).__module__}.{type(problem).__qualname__}"),
         ("cbf_gamma", f"{gamma:g}" if not callable(gamma) else repr(gamma)),
         ("ig_hysteresis", f"{d['ig_hysteresis']:g}"),
+        ("departure_slack", "inf (off: information gathering ends at the first localisation)"
+                            if math.isinf(d["departure_slack"]) else
+                            f"{d['departure_slack']:g} s (hold localised until the reference's "
+                            "travel time + slack before the horizon)"),
         ("roughening", f"{d['roughening']:g}" + (" (off)" if d["roughening"] == 0 else
                        " x the optimal bandwidth, after every resampling")),
         ("bclf_model", f"models/{d['bclf_model']}.pt"),

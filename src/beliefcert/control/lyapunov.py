@@ -283,12 +283,89 @@ class RelocalizationGate:
         return True
 
 
+class DepartureRule:
+    """Horizon-aware information gathering: keep the belief localised until it is time to go.
+
+    Eq. LyapControl stops gathering information at the first ``R_eps(b) <= 0`` and hands the
+    belief to u_ref.  Where the goal lies in the dark (Antenna: the range noise equals the
+    range, and at the goal a stationary robot measures only its range, so the error across
+    the antenna-goal direction grows as ``0.04 sqrt(t)`` from the last informative
+    measurement on), a robot that localises early and parks at the goal drifts out of it
+    before the horizon T.  With ``slack`` finite the IG layer *holds* instead: until the
+    departure time it applies the BCLF's greedy input ``argmin_u E{W_b(F(b, u))}`` (SC's input,
+    the maximum expected decrease), whether or not the belief is localised: a moving robot
+    near an informative region keeps every coordinate observed, and with time left before
+    the horizon, deviating from u_ref costs nothing.  The departure time is the first IG
+    decision at which ``t + tau(mean) + slack >= T``, where ``tau`` is the time the reference
+    law needs, on the noise-free dynamics from the belief mean (Euler at the problem's dt,
+    u_ref held over each IG period as in the closed loop), until the mean's eps-ball fits the
+    goal set (``goal_margin(mean) >= eps``); if it does not get there in the time left, the
+    robot departs at once.  From the departure on the controller is Eq. LyapControl
+    unchanged (with its relocalisation gate), and the rule never holds again in that episode.
+
+    ``slack = inf`` (the default of every problem that does not declare ``departure_slack``)
+    is Eq. LyapControl as written.  The slack is seconds the reference needs beyond the
+    noise-free estimate (the safety filter slows it near constraints) plus the dwell at the
+    goal; it is a per-problem tuning choice (Antenna: module doc).  The rule is outside the
+    paper, which gives no horizon-aware switch; see docs/bclf.md ("Antenna: hold, then depart").
+    """
+
+    def __init__(self, slack: float = math.inf):
+        slack = float(slack)
+        if not slack >= 0:
+            raise InvalidParameterError(f"depart must be >= 0 seconds (inf: off), got {slack!r}")
+        self.slack = slack
+        self.reference = None       #: ``reference(problem, mean, t) -> u`` (set by the factory)
+        self.problem = None
+        self.departed = False
+
+    @property
+    def active(self) -> bool:
+        return math.isfinite(self.slack)
+
+    def reset(self, problem) -> None:
+        self.problem, self.departed = problem, not self.active
+
+    def travel_time(self, mean: np.ndarray, t: float, budget: float) -> float:
+        """Seconds the reference needs from ``mean`` at time ``t`` until ``goal_margin >= eps``
+        on the noise-free dynamics; ``inf`` when that takes more than ``budget`` seconds."""
+        from ..problem import clip_input, input_effect, rate_steps
+
+        p = self.problem
+        dt, eps, G = float(p.dt), float(p.eps), p.G
+        per = rate_steps(float(p.ig_period), dt, "ig_period")
+        x = np.array(mean, dtype=float).reshape(1, -1)
+        k, n_max = 0, int(math.floor(budget / dt + 1e-9))
+        while True:                # the goal test at each IG decision, as in the closed loop
+            if float(p.goal_margin(x)[0]) >= eps:
+                return k * dt
+            if k + per > n_max:    # the next decision lies beyond the budget
+                break
+            u = clip_input(p, self.reference(p, x[0], t + k * dt))
+            gu = None if G is None else (G @ u)[None]      # constant over the period
+            for _ in range(per):
+                effect = input_effect(p, x, u) if gu is None else gu
+                x = p.constrain(x + (p.drift(x) + effect) * dt)
+            k += per
+        return math.inf
+
+    def holding(self, mean: np.ndarray, t: float) -> bool:
+        """True while the robot should hold (before the departure time); latches to False."""
+        if self.departed:
+            return False
+        budget = float(self.problem.horizon) - t - self.slack
+        if budget <= 0 or not math.isfinite(self.travel_time(mean, t, budget)):
+            self.departed = True
+            return False
+        return True
+
+
 class BCLFController:
     """Minimum-deviation information gathering (Eq. LyapControl) + conflict monitor."""
 
     def __init__(self, bclf: LearnedBCLF, *, condition: str = "finite", eta: float = 1.5,
                  c: float = 0.95, conflict_time: float = 1.0, conflict_tol: float = 0.02,
-                 relocalize: float = 0.0):
+                 relocalize: float = 0.0, depart: float = math.inf):
         if condition not in CONDITIONS:
             raise InvalidParameterError(f"bclf must be one of {', '.join(CONDITIONS)}, got {condition!r}")
         if not (math.isfinite(eta) and eta > 0):
@@ -300,12 +377,14 @@ class BCLFController:
         self.bclf, self.condition, self.eta, self.c = bclf, condition, float(eta), float(c)
         self.conflict_time, self.conflict_tol = float(conflict_time), float(conflict_tol)
         self.gate = RelocalizationGate(relocalize)
+        self.departure = DepartureRule(depart)
         self.safety = None          #: the stack's safety filter (set by `make_ours`), or None
         self._W_ref = self._t_ref = None
 
     def reset(self, problem, rng: np.random.Generator) -> None:
         self._W_ref = self._t_ref = None
         self.gate.reset()
+        self.departure.reset(problem)
         self.bclf.rng = rng
 
     def admissible(self, ev: BCLFEval) -> np.ndarray:
@@ -315,11 +394,16 @@ class BCLFController:
     def act(self, belief, u_ref: np.ndarray, t: float) -> Decision:
         ev = self.bclf.evaluate(belief)
         u_ref = np.asarray(u_ref, dtype=float)
-        if not self.gate.constrained(ev.R_eps):              # constraint inactive: u_ref
+        constrained = self.gate.constrained(ev.R_eps)
+        hold = self.departure.holding(belief.mean, t)
+        if not constrained:
             self._W_ref = self._t_ref = None
-            return Decision(u_ref.copy(), ev.W, "ref")
-        if self._stuck(ev.W, t):
+            if not hold:                                     # constraint inactive: u_ref
+                return Decision(u_ref.copy(), ev.W, "ref")
+        elif self._stuck(ev.W, t):
             return Decision(self.resolve_conflict(belief, ev), ev.W, "conflict")
+        if hold:                                             # DepartureRule: greedy IG
+            return Decision(self.bclf.actions[int(np.argmin(ev.expected_next))].copy(), ev.W, "hold")
         u, mode = min_deviation(self.bclf.actions, self.admissible(ev), u_ref, ev.expected_next)
         return Decision(u, ev.W, mode)
 
@@ -411,7 +495,15 @@ def _bclf(problem, o) -> LearnedBCLF:
 
 def _controller(problem, o: RefBCLFOptions) -> BCLFController:
     return BCLFController(_bclf(problem, o), **o.controller_kwargs(),
-                          relocalize=_hysteresis(problem, o.relocalize))
+                          relocalize=_hysteresis(problem, o.relocalize),
+                          depart=spec.departure_slack(problem, o.depart))
+
+
+def _bind_reference(ig: BCLFController, stack: ControlStack) -> ControlStack:
+    """The departure rule estimates travel times with the stack's own reference law (looked
+    up at call time, so a reference swapped in later is the one used)."""
+    ig.departure.reference = stack.reference_input
+    return stack
 
 
 def make_ref_bclf(problem, options: RefBCLFOptions | dict | None = None, /, **values) -> ControlStack:
@@ -419,7 +511,8 @@ def make_ref_bclf(problem, options: RefBCLFOptions | dict | None = None, /, **va
 
     ``options``: a `RefBCLFOptions` (or a dict), and/or its fields as keywords (validated)."""
     o = RefBCLFOptions.build(options, **values)
-    return ControlStack(name="ref+bclf", ig=_controller(problem, o), filter=None, ig_period=None)
+    ig = _controller(problem, o)
+    return _bind_reference(ig, ControlStack(name="ref+bclf", ig=ig, filter=None, ig_period=None))
 
 
 def make_ours(problem, options: OursOptions | dict | None = None, /, **values) -> ControlStack:
@@ -431,7 +524,7 @@ def make_ours(problem, options: OursOptions | dict | None = None, /, **values) -
     o = OursOptions.build(options, **values)
     ig = _controller(problem, o)
     ig.safety = BeliefCBF(problem, **o.filter_kwargs())   # previewed by the monitor
-    return ControlStack(name="ours", ig=ig, filter=ig.safety, ig_period=None)
+    return _bind_reference(ig, ControlStack(name="ours", ig=ig, filter=ig.safety, ig_period=None))
 
 
 def make_sc(problem, options: SCOptions | dict | None = None, /, **values) -> ControlStack:

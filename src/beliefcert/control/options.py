@@ -364,6 +364,11 @@ class RefBCLFOptions(BCLFViewOptions):
     """``ref+bclf``: reference + minimum-deviation BCLF information gathering (Eq. LyapControl)."""
 
     controller: ClassVar[str] = "ref+bclf"
+    #: depart (DepartureRule, issue 10 item 7): None, the problem's ``departure_slack``, which
+    #: is inf (the rule off, the only behaviour before) on every problem that does not declare
+    #: one; a problem that declares one (Antenna) changed its parameter hash with it, so its
+    #: older cells are recomputed anyway
+    added: ClassVar[dict] = {"depart": None}
     bclf: str = option("finite", "BCLF decrease condition: finite-time (Def. FTBCLF, uses eta) "
                        "or asymptotic (Def. BCLF, uses c)", choices=CONDITIONS, cli=True)
     eta: float = option(1.5, "finite-time BCLF coefficient eta > 0 of Def. FTBCLF (larger: more "
@@ -375,6 +380,11 @@ class RefBCLFOptions(BCLFViewOptions):
                                   "the max-decrease input (Section conflict; 0: off)", lo=0.0)
     conflict_tol: float = option(0.02, "relative W_b drop in [0, 1] that counts as progress for "
                                  "the monitor", lo=0.0, hi=1.0)
+    depart: float | None = option(
+        None, "horizon-aware IG (DepartureRule), seconds >= 0 or inf: hold the belief localised "
+        "with the greedy BCLF input until t + (the reference's travel time) + depart reaches the "
+        "horizon (inf: off, Eq. LyapControl as written; default: the problem's departure_slack)",
+        lo=0.0, inf_ok=True)
 
     def controller_kwargs(self) -> dict:
         """Keywords of `BCLFController` (besides ``relocalize``, resolved with the problem):

@@ -119,6 +119,8 @@ def admissibility_trace(env, controller: str = "ours", *, episodes: int = 20, se
         check_output_path(json_path, what="--json")
     problem = make_problem(env)
     options = dict(options or {})
+    if "depart" in registry.spec(controller).options:   # Eq. LyapControl's decisions, no hold
+        options.setdefault("depart", math.inf)
     stack = registry.make(controller, problem, **options)
     ctrl = stack.ig
     if ctrl is None or not hasattr(ctrl, "bclf"):

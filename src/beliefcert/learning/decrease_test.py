@@ -292,6 +292,9 @@ def decrease_test(env, *, beliefs: int = DEFAULT_BELIEFS, mc: int = DEFAULT_MC, 
     torch.set_num_threads(1)
     try:
         opts = dict(collect_options or {})
+        # the beliefs of Eq. LyapControl's decisions: without the horizon-aware hold (its
+        # greedy decisions are not decrease-test decisions) unless the caller asks for it
+        opts.setdefault("depart", math.inf)
         if model is not None:
             opts.setdefault("model", model)
         root = np.random.SeedSequence([int(seed), 0xDEC])

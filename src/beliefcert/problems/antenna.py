@@ -31,6 +31,21 @@ controllers therefore keep following the reference after localisation until the 
 ``eps + 0.3`` = 0.4 m (`beliefcert.control.lyapunov.RelocalizationGate`; ``--opt relocalize=0``
 restores the per-step rule).
 
+Why ``departure_slack = 0.5`` and ``ref_gain = 3`` (issue 10 item 7): at the goal the range
+noise is 1.9 m, so after localising a parked robot's error across the antenna-goal direction
+grows as ``0.04 sqrt(t)`` unobserved and the true state drifts out of the 0.2 m disc before
+t = 10 s (`ours` 0.80-0.86 with a first localisation at about 3 s).  Next to the antenna a
+moving robot keeps both coordinates observed, so the BCLF controllers *hold*
+(`beliefcert.control.lyapunov.DepartureRule`: the greedy BCLF input until ``t + tau + 0.5 s``
+reaches the horizon, tau the reference's noise-free travel time) and then drive to the goal;
+a reference with gain 3 instead of 1 (still saturated at 1 m/s per axis) arrives without the
+long exponential tail of gain 1, which shortens the unobserved time further.  Tuning seeds
+6000-6400 (100 episodes each; docs/bclf.md): `ours` 0.80-0.86 without the rule; gain 3 alone
+0.85; gain 1 with the rule 0.885 (slack 0.5) / 0.91 (1.5); gain 3 with the rule: slack 0
+0.445 (arrives at the horizon), 0.25 0.985, **0.5 0.9825 (400 episodes)**, 1.0 0.9775, 1.5
+0.955; gain 2 / 5 at 0.5: 0.99 / 0.995.  The gain is the reference controller's, so `u_ref`,
+`u_ref+BCBF` and `u_ref+BCLF` use it too (the table cells were recomputed).
+
 Why ``cbf_gamma = 8000`` (the BCBF's ``alpha_3(h) = gamma h``): the reciprocal-CBF row lets
 h fall at most at ``gamma h^3`` (plus the Ito terms), so full speed (1 m/s) is allowed down to
 ``h = (1 / gamma)^(1/3)``.  With the library default gamma = 10 that distance is 0.46 m, wider
@@ -82,8 +97,9 @@ class Antenna(geo.GeometricBarrier):
     delta_a_bar: float = probability(0.01)
     cbf_gamma: float = positive(8000.0)       #: alpha_3(h) = cbf_gamma h of the BCBF (see the module doc)
     ig_hysteresis: float = nonnegative(0.3, inf_ok=True)   #: BCLF relocalisation margin (m; inf: never), module doc
+    departure_slack: float = nonnegative(0.5, inf_ok=True)   #: DepartureRule slack (s; inf: off), module doc
     speed: float = positive(1.0)              #: input bound per axis (m/s)
-    ref_gain: float = nonnegative(1.0)
+    ref_gain: float = nonnegative(3.0)         #: u_ref = 3 (goal - mean), saturated; module doc
     #: (-speed, -speed) -- derived from speed
     u_low: np.ndarray = derived(lambda: arr(-1.0, -1.0), "speed")
     #: (speed, speed) -- derived from speed
