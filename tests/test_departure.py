@@ -17,6 +17,12 @@ from beliefcert.control import registry
 from beliefcert.errors import InvalidParameterError, ProblemDefinitionError
 
 
+class _B:
+    """A belief as the rule sees it: its mean."""
+    def __init__(self, mean):
+        self.mean = np.asarray(mean, dtype=float)
+
+
 def _rule(problem, **opts):
     stack = registry.make("ours", problem, **opts)
     rule = stack.ig.departure
@@ -50,11 +56,11 @@ def test_holding_latches_off_at_the_departure_time():
     m = np.array([0.0, 0.8])                                       # at the antenna
     tau = rule.travel_time(m, 0.0, 10.0)
     t_dep = p.horizon - tau - rule.slack
-    assert rule.holding(m, 0.0) and rule.holding(m, t_dep - 0.25)
-    assert not rule.holding(m, t_dep + 0.05)
-    assert not rule.holding(m, 0.0)                                # never holds again
+    assert rule.holding(_B(m), 0.0) and rule.holding(_B(m), t_dep - 0.25)
+    assert not rule.holding(_B(m), t_dep + 0.05)
+    assert not rule.holding(_B(m), 0.0)                                # never holds again
     rule.reset(p)
-    assert rule.holding(m, 0.0)                                    # a new episode holds
+    assert rule.holding(_B(m), 0.0)                                    # a new episode holds
 
 
 def test_the_reference_is_looked_up_at_call_time():
@@ -63,10 +69,10 @@ def test_the_reference_is_looked_up_at_call_time():
     p = bc.make("antenna", ref_gain=3.0, departure_slack=1.0)
     stack, rule = _rule(p)
     m = np.array([0.0, 0.8])
-    assert rule.holding(m, 0.0)
+    assert rule.holding(_B(m), 0.0)
     stack.reference = lambda problem, mean, t: np.zeros(problem.m)
     rule.reset(p)
-    assert not rule.holding(m, 0.0)
+    assert not rule.holding(_B(m), 0.0)
 
 
 def test_off_by_default_and_inf_is_the_papers_rule():

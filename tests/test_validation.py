@@ -136,9 +136,10 @@ def test_primary_fields_drive_the_derived_ones():
 #: was added: the defaults must come out exactly as before (lightdark: since its fields
 #: ig_hysteresis = 0.5 and then roughening = 0.25 were added, issue 10 item 7; it was
 #: 1760c52529920594, then 692a0816528fdd36, and the shipped table cells were recomputed for
-#: each new hash)
+#: each new hash; antenna: since departure_slack = 0.5 and ref_gain = 3, issue 10 item 7, it
+#: was 07c9f04311192685)
 DEFAULT_HASHES = {
-    "toy1d": "aeaea2245a4b3d22", "lightdark": "4d1d81026ef29d71", "antenna": "07c9f04311192685",
+    "toy1d": "aeaea2245a4b3d22", "lightdark": "4d1d81026ef29d71", "antenna": "5424b699e5ca502c",
     "bumper": "4d79d1490d496c0e", "space": "08802537fdfac239", "space-goal": "028195a24e5b7d2e",
 }
 
@@ -332,7 +333,8 @@ def test_valid_inputs_keep_their_results():
     m = tr.metrics
     assert (m.n_measurements, m.reached, m.avoided) == (10, True, True)
     assert float(tr.R_eps[-1]) == 3.402057469189779 and float(tr.mean[-1][0]) == 0.6919199687027197
-    tr = bc.simulate(bc.make("antenna", horizon=1.0), "ref+bcbf", seed=5, n_particles=300)
+    # (ref_gain 1: the numbers predate Antenna's gain 3, issue 10 item 7)
+    tr = bc.simulate(bc.make("antenna", horizon=1.0, ref_gain=1.0), "ref+bcbf", seed=5, n_particles=300)
     assert tr.metrics.n_measurements == 50 and tr.filter_status == {"optimal": 10, "inactive": 40}
     assert float(tr.R_eps[-1]) == 0.1974840874957444 and float(tr.mean[-1][0]) == 0.7701979631765709
 

@@ -13,6 +13,9 @@ it shows what a horizon-aware information-gathering rule could reach, not a meth
     python tools/antenna_late_localisation.py T_DEP EPISODES SEED
 
 Run only on tuning seeds (6000-6999 for Antenna; docs/bclf.md lists the report seeds).
+Superseded by the shipped `beliefcert.control.lyapunov.DepartureRule` (docs/bclf.md, "Antenna:
+hold, then depart"); kept as the record of the probe, so it runs the stack it was measured
+with: reference gain 1 and `ours` without the departure rule.
 """
 from __future__ import annotations
 
@@ -27,7 +30,7 @@ from beliefcert.evaluate import episode_seeds
 
 
 def late_localisation_stack(problem, t_dep: float, radius: float = 0.1):
-    stack = registry.make("ours", problem)
+    stack = registry.make("ours", problem, depart=float("inf"))
     ig, shipped = stack.ig, stack.ig.act
     antenna = np.array([problem.antenna_x, problem.antenna_y], dtype=float)
 
@@ -48,7 +51,7 @@ def late_localisation_stack(problem, t_dep: float, radius: float = 0.1):
 
 
 def main(t_dep: float, episodes: int, seed: int) -> dict:
-    p = bc.make("antenna")
+    p = bc.make("antenna", ref_gain=1.0, departure_slack=float("inf"))
     stack = late_localisation_stack(p, t_dep)
     m = [bc.simulate(p, stack, seed=int(s)).metrics for s in episode_seeds(seed, episodes)]
     return {"t_dep": t_dep, "episodes": episodes, "seed": seed,

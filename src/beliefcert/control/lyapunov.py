@@ -317,7 +317,7 @@ class DepartureRule:
         self.slack = slack
         self.reference = None       #: ``reference(problem, mean, t) -> u`` (set by the factory)
         self.problem = None
-        self.departed = False
+        self.departed = not self.active     #: no hold: off, or the episode has departed
 
     @property
     def active(self) -> bool:
@@ -349,10 +349,11 @@ class DepartureRule:
             k += per
         return math.inf
 
-    def holding(self, mean: np.ndarray, t: float) -> bool:
+    def holding(self, belief, t: float) -> bool:
         """True while the robot should hold (before the departure time); latches to False."""
         if self.departed:
             return False
+        mean = belief.mean
         budget = float(self.problem.horizon) - t - self.slack
         if budget <= 0 or not math.isfinite(self.travel_time(mean, t, budget)):
             self.departed = True
@@ -395,7 +396,7 @@ class BCLFController:
         ev = self.bclf.evaluate(belief)
         u_ref = np.asarray(u_ref, dtype=float)
         constrained = self.gate.constrained(ev.R_eps)
-        hold = self.departure.holding(belief.mean, t)
+        hold = self.departure.holding(belief, t)
         if not constrained:
             self._W_ref = self._t_ref = None
             if not hold:                                     # constraint inactive: u_ref

@@ -371,7 +371,8 @@ def decrease_test(env, *, beliefs: int = DEFAULT_BELIEFS, mc: int = DEFAULT_MC, 
     config = {"condition": condition, "eta": eta, "c": c, "beliefs": beliefs, "mc": mc,
               "seed": seed, "z": z, "terminal_zero": bool(terminal_zero),
               "subsets": subsets, "episodes": episodes or max(2, math.ceil(beliefs / 10)),
-              "model": model, "collect_options": {k: v for k, v in opts.items()},
+              "model": model, "collect_options": {k: ("inf" if isinstance(v, float) and math.isinf(v) else v)
+                                  for k, v in opts.items()},     # strict JSON: inf as text
               "n_particles": N}
     res = DecreaseTestResult(env=problem.name, config=config, views=views, beliefs=samples,
                              wall_time=time.perf_counter() - t0)
