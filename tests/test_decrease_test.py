@@ -50,7 +50,8 @@ def test_subset_view_averages_the_network_over_disjoint_training_size_subsets():
         qs = np.stack([f.net(torch.from_numpy(f.normalise(b.X[row]))).numpy() for row in idx]).astype(float)
     assert np.allclose(ev.Q, qs.mean(axis=0), atol=1e-6)
     # W_b is the mean over the views of -max_u Q (the value the DQN target bootstraps from)
-    assert ev.W == pytest.approx(float((-qs.max(axis=1)).mean()), abs=1e-6)
+    # (float32 network: sums of 128 x 16 terms differ by a few ulp between code paths)
+    assert ev.W == pytest.approx(float((-qs.max(axis=1)).mean()), rel=1e-6, abs=1e-6)
     assert ev.W <= -ev.Q.max() + 1e-9                           # Jensen: mean of max >= max of mean
     assert np.allclose(ev.expected_next, (ev.r - ev.Q) / f.gamma)
 

@@ -139,3 +139,26 @@ def test_hold_input_is_the_greedy_bclf_input():
     stack_off = registry.make("ours", p, depart=float("inf"))
     stack_off.ig.reset(p, np.random.default_rng(5))
     assert not np.allclose(stack_off.ig.act(b, np.array([1.0, -1.0]), 0.0).u, d.u)
+
+
+def test_episode_plot_shades_the_hold():
+    """The episode figure marks the hold (so the departure time reads off the plot): one span
+    per contiguous run of ``hold`` decisions, none for an episode without the rule."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from beliefcert.plots import _shade_hold
+
+    fig, ax = plt.subplots()
+    t = np.arange(8) * 0.2
+    _shade_hold(ax, t, ["ref", "hold", "hold", "ig", "hold", "ref", "ref", "ref"])
+    spans = ax.patches
+    assert len(spans) == 2
+    assert ax.get_legend_handles_labels()[1] == ["hold (departure rule)"]   # one legend entry
+    x0, x1 = spans[0].get_x(), spans[0].get_x() + spans[0].get_width()
+    assert (x0, x1) == pytest.approx((0.2, 0.6))
+    fig2, ax2 = plt.subplots()
+    _shade_hold(ax2, t, ["ref"] * 8)
+    assert not ax2.patches
+    plt.close(fig)
+    plt.close(fig2)

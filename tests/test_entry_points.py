@@ -134,8 +134,10 @@ def test_evaluate_a_shipped_problem_object_equals_its_name():
 
 
 def test_a_registered_name_keeps_mains_per_episode_results():
-    """Pinned from main (before this change): antenna, ref+bcbf, seed 7, horizon 5."""
-    res = bc.evaluate("antenna", "ref+bcbf", episodes=3, seed=7, env_overrides={"horizon": 5.0})
+    """Pinned from main (before this change): antenna, ref+bcbf, seed 7, horizon 5 (and the
+    reference gain 1 of that time; Antenna declares 3 since issue 10 item 7)."""
+    res = bc.evaluate("antenna", "ref+bcbf", episodes=3, seed=7,
+                      env_overrides={"horizon": 5.0, "ref_gain": 1.0})
     got = [(e.seed, e.reached, e.avoided, round(e.path_length, 9)) for e in res.per_episode]
     assert got == [(1201125462, False, True, 2.495523242), (3618983171, False, True, 1.903572695),
                    (3831650445, True, True, 3.721000405)]
@@ -148,10 +150,12 @@ def test_stream_headers_for_names_are_unchanged_and_objects_record_their_class()
 
     opts = registry.resolve_options("ref+bcbf")
     named = stream_config("antenna", "ref+bcbf", opts, {"horizon": 5.0}, 7, 3, None)
-    assert named["fingerprint"] == {"version": bc.__version__, "problem": "ade9f384183d89ea"}
-    assert named["env"] == "antenna"            # main's header, bit for bit (pinned hash)
+    assert named["fingerprint"] == {"version": bc.__version__, "problem": "c54e7efb27095162"}
+    # main's header, bit for bit (pinned hash; ade9f384183d89ea before Antenna's
+    # departure_slack and ref_gain = 3, issue 10 item 7)
+    assert named["env"] == "antenna"
     obj = stream_config(bc.make("antenna", horizon=5.0), "ref+bcbf", opts, {}, 7, 3, None)
-    assert obj["fingerprint"]["problem"] == "ade9f384183d89ea"
+    assert obj["fingerprint"]["problem"] == "c54e7efb27095162"
     assert obj["fingerprint"]["class"] == "beliefcert.problems.antenna:Antenna"
     rail = stream_config(Rail(), "ref", {}, {}, 0, 3, None)
     assert rail["env"] == "rail" and rail["fingerprint"]["class"].endswith(":Rail")
@@ -206,7 +210,7 @@ def test_experiment_cells_accept_a_problem_object(tmp_path):
     from beliefcert.experiments.runner import cell_key, fingerprint
 
     named = Cell("antenna", "ref+bcbf", "R", env_overrides={"horizon": 5.0})
-    assert fingerprint(named) == {"version": bc.__version__, "problem": "ade9f384183d89ea"}
+    assert fingerprint(named) == {"version": bc.__version__, "problem": "c54e7efb27095162"}
     cell = Cell(Rail(), "ref", "R")
     key = cell_key(cell, 3, 0)
     assert key["fingerprint"]["class"].endswith(":Rail")

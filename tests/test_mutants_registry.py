@@ -11,7 +11,7 @@ def test_unknown_option_lists_the_valid_ones_or_none():
         registry.resolve_options("ref", eta=1.0)
     with pytest.raises(InvalidParameterError,
                        match=r"^controller 'ref\+bclf' has no option 'zz'; valid: act_particles, bclf, c, "
-                             r"conflict_time, conflict_tol, eta, model, relocalize, subsets$"):
+                             r"conflict_time, conflict_tol, depart, eta, model, relocalize, subsets$"):
         registry.resolve_options("ref+bclf", zz=1)
 
 

@@ -162,6 +162,7 @@ def test_figures_draw_the_declared_decorations(tmp_path):
     ("map_decorations", lambda self: ("antenna",), "map_decorations"),
     ("cbf_gamma", -1.0, "cbf_gamma"),
     ("ig_hysteresis", float("nan"), "ig_hysteresis"),
+    ("departure_slack", -0.5, "departure_slack"),
     ("roughening", -0.1, "roughening"),
     ("roughening", float("inf"), "roughening"),
     ("bclf_model", "../../etc/passwd", "bclf_model"),

@@ -74,6 +74,19 @@ def _rect(x, y, w, h):
     return Rectangle((x, y), w, h, color="0.3")
 
 
+def _shade_hold(ax, t, modes) -> None:
+    """Shade the decisions of the departure rule's hold (mode ``hold``) on a time axis, so the
+    departure reads off the plot (`beliefcert.control.lyapunov.DepartureRule`)."""
+    t = np.asarray(t, dtype=float)
+    hold = np.array([m == "hold" for m in modes], dtype=bool)
+    if len(t) < 2 or not hold.any():
+        return
+    edges = np.flatnonzero(np.diff(np.r_[0, hold.astype(int), 0]))
+    for k, (i, j) in enumerate(zip(edges[::2], edges[1::2])):
+        ax.axvspan(t[i], t[min(j, len(t) - 1)], color="#f2c14e", alpha=0.25, lw=0,
+                   label="hold (departure rule)" if k == 0 else None)
+
+
 def plot_episode(traj, path: str) -> None:
     """Static figure of one episode: state/belief and R_eps over time (Fig. UQ style in 1-D).
 
@@ -116,6 +129,7 @@ def plot_episode(traj, path: str) -> None:
         a2.plot(traj.t, traj.R_eps, color="#dc214d", label=f"R_eps(b), eps={p.eps:g}")
         if np.isfinite(traj.W).any():
             a2.plot(traj.t, traj.W, color="#0064de", label="W_b(b)")
+        _shade_hold(a2, traj.t, traj.mode)
         a2.axhline(0, color="k", lw=0.5)
         a2.set_xlabel("t [s]")
         a2.legend(loc="best", fontsize=8)
