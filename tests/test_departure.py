@@ -14,7 +14,7 @@ import beliefcert as bc
 from beliefcert import spec
 from beliefcert.control import lyapunov as ly
 from beliefcert.control import registry
-from beliefcert.errors import InvalidParameterError, ProblemDefinitionError
+from beliefcert.errors import InvalidParameterError
 
 
 class _B:
@@ -88,9 +88,10 @@ def test_off_by_default_and_inf_is_the_papers_rule():
 @pytest.mark.parametrize("bad", [-1.0, float("nan")])
 def test_invalid_slack_is_refused(bad):
     p = bc.make("antenna")
-    with pytest.raises(InvalidParameterError):
+    # the message names the whole range, inf included (the option and the field admit it)
+    with pytest.raises(InvalidParameterError, match=r">= 0 or inf"):
         registry.make("ours", p, depart=bad)
-    with pytest.raises((InvalidParameterError, ProblemDefinitionError)):
+    with pytest.raises(InvalidParameterError, match=r"departure_slack must be .* or inf"):
         bc.make("antenna", departure_slack=bad)
     with pytest.raises(InvalidParameterError, match="depart"):
         ly.DepartureRule(bad)

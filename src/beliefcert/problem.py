@@ -485,8 +485,13 @@ def clean_value(problem, key: str, spec: Param, value):
                 f = None
             if f is not None and ((spec.nan_ok and math.isnan(f)) or (spec.inf_ok and f == math.inf)):
                 return f
-        v = validate.real(label, value, lo=spec.lo, hi=spec.hi, lo_open=spec.lo_open,
-                          hi_open=spec.hi_open)
+        try:
+            v = validate.real(label, value, lo=spec.lo, hi=spec.hi, lo_open=spec.lo_open,
+                              hi_open=spec.hi_open)
+        except InvalidParameterError:
+            if not (spec.inf_ok or spec.nan_ok):
+                raise
+            raise InvalidParameterError(f"{label} must be {spec.describe()}, got {value!r}") from None
         if abs(v) > MAX_MAGNITUDE:
             raise InvalidParameterError(
                 f"{label} must be {spec.describe()} with |{key}| <= {MAX_MAGNITUDE:g}, got {value!r}")

@@ -137,8 +137,13 @@ class Option:
                         return math.inf
                 except (TypeError, ValueError):
                     pass
-            value = validate.real(label, value, lo=self.lo, hi=self.hi, lo_open=self.lo_open,
-                                  hi_open=self.hi_open)
+            try:
+                value = validate.real(label, value, lo=self.lo, hi=self.hi, lo_open=self.lo_open,
+                                      hi_open=self.hi_open)
+            except InvalidParameterError:
+                if not self.inf_ok:
+                    raise
+                raise InvalidParameterError(f"{label} must be {self.describe()}, got {value!r}") from None
         elif self.type is int:
             value = validate.integer(label, value, lo=self.lo, hi=self.hi)
         elif self.type is str:
