@@ -328,7 +328,11 @@ class DepartureRule:
 
     def travel_time(self, mean: np.ndarray, t: float, budget: float) -> float:
         """Seconds the reference needs from ``mean`` at time ``t`` until ``goal_margin >= eps``
-        on the noise-free dynamics; ``inf`` when that takes more than ``budget`` seconds."""
+        on the noise-free dynamics; ``inf`` when that takes more than ``budget`` seconds.
+
+        Cost: one Euler step of one state per fine step of the travel, in numpy (about 15 us
+        on the shipped problems: 1.8 s of Antenna travel 0.7 ms, 17 s of space-platform travel
+        13 ms), once per IG decision while the rule holds."""
         from ..problem import clip_input, input_effect, rate_steps
 
         p = self.problem
