@@ -166,35 +166,32 @@ def cbf_gamma(problem, given=None):
     return float(gamma)
 
 
-def relocalization_margin(problem, given=None) -> float:
-    """The BCLF relocalisation margin of `RelocalizationGate`: ``given`` when not None, else
-    the problem's ``ig_hysteresis`` (>= 0; inf: never relocalise), else 0."""
-    v = getattr(problem, "ig_hysteresis", 0.0) if given is None else given
+def _nonnegative_or_inf(problem, field: str, default: float, given, rule: str) -> float:
+    """``given`` when not None, else the problem's ``field`` (else ``default``), as a float
+    >= 0 (inf allowed); otherwise `ProblemDefinitionError` with ``rule`` in the message."""
+    v = getattr(problem, field, default) if given is None else given
     try:
         f = float(v)
     except (TypeError, ValueError):
         f = math.nan
     if isinstance(v, bool) or not (f >= 0.0):
-        raise ProblemDefinitionError(
-            f"{_label(problem)}: ig_hysteresis must be a number >= 0 (inf: never relocalise), "
-            f"got {v!r}")
+        raise ProblemDefinitionError(f"{_label(problem)}: {field} must be {rule}, got {v!r}")
     return f
+
+
+def relocalization_margin(problem, given=None) -> float:
+    """The BCLF relocalisation margin of `RelocalizationGate`: ``given`` when not None, else
+    the problem's ``ig_hysteresis`` (>= 0; inf: never relocalise), else 0."""
+    return _nonnegative_or_inf(problem, "ig_hysteresis", 0.0, given,
+                               "a number >= 0 (inf: never relocalise)")
 
 
 def departure_slack(problem, given=None) -> float:
     """The slack (seconds) of the horizon-aware `DepartureRule` of the BCLF controllers:
     ``given`` when not None, else the problem's ``departure_slack``, else inf (off: Eq.
     LyapControl as written)."""
-    v = getattr(problem, "departure_slack", math.inf) if given is None else given
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        f = math.nan
-    if isinstance(v, bool) or not (f >= 0.0):
-        raise ProblemDefinitionError(
-            f"{_label(problem)}: departure_slack must be a number of seconds >= 0 (inf: off), "
-            f"got {v!r}")
-    return f
+    return _nonnegative_or_inf(problem, "departure_slack", math.inf, given,
+                               "a number of seconds >= 0 (inf: off)")
 
 
 def roughening(problem) -> float:
