@@ -12,7 +12,7 @@ import beliefcert as bc
 from beliefcert.errors import InvalidParameterError
 from beliefcert.learning.belief_env import BeliefEnv
 from beliefcert.evaluate import episode_seeds
-from beliefcert.learning.vec_env import BatchedBeliefEnv, sub_env_seeds
+from beliefcert.learning.vec_env import BatchedBeliefEnv, _compiled_dims, sub_env_seeds
 
 
 def _a(*v):
@@ -293,3 +293,92 @@ def test_the_vec_guide_asks_about_each_sub_environment_in_turn():
     space.sample()
     space.load_state_dict(state)
     assert space._next == 0
+
+
+@dataclass(frozen=True, eq=False)
+class Skid32(Skid):
+    """Skid whose log-likelihood is float32: ``ll - ll.max()`` is then float32 arithmetic,
+    which the batched update must keep (it takes numpy's path for such a likelihood)."""
+
+    name: str = "skid32-test"
+
+    def log_likelihood(self, z, X):
+        return super().log_likelihood(z, X).astype(np.float32)
+
+
+def test_same_transitions_with_a_float32_likelihood():
+    terms, truncs, recov = _compare(Skid32(), 3, 5, 120, obs_particles=40)
+    assert terms + truncs > 0 and recov > 0
+
+
+@dataclass(frozen=True, eq=False)
+class NaNLik(Skid):
+    name: str = "nanlik-test"
+
+    def log_likelihood(self, z, X):
+        ll = super().log_likelihood(z, X)
+        ll[3] = np.nan
+        return ll
+
+
+def test_a_nan_likelihood_is_refused():
+    from beliefcert.errors import NonFiniteError
+
+    vec = BatchedBeliefEnv(NaNLik(), 2, obs_particles=40)
+    vec.seed(0)
+    vec.reset()
+    with pytest.raises(NonFiniteError, match="log_likelihood returned NaN"):
+        vec.step(np.zeros(2, dtype=int))
+
+
+@pytest.mark.parametrize("N,n,dims", [(1000, 2, (0, 1)), (37, 3, (0, 2)), (257, 4, (1, 2, 3)),
+                                      (9000, 3, (2, 0)), (20_000, 2, (-1, 0))])
+def test_batched_radii_are_the_per_belief_radii_bit_for_bit(N, n, dims):
+    """`_uncertainties` (one pass over all beliefs) against `conformal.localization_radius`
+    belief by belief, on beliefs with spread, duplicated particles and offsets large enough
+    that a different summation of the mean changes its last bits; above numpy's buffer size
+    (8192) too.  With a non-finite particle it answers belief by belief (inf or the error)."""
+    from beliefcert.conformal import localization_radius
+    from beliefcert.errors import NonFiniteError
+
+    rng = np.random.default_rng(N + n)
+    B = 5
+    p = bc.make("antenna")
+    vec = BatchedBeliefEnv(p, B, n_particles=1000)
+    # a stand-in state of the asked size (the radius reads only X, loc_dims, delta_l, eps)
+    vec.n_particles, vec.n = N, n
+    vec._dims = _compiled_dims(dims, n)
+    vec.S = np.empty((B + B * N, n))
+    vec.X[:] = 1e3 + rng.normal(size=(B, N, n)) * np.array([1e-3, 1.0, 5.0, 0.1])[:n]
+    vec.X[2, : N // 2] = vec.X[2, 0]                  # many copies, as after resampling
+
+    class _P:
+        delta_l, eps, loc_dims = p.delta_l, p.eps, dims
+    vec.problem = _P()
+    want = np.array([localization_radius(vec.X[i], p.delta_l, dims, strict=False) - p.eps
+                     for i in range(B)])
+    got = vec._uncertainties()
+    assert got.dtype == np.float64 and got.tobytes() == want.tobytes()
+    vec.X[1, 7, 0] = np.nan
+    with pytest.raises(NonFiniteError):
+        vec._uncertainties()
+
+
+def test_infos_share_no_memory_with_the_environment():
+    """SB3 keeps infos (terminal observations) beyond the step: an info must not alias the
+    environment's buffers or the returned observations."""
+    vec = BatchedBeliefEnv(Skid(), 4, obs_particles=40)
+    vec.seed(3)
+    vec.reset()
+    rng = np.random.default_rng(0)
+    seen = 0
+    for _ in range(40):
+        obs, _, dones, infos = vec.step(rng.integers(0, 6, 4))
+        for i in np.flatnonzero(dones):
+            t = infos[i]["terminal_observation"]
+            assert t.dtype == np.float32 and t.shape == obs.shape[1:]
+            assert not np.shares_memory(t, obs) and not np.shares_memory(t, vec.buf_obs)
+            assert not any(np.shares_memory(t, infos[j]["terminal_observation"])
+                           for j in np.flatnonzero(dones) if j != i)
+            seen += 1
+    assert seen > 0

@@ -44,7 +44,6 @@ and ``infos[i]["TimeLimit.truncated"]`` says whether it was cut by the time limi
 from __future__ import annotations
 
 import math
-from copy import deepcopy
 
 import numba
 import numpy as np
@@ -52,8 +51,9 @@ from gymnasium.utils import seeding
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from ..belief import measurement_dim
-from ..conformal import localization_radius
+from ..conformal import conformal_rank, localization_radius
 from ..errors import InvalidParameterError, NonFiniteError, require_finite
+from ..particle_stats import _scores
 from ..problem import fast_path
 from ..resampling import _systematic_kernel, roughen
 from ..spec import roughening
@@ -79,6 +79,67 @@ def _resample_batch(X, W, u0, active, out):
             j = idx[i]
             for d in range(n):
                 out[b, i, d] = X[b, j, d]
+
+
+@numba.njit(cache=True, nogil=True)
+def _shift_by_max(LL, rows, nan_row, lmax):
+    """For each belief ``b`` in ``rows``: ``lmax[b] = max(LL[b])`` and ``LL[b] -= lmax[b]``
+    (as ``ll - ll.max()``: a maximum and one subtraction per entry, so the same numbers), unless
+    the row holds a NaN (then ``nan_row[b]`` and the row is left); a row whose maximum is -inf
+    is left as it is (the update is skipped).  One pass instead of ``isnan(ll).any()``,
+    ``ll.max()`` and ``ll - lmax`` per belief (three numpy calls of a few us each)."""
+    N = LL.shape[1]
+    for k in range(rows.shape[0]):
+        b = rows[k]
+        m = -np.inf
+        bad = False
+        for i in range(N):
+            v = LL[b, i]
+            if v != v:
+                bad = True
+                break
+            if v > m:
+                m = v
+        nan_row[b] = bad
+        lmax[b] = m
+        if bad or m == -np.inf:
+            continue
+        for i in range(N):
+            LL[b, i] = LL[b, i] - m
+
+
+@numba.njit(cache=True, nogil=True)
+def _batch_scores(X, dims, mean, out):
+    """`particle_stats._scores` (the localisation scores of Lemma 1's radius) of every belief
+    ``b`` of X (B, N, n) about its mean ``mean[b]``, into out[b]: the same arithmetic."""
+    for b in range(X.shape[0]):
+        _scores(X[b], dims, mean[b], out[b])
+
+
+@numba.njit(cache=True, nogil=True)
+def _gather_normalise(X, idx, scale, shift, out):
+    """out[b, j] = float32(X[b, idx[b, j]]) * scale + shift in float32: `Normaliser` applied
+    to each belief's observation subset (`network._affine_f32`'s arithmetic)."""
+    B, k = idx.shape
+    n = X.shape[2]
+    for b in range(B):
+        for j in range(k):
+            i = idx[b, j]
+            for d in range(n):
+                out[b, j, d] = np.float32(X[b, i, d]) * scale[d] + shift[d]
+
+
+def _compiled_dims(dims, n: int) -> np.ndarray | None:
+    """``loc_dims`` as the int64 column indices `particle_stats.localization_scores` uses,
+    or None where that function takes numpy's path for every belief (no ``loc_dims``, fewer
+    than 2 state coordinates, not 2 or 3 integer indices in range)."""
+    if dims is None or n < 2:
+        return None
+    idx = np.asarray(dims).ravel()
+    if idx.dtype.kind not in "iu" or not 2 <= idx.shape[0] <= 3 or idx.min() < -n \
+            or idx.max() >= n:
+        return None
+    return np.ascontiguousarray(idx.astype(np.int64) % n)
 
 
 def sub_env_seeds(seed: int, n_envs: int) -> list[int]:
@@ -152,6 +213,7 @@ class BatchedBeliefEnv(VecEnv):
             [np.asarray(G @ u, dtype=float) for u in self.actions])     # g u per action
         self.buf_obs = np.zeros((B, *self.observation_space.shape), dtype=np.float32)
         self.reset_infos = [{} for _ in range(B)]
+        self._dims = _compiled_dims(problem.loc_dims, n)     # None: R_eps belief by belief
 
     # ------------------------------------------------------------------ views
     @property
@@ -203,31 +265,35 @@ class BatchedBeliefEnv(VecEnv):
         acts = self._actions
         if acts.min() < 0 or acts.max() >= len(self.actions):
             raise InvalidParameterError(f"actions must lie in [0, {len(self.actions)}), got {acts}")
-        rewards = np.array([bclf_reward(r) for r in self.R], dtype=np.float32)
+        # bclf_reward of every belief: -1 - R_eps in float64, then float32 (as DummyVecEnv)
+        rewards = (-1.0 - self.R).astype(np.float32)
         N = self.n_particles
-        row_act = np.concatenate([acts, np.repeat(acts, N)])     # the input of every row
-        # g u of every row (a constant G: the same vector G u per episode as `input_effect`)
-        effect = None if self._effects is None else self._effects[row_act]
+        effect = None
+        if self._effects is not None:     # g u of every row: the episode's vector G u
+            e = self._effects[acts]
+            effect = np.concatenate([e, np.repeat(e, N, axis=0)])
         for _ in range(self.k_step):
-            self._fine_step(acts, row_act, effect)
+            self._fine_step(acts, effect)
         self.k += 1
-        for i in range(B):
-            self.R[i] = self._uncertainty(i)
+        self.R[:] = self._uncertainties()
         terminated = self.R <= 0.0
         truncated = ~terminated & (self.k >= self.max_steps)
         dones = terminated | truncated
+        obs = self._observe_all()
         infos = []
         for i in range(B):
-            obs = self._observe(i)
+            # plain floats and bools, and a terminal observation of its own: nothing in an
+            # info is shared with the environment (the copy SB3's DummyVecEnv makes)
             info = {"R_eps": float(self.R[i]), "localized": bool(self.R[i] <= 0.0),
                     "TimeLimit.truncated": bool(truncated[i])}
             if dones[i]:
-                info["terminal_observation"] = obs
-                self._reset_one(i)
-            else:
-                self.buf_obs[i] = obs
+                info["terminal_observation"] = obs[i].copy()
             infos.append(info)
-        return self.buf_obs.copy(), rewards, dones.copy(), deepcopy(infos)
+        live = ~dones
+        self.buf_obs[live] = obs[live]
+        for i in np.flatnonzero(dones):
+            self._reset_one(int(i))
+        return self.buf_obs.copy(), rewards, dones.copy(), infos
 
     def close(self) -> None:
         pass
@@ -279,13 +345,55 @@ class BatchedBeliefEnv(VecEnv):
         p = self.problem
         return localization_radius(self.X[i], p.delta_l, p.loc_dims, strict=False) - p.eps
 
+    def _uncertainties(self) -> np.ndarray:
+        """R_eps of every belief, (B,): ``_uncertainty(i)`` for each i, in one pass where
+        `conformal.localization_radius` takes its compiled path for every belief (a float64
+        belief, 2 or 3 integer ``loc_dims``, all particles finite; else belief by belief).
+
+        The same numbers: each belief's mean is numpy's own pairwise sum of each strided
+        column (a reduction along the particle axis of the stacked (B, N) column view runs
+        the same inner loop over the same N entries as the one-belief column), its scores
+        are `particle_stats._scores`, and the conformal quantile is an order statistic, which
+        any selection returns exactly (``np.partition`` along the particle axis)."""
+        p, B, N = self.problem, self.num_envs, self.n_particles
+        X = self.X
+        dims = self._dims
+        if dims is None or not np.isfinite(X).all():
+            return np.array([self._uncertainty(i) for i in range(B)])
+        r = conformal_rank(N, p.delta_l)
+        if r > N:
+            return np.full(B, math.inf - p.eps)
+        mean = np.empty((B, dims.shape[0]))
+        for j, c in enumerate(dims.tolist()):
+            np.add.reduce(X[:, :, c], axis=1, out=mean[:, j])
+        mean /= N
+        scores = np.empty((B, N))
+        _batch_scores(X, dims, mean, scores)
+        return np.partition(scores, r - 1, axis=1)[:, r - 1] - p.eps
+
     def _observe(self, i: int) -> np.ndarray:
         X = self.X[i]
         if self.obs_particles < X.shape[0]:
             X = X[self.rngs[i].choice(X.shape[0], self.obs_particles, replace=False)]
         return self.normalise(X)
 
-    def _fine_step(self, acts: np.ndarray, row_act: np.ndarray, effect) -> None:
+    def _observe_all(self) -> np.ndarray:
+        """The observations of all B beliefs, (B, obs_particles, n) float32: ``_observe(i)``
+        for each i (each subset drawn from its own generator), gathered and normalised in one
+        compiled pass (`_gather_normalise`: `Normaliser`'s float32 arithmetic)."""
+        B, N, k = self.num_envs, self.n_particles, self.obs_particles
+        nm = self.normalise
+        if k >= N:
+            idx = np.broadcast_to(np.arange(N), (B, N))
+        else:
+            idx = np.empty((B, k), dtype=np.int64)
+            for i, rng in enumerate(self.rngs):
+                idx[i] = rng.choice(N, k, replace=False)
+        out = np.empty((B, k, self.n), dtype=np.float32)
+        _gather_normalise(self.X, np.ascontiguousarray(idx), nm.scale, nm.shift, out)
+        return out
+
+    def _fine_step(self, acts: np.ndarray, effect) -> None:
         """One fine step of every episode: the noise of each from its own generator (true
         state first, then its particles, as `ClosedLoop.step`), one stacked Euler-Maruyama
         step, then the measurement updates that fall due."""
@@ -300,6 +408,7 @@ class BatchedBeliefEnv(VecEnv):
         else:
             S = self.S
             if effect is None:                   # g(x) u, state-dependent: per input group
+                row_act = np.concatenate([acts, np.repeat(acts, N)])
                 Gm = p.input_matrix(S)
                 effect = np.empty_like(S)
                 for a in np.unique(acts):
@@ -310,7 +419,8 @@ class BatchedBeliefEnv(VecEnv):
             # its order (in place: the same roundings), on all rows at once
             step = p.drift(S) + effect
             step *= dt
-            Xn = S + step
+            same = step.shape == S.shape and step.dtype == S.dtype
+            Xn = np.add(S, step, out=step) if same else S + step
             Xn += noise
             self.S = np.ascontiguousarray(p.constrain(Xn), dtype=float)
         self.fine += 1
@@ -320,13 +430,15 @@ class BatchedBeliefEnv(VecEnv):
 
     def _noise(self, Z: np.ndarray, dt: float) -> np.ndarray:
         """``Z (sqrt(dt) sigma)^T`` as `problem.generic_step` computes it: the true state's row
-        alone (a (1, q) product, as for ``x[None]``), each belief's N rows as one product."""
-        B, N = self.num_envs, self.n_particles
+        alone (a (1, q) product, as for ``x[None]``), each belief's N rows as one product.
+        Two stacked matmuls (B (1, q) and B (N, q) matrices): numpy's matmul loops over the
+        stack and multiplies each matrix as the 2-D product of that matrix alone (the same
+        BLAS call on the same operands), so these are the per-episode products."""
+        B, N, n, q = self.num_envs, self.n_particles, self.n, self.q
         M = self.problem.sigma.T * math.sqrt(dt)
-        out = np.empty((Z.shape[0], self.n))
-        for i in range(B):
-            out[i:i + 1] = Z[i:i + 1] @ M
-            out[B + i * N:B + (i + 1) * N] = Z[B + i * N:B + (i + 1) * N] @ M
+        out = np.empty((Z.shape[0], n))
+        np.matmul(Z[:B].reshape(B, 1, q), M, out=out[:B].reshape(B, 1, n))
+        np.matmul(Z[B:].reshape(B, N, q), M, out=out[B:].reshape(B, N, n))
         return out
 
     def _fused_groups(self, acts: np.ndarray, dt: float) -> np.ndarray:
@@ -346,34 +458,55 @@ class BatchedBeliefEnv(VecEnv):
     def _measure(self, due: np.ndarray) -> None:
         """Measurement updates of the episodes in ``due``: each measures its true state and
         weighs its particles (its own generator, as `ParticleBelief.update`), then one
-        compiled systematic resampling of all of them."""
+        compiled pass takes each log-likelihood's maximum and subtracts it (`_shift_by_max`),
+        the resampling offsets are drawn, and one compiled systematic resampling of all of
+        them follows.  Each generator is drawn in `ParticleBelief.update`'s order (the
+        measurement, then the offset, then the roughening); the generators are independent,
+        so drawing all measurements before the offsets changes no number."""
         p, B, N = self.problem, self.num_envs, self.n_particles
         X = self.X
         LL = np.full((B, N), -math.inf)
-        active = np.zeros(B, dtype=np.bool_)
-        u0 = np.zeros(B)
         x = self.x
-        for i in np.flatnonzero(due):
+        rows = np.flatnonzero(due)
+        slow = []                            # log-likelihoods not float64 (N,): numpy's path
+        for i in rows:
             rng = self.rngs[i]
             z = np.asarray(p.measure(x[i][None], rng)[0], dtype=float).ravel()
             if z.shape[0] != self.dz:
                 raise InvalidParameterError(
                     f"measurement z must hold {self.dz} number(s) ({p.name} measures dz = "
                     f"{self.dz}), got {z.shape[0]}")
-            require_finite("measurement z", z)
+            if not all(math.isfinite(v) for v in z.tolist()):    # (float64: np.isfinite)
+                require_finite("measurement z", z)
             ll = p.log_likelihood(z, X[i])
+            if type(ll) is np.ndarray and ll.dtype == np.float64 and ll.shape == (N,):
+                LL[i] = ll
+            else:
+                slow.append((i, ll))
+        nan_row = np.zeros(B, dtype=np.bool_)
+        lmax = np.full(B, -math.inf)
+        fast = rows if not slow else np.setdiff1d(rows, [i for i, _ in slow])
+        _shift_by_max(LL, fast.astype(np.int64), nan_row, lmax)
+        for i, ll in slow:                   # `ParticleBelief.update`'s numpy expressions
             if np.isnan(ll).any():
-                raise NonFiniteError(f"{p.name}.log_likelihood returned NaN")
+                nan_row[i] = True
+                continue
+            lmax[i] = float(ll.max())
+            if lmax[i] != -math.inf:
+                LL[i] = ll - lmax[i]
+        if nan_row.any():
+            raise NonFiniteError(f"{p.name}.log_likelihood returned NaN")
+        active = np.zeros(B, dtype=np.bool_)
+        u0 = np.zeros(B)
+        for i in rows:
             self.n_updates[i] += 1
-            lmax = float(ll.max())
-            if lmax == -math.inf:            # an impossible measurement: skipped (belief.py)
+            if lmax[i] == -math.inf:         # an impossible measurement: skipped (belief.py)
                 self.n_recoveries[i] += 1
                 continue
-            LL[i] = ll - lmax
             active[i] = True
-            u0[i] = rng.random()
+            u0[i] = self.rngs[i].random()
         if active.any():
-            W = np.exp(LL)
+            W = np.exp(LL, out=LL)
             out = self.S.copy()              # the new state (inactive beliefs: unchanged)
             _resample_batch(X, W, u0, active, out[B:].reshape(B, N, self.n))
             self.S = out
