@@ -12,7 +12,7 @@ import beliefcert as bc
 from beliefcert.errors import InvalidParameterError
 from beliefcert.learning.belief_env import BeliefEnv
 from beliefcert.evaluate import episode_seeds
-from beliefcert.learning.vec_env import BatchedBeliefEnv, _compiled_dims, sub_env_seeds
+from beliefcert.learning.vec_env import BatchedBeliefEnv, sub_env_seeds
 
 
 def _a(*v):
@@ -340,6 +340,7 @@ def test_batched_radii_are_the_per_belief_radii_bit_for_bit(N, n, dims):
     (8192) too.  With a non-finite particle it answers belief by belief (inf or the error)."""
     from beliefcert.conformal import localization_radius
     from beliefcert.errors import NonFiniteError
+    from beliefcert.learning.vec_env import _compiled_dims
 
     rng = np.random.default_rng(N + n)
     B = 5
@@ -382,3 +383,50 @@ def test_infos_share_no_memory_with_the_environment():
                            for j in np.flatnonzero(dones) if j != i)
             seen += 1
     assert seen > 0
+
+
+@pytest.mark.parametrize("problem", [Skid(), Skid32()], ids=["float64", "float32"])
+def test_resampling_weights_are_the_belief_filters(problem, monkeypatch):
+    """The weights handed to the resampling kernel are, row by row, ``exp(ll - ll.max())``
+    for the likelihoods the problem returned in that step: the shift with a Python-float
+    maximum (float32 arithmetic for a float32 likelihood, as `ParticleBelief.update`), the
+    exponential in float64 (the batched weights are one float64 array; `ParticleBelief`
+    exponentiates a float32 likelihood in float32, which no shipped problem returns)."""
+    from beliefcert.learning import vec_env as V
+
+    calls, seen = [], []
+    lik = type(problem).log_likelihood
+
+    def recording_lik(self, z, X):
+        ll = lik(self, z, X)
+        calls.append(ll.copy())
+        return ll
+
+    def recording_resample(X, W, u0, active, out):
+        seen.append((W.copy(), active.copy()))
+        return resample(X, W, u0, active, out)
+
+    resample = V._resample_batch
+    monkeypatch.setattr(type(problem), "log_likelihood", recording_lik)
+    monkeypatch.setattr(V, "_resample_batch", recording_resample)
+    vec = BatchedBeliefEnv(problem, 3, obs_particles=40)
+    vec.seed(2)
+    vec.reset()
+    rng = np.random.default_rng(1)
+    checked = 0
+    for _ in range(30):
+        calls.clear()
+        seen.clear()
+        vec.step(rng.integers(0, 6, 3))
+        # per fine step: the measuring envs in order, then one resampling call
+        k = 0
+        for W, active in seen:
+            for b in np.flatnonzero(active):
+                while not np.isfinite(calls[k]).any():
+                    k += 1                      # an impossible measurement: no weights
+                ll = calls[k]
+                want = np.exp((ll - float(ll.max())).astype(np.float64))
+                assert W[b].tobytes() == want.tobytes()
+                k += 1
+                checked += 1
+    assert checked > 50

@@ -9,13 +9,17 @@
   input: once per distinct input among the B beliefs);
 * at a measurement instant every measuring episode draws its own measurement of its own true
   state and its likelihood over its own particles (``measure`` and ``log_likelihood`` take one
-  measurement each, so these are B calls; they are O(N) numpy), then the weights of all
+  measurement each, so these are B calls; they are O(N) numpy), then one compiled pass
+  checks and shifts all log-likelihoods by their maxima, the weights of all
   beliefs are exponentiated together and **resampled in one compiled kernel** (systematic,
   per belief, one uniform offset each) that also gathers the particles (then, where the
   problem declares ``roughening``, each resampled belief is roughened with its own generator,
   as `ParticleBelief.update` does);
 * ``R_eps(b)`` (the conformal localisation radius minus eps, Lemma 1) is evaluated once per
-  IG decision per belief, with the library's own `conformal.localization_radius`.
+  IG decision for all beliefs in one pass, with the numbers of the library's own
+  `conformal.localization_radius` (`BatchedBeliefEnv._uncertainties`), and the observations
+  (each belief's subset drawn from its own generator) are gathered and normalised in one
+  compiled pass.
 
 It works for any problem of the contract (`beliefcert.problem.ReachAvoidProblem`): nothing
 here reads a problem's name or a shipped class.
@@ -491,9 +495,10 @@ class BatchedBeliefEnv(VecEnv):
             if np.isnan(ll).any():
                 nan_row[i] = True
                 continue
-            lmax[i] = float(ll.max())
-            if lmax[i] != -math.inf:
-                LL[i] = ll - lmax[i]
+            m = float(ll.max())              # a Python float, as there (NEP 50: a float32
+            lmax[i] = m                      # likelihood minus m stays float32 arithmetic)
+            if m != -math.inf:
+                LL[i] = ll - m
         if nan_row.any():
             raise NonFiniteError(f"{p.name}.log_likelihood returned NaN")
         active = np.zeros(B, dtype=np.bool_)
