@@ -502,3 +502,19 @@ def test_old_option_records_read_under_renames_and_options_added_since():
     assert OursOptions.from_record({**old, "eta": 2.0}) != ours
     without_eta = {k: v for k, v in old.items() if k != "eta"}  # not declared as added
     assert OursOptions.from_record(without_eta) != ours
+
+
+def test_changing_an_option_default_makes_figure_runs_stale(monkeypatch):
+    """Figures and composite runs are keyed like cells: every resolved option is in the key,
+    so an episode recorded under an old default is not reused (a run that gives the option
+    explicitly keeps its key)."""
+    from beliefcert.control.options import OursOptions
+    from beliefcert.experiments import Cell
+    from beliefcert.experiments.composite import run_key
+
+    plain, explicit = Cell("antenna", "ours", "R"), Cell("antenna", "ours", "R", {"depart": 1.0})
+    before = (run_key(plain, 1), run_key(explicit, 1))
+    assert before[0]["resolved"]["depart"] is None
+    _patch_default(monkeypatch, OursOptions, "depart", 2.0)
+    assert run_key(plain, 1) != before[0] and run_key(plain, 1)["resolved"]["depart"] == 2.0
+    assert run_key(explicit, 1) == before[1]

@@ -55,11 +55,15 @@ def run_record(traj, label: str = "") -> dict:
 
 
 def run_key(cell: Cell, seed: int) -> dict:
-    """What a run record depends on (compared as JSON)."""
-    from .runner import fingerprint
+    """What a run record depends on (compared as JSON): as a table cell's key
+    (`beliefcert.experiments.runner.cell_key`), the options as given *and* every option
+    resolved with its default, so a default changed in code makes the runs and figures that
+    relied on it stale instead of reusing an episode of the old default."""
+    from .runner import fingerprint, resolved_options
 
-    key = {"controller": cell.controller, "options": cell.options, "env_overrides": cell.env_overrides,
-           "seed": int(seed), "fingerprint": fingerprint(cell)}
+    key = {"controller": cell.controller, "options": cell.options,
+           "resolved": resolved_options(cell.controller, cell.options),
+           "env_overrides": cell.env_overrides, "seed": int(seed), "fingerprint": fingerprint(cell)}
     return json.loads(json.dumps(key, default=str))
 
 
