@@ -19,7 +19,9 @@ Controllers (all act on *all* particles; the max-pooled network is permutation i
   Section "Using the BCLF to resolve conflict": if W_b has not decreased for ``conflict_time``
   seconds, it applies the direction of maximum decrease until W_b decreases again (in ``ours``
   previewed through the safety filter: the input whose *filtered* version decreases W_b most).
-  Optional relocalisation hysteresis (`RelocalizationGate`, option ``relocalize``).
+  Optional relocalisation hysteresis (`RelocalizationGate`, option ``relocalize``) and the
+  horizon-aware hold-then-depart rule (`DepartureRule`, option ``depart``; not in the paper,
+  off unless the problem declares ``departure_slack``: Antenna).
 * `SwitchingController` - SC of Section AblationCoeff:
   ``u = argmax_u E{V*(F(b,u))}`` while R_eps(b) > 0, u_ref afterwards.
 
