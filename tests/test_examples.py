@@ -138,3 +138,29 @@ def test_geometry_problem_example_checks_times_and_runs():
     assert res.returncode == 0, res.stderr[-2000:]
     assert "certify at N = 1000: compiled tree" in res.stdout
     assert "one episode: EpisodeMetrics(" in res.stdout
+
+
+def test_departure_slack_example_sweeps_tuning_seeds_and_reports_on_another():
+    res = subprocess.run([sys.executable, str(EXAMPLES / "departure_slack.py"), "--episodes", "2",
+                          "--slacks", "inf,0.5", "--tuning-seeds", "6100", "--report-seed", "9600",
+                          "--workers", "1"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    lines = res.stdout.splitlines()
+    assert [ln.split(":")[0] for ln in lines[:2]] == ["slack inf s", "slack 0.5 s"]
+    assert lines[-1].startswith("chosen slack ") and "report seed 9600" in lines[-1]
+    # a report seed among the tuning seeds is refused before any work
+    bad = subprocess.run([sys.executable, str(EXAMPLES / "departure_slack.py"), "--tuning-seeds",
+                          "6100", "--report-seed", "6100"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "report seed" in bad.stderr
+
+
+def test_departure_slack_choice_prefers_the_best_then_the_largest_finite_tie():
+    sys.path.insert(0, str(EXAMPLES))
+    try:
+        import departure_slack
+    finally:
+        sys.path.remove(str(EXAMPLES))
+    inf = float("inf")
+    assert departure_slack.choose({inf: 0.85, 0.25: 0.98, 0.5: 0.98, 1.0: 0.97}) == 0.5
+    assert departure_slack.choose({inf: 0.90, 0.5: 0.80}) == inf
+    assert departure_slack.choose({inf: 0.90, 0.5: 0.90}) == 0.5
