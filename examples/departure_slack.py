@@ -8,7 +8,7 @@ The slack is a per-problem choice: this script sweeps it on *tuning* seeds, pick
 and evaluates the pick once on a *report* seed that the sweep never saw (never choose on the
 seed you report).
 
-    python examples/departure_slack.py [--env antenna] [--slacks inf,0.25,0.5,1] [--episodes K]
+    python examples/departure_slack.py [--env antenna|MODULE:FACTORY] [--slacks inf,0.25,0.5,1] [--episodes K]
                                        [--tuning-seeds 6100,6200] [--report-seed 9600] [--workers 2]
 
 ``inf`` is the paper's rule.  Declare the pick on your problem as ``departure_slack = S`` (a
@@ -22,7 +22,7 @@ import math
 import beliefcert as bc
 
 
-def sweep(env: str, slacks: list[float], episodes: int, seeds: list[int], workers: int) -> dict:
+def sweep(env, slacks: list[float], episodes: int, seeds: list[int], workers: int) -> dict:
     """Success of `ours` per slack, pooled over the tuning seeds."""
     out = {}
     for s in slacks:
@@ -54,12 +54,16 @@ def main(argv=None) -> None:
     ap.add_argument("--report-seed", type=int, default=9600)
     ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args(argv)
+    env = a.env
+    if ":" in env:                      # MODULE:FACTORY, as on the command line (imports it)
+        from beliefcert.cli import load_factory
+        env = load_factory(env)
     slacks = [float(x) for x in a.slacks.split(",")]
     seeds = [int(x) for x in a.tuning_seeds.split(",")]
     if a.report_seed in seeds:
         ap.error("the report seed must not be a tuning seed")
-    pick = choose(sweep(a.env, slacks, a.episodes, seeds, a.workers))
-    r = bc.evaluate(a.env, "ours", episodes=a.episodes, seed=a.report_seed, workers=a.workers,
+    pick = choose(sweep(env, slacks, a.episodes, seeds, a.workers))
+    r = bc.evaluate(env, "ours", episodes=a.episodes, seed=a.report_seed, workers=a.workers,
                     options={"depart": pick})
     print(f"chosen slack {pick:g} s; report seed {a.report_seed}: reach {r.reach:.2f} "
           f"avoid {r.avoid:.2f} success {r.success:.2f} over {a.episodes} episodes")
