@@ -163,3 +163,14 @@ def test_episode_plot_shades_the_hold():
     assert not ax2.patches
     plt.close(fig)
     plt.close(fig2)
+
+
+def test_a_controller_built_by_hand_uses_the_library_reference():
+    """A `BCLFController` made directly (no factory, so no stack reference bound) estimates the
+    travel time with the library's reference law: the same as the factory's default stack."""
+    p = bc.make("antenna", ref_gain=3.0, departure_slack=1.0)
+    _, bound = _rule(p)
+    rule = ly.DepartureRule(1.0)
+    rule.reset(p)
+    m = np.array([0.0, 0.8])
+    assert rule.travel_time(m, 0.0, 9.0) == bound.travel_time(m, 0.0, 9.0) > 0

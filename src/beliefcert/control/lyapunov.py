@@ -317,7 +317,9 @@ class DepartureRule:
         if not slack >= 0:
             raise InvalidParameterError(f"depart must be >= 0 seconds (inf: off), got {slack!r}")
         self.slack = slack
-        self.reference = None       #: ``reference(problem, mean, t) -> u`` (set by the factory)
+        #: ``reference(problem, mean, t) -> u``: the stack's law (set by the factories); None:
+        #: the library's `beliefcert.control.reference.reference_input`
+        self.reference = None
         self.problem = None
         self.departed = not self.active     #: no hold: off, or the episode has departed
 
@@ -337,7 +339,12 @@ class DepartureRule:
         13 ms), once per IG decision while the rule holds."""
         from ..problem import clip_input, input_effect, rate_steps
 
-        p = self.problem
+        p, ref = self.problem, self.reference
+        if ref is None:
+            from .reference import reference_input
+
+            def ref(problem, mean, _t):
+                return reference_input(problem, mean)
         dt, eps, G = float(p.dt), float(p.eps), p.G
         per = rate_steps(float(p.ig_period), dt, "ig_period")
         x = np.array(mean, dtype=float).reshape(1, -1)
@@ -347,7 +354,7 @@ class DepartureRule:
                 return k * dt
             if k + per > n_max:    # the next decision lies beyond the budget
                 break
-            u = clip_input(p, self.reference(p, x[0], t + k * dt))
+            u = clip_input(p, ref(p, x[0], t + k * dt))
             gu = None if G is None else (G @ u)[None]      # constant over the period
             for _ in range(per):
                 effect = input_effect(p, x, u) if gu is None else gu
