@@ -174,3 +174,29 @@ def test_a_controller_built_by_hand_uses_the_library_reference():
     rule.reset(p)
     m = np.array([0.0, 0.8])
     assert rule.travel_time(m, 0.0, 9.0) == bound.travel_time(m, 0.0, 9.0) > 0
+
+
+def test_infinite_options_and_overrides_are_recorded_as_text_and_resume(tmp_path):
+    """``depart=inf`` / ``relocalize=inf`` / ``--set ig_hysteresis=inf`` are valid values: the
+    result JSON is strict (no Infinity), a stream header with them can be written (it raised
+    a ValueError before) and a second run resumes from it instead of recomputing."""
+    import json
+
+    opts, over = {"depart": float("inf"), "relocalize": float("inf")}, {"ig_hysteresis": float("inf")}
+    path = tmp_path / "s.jsonl"
+    res = bc.evaluate("antenna", "ours", episodes=2, seed=3, options=opts, env_overrides=over,
+                      stream=path)
+
+    def strict(text):
+        return json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict JSON {c}"))
+
+    rec = strict(json.dumps(res.to_json()))
+    assert rec["options"]["depart"] == "inf" and rec["env_overrides"]["ig_hysteresis"] == "inf"
+    header = strict(path.read_text().splitlines()[0])
+    assert header["config"]["options"]["relocalize"] == "inf"
+    again = bc.evaluate("antenna", "ours", episodes=2, seed=3, options=opts, env_overrides=over,
+                        stream=path)
+    assert [e.path_length for e in again.per_episode] == [e.path_length for e in res.per_episode]
+    assert len(path.read_text().splitlines()) == 3          # header + 2 episodes: nothing re-run
+    # the text reads back as the value it stands for
+    assert registry.build_options("ours", depart="inf").depart == float("inf")

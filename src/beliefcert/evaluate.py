@@ -40,6 +40,7 @@ import numpy as np
 
 from . import resources, validate
 from .errors import BeliefCertError, InvalidParameterError
+from .io import nonfinite_as_text
 from .sim import EpisodeMetrics, simulate
 
 
@@ -106,7 +107,8 @@ class EvaluationResult:
         pl = self.path_lengths(successful_only=True)
         return {
             "env": self.env, "controller": self.controller, "episodes": self.episodes,
-            "seed": self.seed, "options": self.options, "env_overrides": self.env_overrides,
+            "seed": self.seed, "options": nonfinite_as_text(self.options),
+            "env_overrides": nonfinite_as_text(self.env_overrides),
             "reach": self.reach, "avoid": self.avoid, "success": self.success,
             "reach_first": self.reach_first,
             "path_length_mean": float(pl.mean()) if pl.size else None,
@@ -345,9 +347,9 @@ def stream_config(env, controller: str, opts: dict, env_overrides: dict, seed: i
 
     fp = fingerprint(SimpleNamespace(env=env, env_overrides=env_overrides, controller=controller,
                                      options=opts))
-    return json.loads(json.dumps(
+    return json.loads(json.dumps(nonfinite_as_text(
         {"env": problem_name(env), "controller": controller, "options": opts, "env_overrides": env_overrides,
-         "seed": seed, "episodes": episodes, "n_particles": n_particles, "fingerprint": fp},
+         "seed": seed, "episodes": episodes, "n_particles": n_particles, "fingerprint": fp}),
         default=str))
 
 

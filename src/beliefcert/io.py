@@ -90,6 +90,27 @@ def json_safe(obj):
     return obj
 
 
+def nonfinite_as_text(obj):
+    """``obj`` with every non-finite float written as the text ``"inf"``, ``"-inf"`` or
+    ``"nan"`` (dicts, lists and tuples walked; tuples become lists).
+
+    For option and parameter values in records (``relocalize=inf``, ``depart=inf``,
+    ``--set ig_hysteresis=inf``): strict JSON has no infinity, and `json_safe`'s None would
+    read back as "the default"; the options and fields that admit inf also accept the text
+    "inf", so the record stays what was run and compares equal to the next run's."""
+    import math
+
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {k: nonfinite_as_text(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [nonfinite_as_text(v) for v in obj]
+    if isinstance(obj, (float, np.floating)) and not math.isfinite(obj):
+        return "nan" if math.isnan(obj) else ("inf" if obj > 0 else "-inf")
+    return obj
+
+
 def atomic_write_json(path: str | os.PathLike, obj, **kw) -> Path:
     """``json.dumps(obj, **kw)`` written atomically (NaN/inf are refused: strict JSON)."""
     kw.setdefault("allow_nan", False)

@@ -59,12 +59,13 @@ def run_key(cell: Cell, seed: int) -> dict:
     (`beliefcert.experiments.runner.cell_key`), the options as given *and* every option
     resolved with its default, so a default changed in code makes the runs and figures that
     relied on it stale instead of reusing an episode of the old default."""
+    from ..io import nonfinite_as_text
     from .runner import fingerprint, resolved_options
 
     key = {"controller": cell.controller, "options": cell.options,
            "resolved": resolved_options(cell.controller, cell.options),
            "env_overrides": cell.env_overrides, "seed": int(seed), "fingerprint": fingerprint(cell)}
-    return json.loads(json.dumps(key, default=str))
+    return json.loads(json.dumps(nonfinite_as_text(key), default=str))
 
 
 def _read_json(path: Path):

@@ -153,7 +153,9 @@ def resolved_options(controller: str, options: dict) -> dict:
     the defaults of its options dataclass (`beliefcert.control.registry.resolve_options`), as
     JSON data."""
     from ..control import registry
-    return json.loads(json.dumps(registry.resolve_options(controller, **options), default=str))
+    from ..io import nonfinite_as_text
+    return json.loads(json.dumps(nonfinite_as_text(registry.resolve_options(controller, **options)),
+                                 default=str))
 
 
 def cell_key(cell, episodes: int, seed: int) -> dict:
@@ -165,11 +167,12 @@ def cell_key(cell, episodes: int, seed: int) -> dict:
     computed under the old default.  Cells written before ``resolved`` was part of the key
     still count when the options their result records (``result.options``, the resolved
     options of that run) stand for today's (`stored_key`)."""
+    from ..io import nonfinite_as_text
     key = {"episodes": episodes, "seed": seed, "options": cell.options,
            "resolved": resolved_options(cell.controller, cell.options),
            "env_overrides": cell.env_overrides, "controller": cell.controller,
            "fingerprint": fingerprint(cell)}
-    return json.loads(json.dumps(key, default=str))
+    return json.loads(json.dumps(nonfinite_as_text(key), default=str))
 
 
 def stored_key(data: dict, controller: str) -> dict:

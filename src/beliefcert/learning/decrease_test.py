@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InvalidParameterError
-from ..io import json_safe
+from ..io import json_safe, nonfinite_as_text
 from .. import validate
 
 DEFAULT_BELIEFS = 40
@@ -371,8 +371,7 @@ def decrease_test(env, *, beliefs: int = DEFAULT_BELIEFS, mc: int = DEFAULT_MC, 
     config = {"condition": condition, "eta": eta, "c": c, "beliefs": beliefs, "mc": mc,
               "seed": seed, "z": z, "terminal_zero": bool(terminal_zero),
               "subsets": subsets, "episodes": episodes or max(2, math.ceil(beliefs / 10)),
-              "model": model, "collect_options": {k: ("inf" if isinstance(v, float) and math.isinf(v) else v)
-                                  for k, v in opts.items()},     # strict JSON: inf as text
+              "model": model, "collect_options": nonfinite_as_text(opts),
               "n_particles": N}
     res = DecreaseTestResult(env=problem.name, config=config, views=views, beliefs=samples,
                              wall_time=time.perf_counter() - t0)
