@@ -172,6 +172,7 @@ class RayExecutor(Executor):
         self.ray = import_ray()
         self.address = address
         self.started = False
+        self.interrupted = False    #: a run ended by Ctrl-C (close() then shuts Ray down quietly)
         if address:
             _check_reachable(address)
         if address and self.ray.is_initialized():
@@ -230,7 +231,8 @@ class RayExecutor(Executor):
                 for _ in done:
                     submit_next()
                 collect(list(batch))
-        except BaseException:
+        except BaseException as exc:
+            self.interrupted = self.interrupted or isinstance(exc, KeyboardInterrupt)
             # A Ray this run started is shut down by close(), which ends its workers; cancelling
             # there as well raced with tasks completing and crashed the driver inside Ray
             # ("Tried to complete task that was not pending", seen with force=True under
@@ -245,9 +247,42 @@ class RayExecutor(Executor):
             raise
 
     def close(self) -> None:
+        import sys
+
+        # (a Ctrl-C outside run() shows as the exception being handled: close() runs in the
+        # caller's finally while it propagates)
+        interrupted = self.interrupted or isinstance(sys.exc_info()[1], KeyboardInterrupt)
         if self.started and self.ray.is_initialized():
-            self.ray.shutdown()
+            if interrupted:
+                # Ctrl-C: the user gets one line ("interrupted", the CLI's), not the core
+                # worker's C++ log of the tasks shutdown cuts off ("task_manager.cc: Failed to
+                # push error to driver ...", seen in 1 of 4 runs of the Ctrl-C test)
+                with _stderr_silenced():
+                    self.ray.shutdown()
+            else:
+                self.ray.shutdown()
         self.started = False
+
+
+def _stderr_silenced():
+    """Context manager: file descriptor 2 (where Ray's C++ logging writes) goes to /dev/null
+    and is restored afterwards; Python's ``sys.stderr`` is flushed on both sides."""
+    import contextlib
+    import sys
+
+    @contextlib.contextmanager
+    def quiet():
+        sys.stderr.flush()
+        saved, null = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(null, 2)
+            yield
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            os.close(null)
+    return quiet()
 
 
 def _check_reachable(address: str, timeout: float = 10.0) -> None:
