@@ -340,7 +340,7 @@ def test_batched_radii_are_the_per_belief_radii_bit_for_bit(N, n, dims):
     (8192) too.  With a non-finite particle it answers belief by belief (inf or the error)."""
     from beliefcert.conformal import localization_radius
     from beliefcert.errors import NonFiniteError
-    from beliefcert.learning.vec_env import _compiled_dims
+    from beliefcert.particle_stats import compiled_dims
 
     rng = np.random.default_rng(N + n)
     B = 5
@@ -348,7 +348,7 @@ def test_batched_radii_are_the_per_belief_radii_bit_for_bit(N, n, dims):
     vec = BatchedBeliefEnv(p, B, n_particles=1000)
     # a stand-in state of the asked size (the radius reads only X, loc_dims, delta_l, eps)
     vec.n_particles, vec.n = N, n
-    vec._dims = _compiled_dims(dims, n)
+    vec._dims = compiled_dims(dims, n)
     vec.S = np.empty((B + B * N, n))
     vec.X[:] = 1e3 + rng.normal(size=(B, N, n)) * np.array([1e-3, 1.0, 5.0, 0.1])[:n]
     vec.X[2, : N // 2] = vec.X[2, 0]                  # many copies, as after resampling

@@ -31,6 +31,7 @@ system, or the same checkout everywhere).
 from __future__ import annotations
 
 import collections
+import contextlib
 import os
 import uuid
 from dataclasses import dataclass, field
@@ -253,36 +254,30 @@ class RayExecutor(Executor):
         # caller's finally while it propagates)
         interrupted = self.interrupted or isinstance(sys.exc_info()[1], KeyboardInterrupt)
         if self.started and self.ray.is_initialized():
-            if interrupted:
-                # Ctrl-C: the user gets one line ("interrupted", the CLI's), not the core
-                # worker's C++ log of the tasks shutdown cuts off ("task_manager.cc: Failed to
-                # push error to driver ...", seen in 1 of 4 runs of the Ctrl-C test)
-                with _stderr_silenced():
-                    self.ray.shutdown()
-            else:
+            # Ctrl-C: the user gets one line ("interrupted", the CLI's), not the core worker's
+            # C++ log of the tasks shutdown cuts off ("task_manager.cc: Failed to push error to
+            # driver ...", seen in 1 of 4 runs of the Ctrl-C test)
+            with _stderr_silenced() if interrupted else contextlib.nullcontext():
                 self.ray.shutdown()
         self.started = False
 
 
+@contextlib.contextmanager
 def _stderr_silenced():
-    """Context manager: file descriptor 2 (where Ray's C++ logging writes) goes to /dev/null
-    and is restored afterwards; Python's ``sys.stderr`` is flushed on both sides."""
-    import contextlib
+    """File descriptor 2 (where Ray's C++ logging writes) goes to /dev/null and is restored
+    afterwards; Python's ``sys.stderr`` is flushed on both sides."""
     import sys
 
-    @contextlib.contextmanager
-    def quiet():
+    sys.stderr.flush()
+    saved, null = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 2)
+        yield
+    finally:
         sys.stderr.flush()
-        saved, null = os.dup(2), os.open(os.devnull, os.O_WRONLY)
-        try:
-            os.dup2(null, 2)
-            yield
-        finally:
-            sys.stderr.flush()
-            os.dup2(saved, 2)
-            os.close(saved)
-            os.close(null)
-    return quiet()
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(null)
 
 
 def _check_reachable(address: str, timeout: float = 10.0) -> None:

@@ -98,20 +98,30 @@ def column_std(X: np.ndarray) -> np.ndarray:
     return std
 
 
+def compiled_dims(dims, n: int) -> np.ndarray | None:
+    """``dims`` (a problem's ``loc_dims``) as the int64 column indices in [0, n) that
+    `_scores` takes, or None where the kernels do not apply and numpy's path is taken: no
+    dims, not 2 or 3 of them, not integers (a boolean mask or floats: numpy's indexing
+    rules), or out of range."""
+    if dims is None:
+        return None
+    idx = np.asarray(dims).ravel()
+    if idx.dtype.kind not in "iu":
+        return None
+    if not 2 <= idx.shape[0] <= 3 or idx.min() < -n or idx.max() >= n:
+        return None
+    return np.ascontiguousarray(idx.astype(np.int64) % n)
+
+
 def localization_scores(X: np.ndarray, dims) -> np.ndarray | None:
     """``sqrt(einsum("ni,ni->n", D, D))`` with ``D = X[:, dims] - X[:, dims].mean(axis=0)``
     for 2 or 3 ``dims``, or None where it cannot be done the same way (fewer or more
     coordinates, another layout, a non-finite entry anywhere in X): the caller then takes the
     numpy path, which also raises the error for non-finite particles."""
-    if dims is None or not _compiled_ok(X):
+    if not _compiled_ok(X):
         return None
-    idx = np.asarray(dims).ravel()
-    if idx.dtype.kind not in "iu":        # (a boolean mask or floats: numpy's indexing rules)
-        return None
-    if not 2 <= idx.shape[0] <= 3 or idx.min() < -X.shape[1] or idx.max() >= X.shape[1]:
-        return None
-    idx = idx.astype(np.int64) % X.shape[1]
-    if not np.isfinite(X).all():
+    idx = compiled_dims(dims, X.shape[1])
+    if idx is None or not np.isfinite(X).all():
         return None
     # the mean exactly as numpy takes it: ``X[:, dims]`` is a column-major copy, so each
     # column is summed pairwise along its length; numpy's own reduction of each strided column

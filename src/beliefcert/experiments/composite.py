@@ -55,17 +55,12 @@ def run_record(traj, label: str = "") -> dict:
 
 
 def run_key(cell: Cell, seed: int) -> dict:
-    """What a run record depends on (compared as JSON): as a table cell's key
-    (`beliefcert.experiments.runner.cell_key`), the options as given *and* every option
-    resolved with its default, so a default changed in code makes the runs and figures that
-    relied on it stale instead of reusing an episode of the old default."""
-    from ..io import nonfinite_as_text
-    from .runner import fingerprint, resolved_options
+    """What a run record depends on (compared as JSON): `runner.config_key` with the seed,
+    so, as for a table cell, a default changed in code makes the runs and figures that
+    relied on it stale."""
+    from .runner import config_key
 
-    key = {"controller": cell.controller, "options": cell.options,
-           "resolved": resolved_options(cell.controller, cell.options),
-           "env_overrides": cell.env_overrides, "seed": int(seed), "fingerprint": fingerprint(cell)}
-    return json.loads(json.dumps(nonfinite_as_text(key), default=str))
+    return config_key(cell, seed=int(seed))
 
 
 def _read_json(path: Path):

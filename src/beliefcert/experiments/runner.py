@@ -153,26 +153,30 @@ def resolved_options(controller: str, options: dict) -> dict:
     the defaults of its options dataclass (`beliefcert.control.registry.resolve_options`), as
     JSON data."""
     from ..control import registry
+    return json.loads(json.dumps(registry.resolve_options(controller, **options), default=str))
+
+
+def config_key(cell, **extra) -> dict:
+    """What any cached result of ``cell`` depends on, as JSON data (non-finite values as text,
+    `beliefcert.io.nonfinite_as_text`): the controller, its options as given *and* with every
+    default resolved (`resolved_options`), the overrides and the `fingerprint`, plus
+    ``extra`` (a cell's episodes and seed, a run's seed).  With the defaults in the key,
+    changing one in code (say ``OursOptions.eta``) makes every result that relied on it stale
+    instead of reusing numbers computed under the old default."""
     from ..io import nonfinite_as_text
-    return json.loads(json.dumps(nonfinite_as_text(registry.resolve_options(controller, **options)),
-                                 default=str))
-
-
-def cell_key(cell, episodes: int, seed: int) -> dict:
-    """The key stored with a cell: a cached result is reused only when it is equal (as JSON).
-
-    ``options`` are the cell's own (as given), ``resolved`` every option of the controller
-    with the defaults filled in (`resolved_options`), so changing a default in code (say
-    ``OursOptions.eta``) makes every cell that relied on it stale instead of reusing numbers
-    computed under the old default.  Cells written before ``resolved`` was part of the key
-    still count when the options their result records (``result.options``, the resolved
-    options of that run) stand for today's (`stored_key`)."""
-    from ..io import nonfinite_as_text
-    key = {"episodes": episodes, "seed": seed, "options": cell.options,
+    key = {**extra, "options": cell.options,
            "resolved": resolved_options(cell.controller, cell.options),
            "env_overrides": cell.env_overrides, "controller": cell.controller,
            "fingerprint": fingerprint(cell)}
     return json.loads(json.dumps(nonfinite_as_text(key), default=str))
+
+
+def cell_key(cell, episodes: int, seed: int) -> dict:
+    """The key stored with a cell (`config_key` with its episodes and seed): a cached result
+    is reused only when it is equal (as JSON).  Cells written before ``resolved`` was part of
+    the key still count when the options their result records (``result.options``, the
+    resolved options of that run) stand for today's (`stored_key`)."""
+    return config_key(cell, episodes=episodes, seed=seed)
 
 
 def stored_key(data: dict, controller: str) -> dict:

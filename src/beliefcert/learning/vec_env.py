@@ -57,7 +57,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 from ..belief import measurement_dim
 from ..conformal import conformal_rank, localization_radius
 from ..errors import InvalidParameterError, NonFiniteError, require_finite
-from ..particle_stats import _scores
+from ..particle_stats import _scores, compiled_dims
 from ..problem import fast_path
 from ..resampling import _systematic_kernel, roughen
 from ..spec import roughening
@@ -133,19 +133,6 @@ def _gather_normalise(X, idx, scale, shift, out):
                 out[b, j, d] = np.float32(X[b, i, d]) * scale[d] + shift[d]
 
 
-def _compiled_dims(dims, n: int) -> np.ndarray | None:
-    """``loc_dims`` as the int64 column indices `particle_stats.localization_scores` uses,
-    or None where that function takes numpy's path for every belief (no ``loc_dims``, fewer
-    than 2 state coordinates, not 2 or 3 integer indices in range)."""
-    if dims is None or n < 2:
-        return None
-    idx = np.asarray(dims).ravel()
-    if idx.dtype.kind not in "iu" or not 2 <= idx.shape[0] <= 3 or idx.min() < -n \
-            or idx.max() >= n:
-        return None
-    return np.ascontiguousarray(idx.astype(np.int64) % n)
-
-
 def sub_env_seeds(seed: int, n_envs: int) -> list[int]:
     """The reset seeds of the ``n_envs`` sub-environments of a batched run seeded ``seed``:
     the first ``n_envs`` children of ``np.random.SeedSequence(seed)`` as integers
@@ -217,7 +204,7 @@ class BatchedBeliefEnv(VecEnv):
             [np.asarray(G @ u, dtype=float) for u in self.actions])     # g u per action
         self.buf_obs = np.zeros((B, *self.observation_space.shape), dtype=np.float32)
         self.reset_infos = [{} for _ in range(B)]
-        self._dims = _compiled_dims(problem.loc_dims, n)     # None: R_eps belief by belief
+        self._dims = compiled_dims(problem.loc_dims, n) if n >= 2 else None   # None: belief by belief
 
     # ------------------------------------------------------------------ views
     @property
