@@ -7,10 +7,12 @@ from __future__ import annotations
 import os
 import time
 
+import numba
 import numpy as np
 
 from beliefcert import ParticleBelief, evaluate, make, resampling
 from beliefcert.bench import measure
+from beliefcert.normals import standard_normal
 
 
 def _space_belief(N: int, track_history: bool):
@@ -29,8 +31,12 @@ def pf_step_space_N8000() -> dict:
     history state, the update alone) and two alternatives: the barrier value through the
     kernel that loops over the avoid boxes (what ran before the unrolled two-box kernel; the
     same numbers) and resampling with numpy searchsorted instead of the compiled kernel.
-    Issue 11's goal is 0.35 ms; the normals alone take about 0.2 ms of it and the random
-    stream must not change (float32 normals would save ~10 %, and are not used)."""
+    Issue 11's goal is 0.35 ms.  The random stream must not change, so the normals are
+    numpy's numbers drawn by `beliefcert.normals` (``normals_s``; numpy's own call beside it:
+    ``normals_numpy_s``, ``normals_ratio_numpy_vs_ours``), and the history state's barrier
+    value runs on all numba threads from `space.H_PARALLEL_MIN` particles (``barrier_value_s``;
+    one thread beside it: ``barrier_value_serial_s``, ``barrier_value_ratio_serial_vs_threads``;
+    the same numbers)."""
     from beliefcert.problems import space as space_mod
 
     p, b, z = _space_belief(8000, True)
@@ -51,11 +57,17 @@ def pf_step_space_N8000() -> dict:
     rec["median_s_without_history"] = nohist["median_s"]
     rec["cpu_median_s_without_history"] = nohist["cpu_median_s"]
     rng0 = np.random.default_rng(3)
-    rec["normals_s"] = measure(lambda: rng0.standard_normal((8000, 2)), repeat=300)["median_s"]
+    rec["normals_s"] = measure(lambda: standard_normal(rng0, (8000, 2)), repeat=300)["median_s"]
+    rec["normals_numpy_s"] = measure(lambda: rng0.standard_normal((8000, 2)), repeat=300)["median_s"]
+    rec["normals_ratio_numpy_vs_ours"] = rec["normals_numpy_s"] / rec["normals_s"]
     X = b.X.copy()
     H = np.empty(8000)
     boxes, k, tau = p._boxes, float(p.blend), float(p.lookahead)
     rec["barrier_value_s"] = measure(lambda: p.barrier(X), repeat=300)["median_s"]
+    rec["barrier_value_serial_s"] = measure(
+        lambda: space_mod._h_serial(X, boxes, k, tau, H), repeat=300)["median_s"]
+    rec["barrier_value_ratio_serial_vs_threads"] = rec["barrier_value_serial_s"] / rec["barrier_value_s"]
+    rec["numba_threads"] = numba.get_num_threads()
     rec["barrier_value_box_loop_s"] = measure(
         lambda: space_mod._barrier_h_kernel(X, boxes, k, tau, H), repeat=300)["median_s"]
     rec["barrier_value_ratio_loop_vs_unrolled"] = rec["barrier_value_box_loop_s"] / rec["barrier_value_s"]

@@ -117,6 +117,19 @@ def test_unrolled_space_barrier_equals_the_box_loop(scenario):
         assert _same(p.barrier(X), ref)
 
 
+@pytest.mark.parametrize("nb", [1, 2, 3])
+@pytest.mark.parametrize("N", [space.H_PARALLEL_MIN, 9999])
+def test_space_barrier_on_threads_equals_the_serial_kernel(nb, N):
+    # catches: a chunk bound that skips or repeats a row (N not a multiple of the threads),
+    # the parallel driver picking another box body than the serial one
+    boxes = np.vstack([space._BOXES["corridor"], [[0.5, 0.8, 0.5, 0.8]]])[:nb]
+    X = next(_space_states(np.random.default_rng(9), N))
+    got, ref = np.full(N, np.nan), np.full(N, np.nan)
+    space._h_parallel(X, boxes, 0.1, 2.0, got, 3)
+    space._h_serial(X, boxes, 0.1, 2.0, ref)
+    assert _same(got, ref) and not np.isnan(got).any()
+
+
 def test_space_barrier_with_more_boxes_uses_the_loop():
     boxes = np.vstack([space._BOXES["corridor"], [[0.5, 0.8, 0.5, 0.8]]])
     X = next(_space_states(np.random.default_rng(6), 2000))

@@ -75,6 +75,7 @@ from typing import Any, Callable, Protocol, runtime_checkable
 import numpy as np
 
 from . import validate
+from .normals import standard_normal
 from .errors import InvalidParameterError, ProblemDefinitionError
 
 
@@ -313,9 +314,10 @@ def em_step(problem: ReachAvoidProblem, X: np.ndarray, u: np.ndarray, dt: float,
     """
     sig = problem.sigma
     fused = fast_path(problem, "fused_step")
+    Z = standard_normal(rng, (X.shape[0], sig.shape[1]))     # numpy's numbers, compiled
     if fused is not None:
-        return fused(X, u, dt, rng.standard_normal((X.shape[0], sig.shape[1])))
-    return generic_step(problem, X, u, dt, rng.standard_normal((X.shape[0], sig.shape[1])))
+        return fused(X, u, dt, Z)
+    return generic_step(problem, X, u, dt, Z)
 
 
 def generic_step(problem: ReachAvoidProblem, X: np.ndarray, u: np.ndarray, dt: float,

@@ -10,6 +10,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from .normals import standard_normal
+
 
 @numba.njit(cache=True, inline="always")
 def _scan_start(w: np.ndarray, u0: float, M: int):
@@ -135,4 +137,4 @@ def roughen(X: np.ndarray, scale: float, rng: np.random.Generator) -> np.ndarray
     N, n = X.shape
     sd = X.std(axis=0)
     width = float(scale) * rpf_bandwidth(N, n) * sd
-    return X + rng.standard_normal(X.shape) * width
+    return X + standard_normal(rng, X.shape) * width

@@ -177,9 +177,10 @@ def _position_h(px, py, boxes, k):
     return out
 
 
-@numba.njit(cache=True)
-def _barrier_h_kernel(X, boxes, k, tau, H):
-    for i in range(X.shape[0]):
+@numba.njit(cache=True, inline="always")
+def _h_rows_any(X, boxes, k, tau, H, lo, hi):
+    """h of rows lo..hi-1 of X into H, any number of avoid boxes (the loop over the boxes)."""
+    for i in range(lo, hi):
         a = _position_h(X[i, 0], X[i, 1], boxes, k)
         b = _position_h(X[i, 0] + tau * X[i, 2], X[i, 1] + tau * X[i, 3], boxes, k)
         H[i] = _smin1(a, b, k)
@@ -191,11 +192,11 @@ def _box_h(px, py, x0, x1, y0, y1, k):
     return _smax1(_smax1(x0 - px, px - x1, k), _smax1(y0 - py, py - y1, k), k)
 
 
-@numba.njit(cache=True)
-def _barrier_h_kernel_1box(X, boxes, k, tau, H):
-    """`_barrier_h_kernel` for one avoid box, its corners held in registers (same numbers)."""
+@numba.njit(cache=True, inline="always")
+def _h_rows_1box(X, boxes, k, tau, H, lo, hi):
+    """`_h_rows_any` for one avoid box, its corners held in registers (same numbers)."""
     a0, a1, a2, a3 = boxes[0, 0], boxes[0, 1], boxes[0, 2], boxes[0, 3]
-    for i in range(X.shape[0]):
+    for i in range(lo, hi):
         px = X[i, 0]
         py = X[i, 1]
         qx = px + tau * X[i, 2]
@@ -203,13 +204,13 @@ def _barrier_h_kernel_1box(X, boxes, k, tau, H):
         H[i] = _smin1(_box_h(px, py, a0, a1, a2, a3, k), _box_h(qx, qy, a0, a1, a2, a3, k), k)
 
 
-@numba.njit(cache=True)
-def _barrier_h_kernel_2box(X, boxes, k, tau, H):
-    """`_barrier_h_kernel` for two avoid boxes (the corridor), unrolled: the same numbers, about
+@numba.njit(cache=True, inline="always")
+def _h_rows_2box(X, boxes, k, tau, H, lo, hi):
+    """`_h_rows_any` for two avoid boxes (the corridor), unrolled: the same numbers, about
     1.5x faster (the loop over the boxes array and its first-box branch were the cost)."""
     a0, a1, a2, a3 = boxes[0, 0], boxes[0, 1], boxes[0, 2], boxes[0, 3]
     b0, b1, b2, b3 = boxes[1, 0], boxes[1, 1], boxes[1, 2], boxes[1, 3]
-    for i in range(X.shape[0]):
+    for i in range(lo, hi):
         px = X[i, 0]
         py = X[i, 1]
         qx = px + tau * X[i, 2]
@@ -219,11 +220,56 @@ def _barrier_h_kernel_2box(X, boxes, k, tau, H):
         H[i] = _smin1(now, ahead, k)
 
 
-def _barrier_h(X, boxes, k, tau, H):
-    """h of every row of X into H: the unrolled kernel for one or two boxes, else the loop."""
+@numba.njit(cache=True)
+def _barrier_h_kernel(X, boxes, k, tau, H):
+    """h of every row by the loop over the boxes: the reference of the unrolled bodies."""
+    _h_rows_any(X, boxes, k, tau, H, 0, X.shape[0])
+
+
+@numba.njit(cache=True)
+def _h_serial(X, boxes, k, tau, H):
     nb = boxes.shape[0]
-    kern = _barrier_h_kernel_2box if nb == 2 else _barrier_h_kernel_1box if nb == 1 else _barrier_h_kernel
-    kern(X, boxes, k, tau, H)
+    if nb == 2:
+        _h_rows_2box(X, boxes, k, tau, H, 0, X.shape[0])
+    elif nb == 1:
+        _h_rows_1box(X, boxes, k, tau, H, 0, X.shape[0])
+    else:
+        _h_rows_any(X, boxes, k, tau, H, 0, X.shape[0])
+
+
+@numba.njit(cache=True, parallel=True)
+def _h_parallel(X, boxes, k, tau, H, T):
+    """`_h_serial` in T chunks, one per thread (each particle's h alone: the same numbers)."""
+    N = X.shape[0]
+    nb = boxes.shape[0]
+    for c in numba.prange(T):
+        lo = c * N // T
+        hi = (c + 1) * N // T
+        if nb == 2:
+            _h_rows_2box(X, boxes, k, tau, H, lo, hi)
+        elif nb == 1:
+            _h_rows_1box(X, boxes, k, tau, H, lo, hi)
+        else:
+            _h_rows_any(X, boxes, k, tau, H, lo, hi)
+
+
+#: particle count from which `SpacePlatform.barrier` (h alone: the history state of every
+#: propagation step) runs on all numba threads: the geometry kernels' `PARALLEL_MIN`.  Not
+#: lower: at 8000 particles two threads took 0.16 ms against one thread's 0.26 ms with the
+#: second core idle, but 8.0 ms (median of 300) with another process on it (2026-12-22,
+#: ``pf_step_space_N8000``): the chunk of a descheduled thread waits a time slice.
+H_PARALLEL_MIN = _geometry_kernel.PARALLEL_MIN
+
+
+def _barrier_h(X, boxes, k, tau, H):
+    """h of every row of X into H: the unrolled body for one or two boxes, else the loop; on
+    all numba threads from `H_PARALLEL_MIN` particles (a worker process of an evaluation has
+    NUMBA_NUM_THREADS=1, `beliefcert.executors`, so no oversubscription)."""
+    threads = numba.get_num_threads()
+    if X.shape[0] >= H_PARALLEL_MIN and threads > 1:
+        _h_parallel(X, boxes, k, tau, H, threads)
+    else:
+        _h_serial(X, boxes, k, tau, H)
 
 
 @numba.njit(cache=True, inline="always")
