@@ -194,3 +194,48 @@ def test_reproduce_killed_inside_a_cell_resumes_that_cell(tmp_path):
     assert (out / "table-comparison-ours.md").read_text() == \
         (ref_out / "table-comparison-ours.md").read_text()
     assert not live.exists()
+
+
+_CFG = {"env": "x", "seed": 0, "episodes": 1}
+
+
+def _other_stream_with_a_cut_tail(tmp_path) -> bytes:
+    g = tmp_path / "other.jsonl"
+    with EpisodeStream(g, dict(_CFG, seed=1)):
+        pass
+    return g.read_bytes() + b'{"i": 0, "seed": 12'
+
+
+@pytest.mark.parametrize("content", [
+    lambda tmp: json.dumps({"reach": 0.5, "per_episode": []}, indent=1).encode(),  # a --json result
+    lambda tmp: b'{"reach": 0.5}',                         # one line, no newline at all
+    lambda tmp: b"PK\x03\x04\x00\x00\x08\x00" * 64 + b"\nweights\x00\x01",   # a checkpoint (zip)
+    _other_stream_with_a_cut_tail,                         # another configuration's stream
+], ids=["json-result", "one-line", "binary", "other-config"])
+def test_a_file_that_is_not_this_stream_is_refused_untouched(tmp_path, content):
+    """A file handed to --stream by mistake is refused as it is: before the fix its last
+    incomplete line was cut off (moved to .truncated-1) before the header was looked at, so a
+    checkpoint or a --json result lost its tail, and a file without a newline was moved aside
+    and replaced by a new stream."""
+    f = tmp_path / "mistake.pt"
+    data = content(tmp_path)
+    f.write_bytes(data)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", StreamWarning)
+        with pytest.raises(InvalidParameterError, match="not a beliefcert episode stream|another configuration"):
+            EpisodeStream(f, _CFG)
+    assert f.read_bytes() == data
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("mistake")) == ["mistake.pt"]
+
+
+def test_a_header_cut_while_written_is_set_aside_and_written_again(tmp_path):
+    f = tmp_path / "h.jsonl"
+    with EpisodeStream(f, _CFG):
+        pass
+    header = f.read_bytes()
+    f.write_bytes(header[:25])                       # killed while writing the header
+    with pytest.warns(StreamWarning, match="incomplete"):
+        with EpisodeStream(f, _CFG) as s:
+            assert s.resumed == {}
+    assert f.read_bytes() == header
+    assert (tmp_path / "h.jsonl.truncated-1").read_bytes() == header[:25]

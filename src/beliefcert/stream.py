@@ -15,7 +15,9 @@ an uninterrupted run's (episode ``i`` always has seed ``episode_seed(seed, i)``;
 round-trip exactly through JSON).
 
 * A **truncated last line** (no final newline: the run was killed while writing it) is cut
-  off and kept in ``<file>.truncated-<n>``, with a `StreamWarning`.
+  off and kept in ``<file>.truncated-<n>``, with a `StreamWarning`, once the header line has
+  shown the file to be this configuration's stream (or the whole file is the start of that
+  header); any other file is refused untouched.
 * A stream of **another configuration**, a file that is not a stream, or a complete line that
   is not a valid episode of this configuration (wrong seed, out-of-range or repeated index,
   missing or mistyped metric) is refused with `InvalidParameterError` (CLI exit 2) naming
@@ -180,28 +182,27 @@ class EpisodeStream:
             self._write_header()
 
     def _read(self) -> None:
+        """Check the file, then resume from it.  Nothing is changed before the header line
+        has shown the file to be this configuration's stream: an incomplete last line is set
+        aside only then (a file given as --stream by mistake, a checkpoint or a --json result
+        without a final newline, is refused as it is, not cut at its last newline)."""
         fh, where = self._fh, str(self.path)
         size = os.fstat(fh.fileno()).st_size
         if size > MAX_STREAM_BYTES:
             raise _Bad(f"stream file {where!r} has {size} bytes, more than a stream may hold")
         fh.seek(0)
         data = fh.read()
-        if not data.endswith(b"\n") and data:
-            cut = data.rfind(b"\n") + 1
-            aside = _aside(self.path, "truncated")
-            aside.write_bytes(data[cut:])
-            fh.truncate(cut)
-            fh.flush()
-            os.fsync(fh.fileno())
-            self.set_aside.append(aside)
-            warnings.warn(f"stream file {where}: its last line was incomplete (a run was "
-                          f"stopped while writing it); moved it to {aside.name}", StreamWarning,
-                          stacklevel=5)
-            data = data[:cut]
-        if not data:
+        cut = data.rfind(b"\n") + 1
+        complete, tail = data[:cut], data[cut:]
+        if not complete:
+            # no complete line: empty, or a run stopped while writing this header
+            if tail and not self._header_line().startswith(tail):
+                raise _Bad(f"{where!r} is not a beliefcert episode stream (no header line)")
+            if tail:
+                self._set_tail_aside(tail, cut)
             self._write_header()
             return
-        lines = data.split(b"\n")[:-1]
+        lines = complete.split(b"\n")[:-1]
         try:
             head = json.loads(lines[0].decode("utf-8"), parse_constant=_reject_constant)
         except (UnicodeDecodeError, ValueError, RecursionError):
@@ -213,6 +214,8 @@ class EpisodeStream:
         if head.get("config") != self.config:
             raise _Bad(f"{where!r} holds episodes of another configuration (differs in: "
                        f"{', '.join(_diff(head.get('config'), self.config))})")
+        if tail:
+            self._set_tail_aside(tail, cut)
         from .evaluate import episode_seed
 
         episodes, seed = int(self.config["episodes"]), int(self.config["seed"])
@@ -237,9 +240,26 @@ class EpisodeStream:
                 raise _Bad(f"{at}: metrics.seed {m.seed} is not the episode seed {want}")
             self.resumed[i] = m
 
-    def _write_header(self) -> None:
+    def _header_line(self) -> bytes:
         head = {"format": FORMAT, "version": VERSION, "config": self.config}
-        self._append([json.dumps(head, allow_nan=False)])
+        return (json.dumps(head, allow_nan=False) + "\n").encode("utf-8")
+
+    def _write_header(self) -> None:
+        self._append([self._header_line().decode("utf-8")[:-1]])
+
+    def _set_tail_aside(self, tail: bytes, cut: int) -> None:
+        """Move an incomplete last line (a run stopped while writing it) to
+        ``<file>.truncated-<n>`` and cut the stream back to its last complete line."""
+        fh = self._fh
+        aside = _aside(self.path, "truncated")
+        aside.write_bytes(tail)
+        fh.truncate(cut)
+        fh.flush()
+        os.fsync(fh.fileno())
+        self.set_aside.append(aside)
+        warnings.warn(f"stream file {self.path}: its last line was incomplete (a run was "
+                      f"stopped while writing it); moved it to {aside.name}", StreamWarning,
+                      stacklevel=6)
 
     # ---------------------------------------------------------------- writing
     def _append(self, lines: list[str]) -> None:
