@@ -267,8 +267,10 @@ def problem_class(problem) -> str:
 
 
 def check_problem_object(env) -> None:
-    """Refuse what is neither a name nor an object of the `ReachAvoidProblem` protocol."""
-    from .problem import ReachAvoidProblem, missing_members
+    """Refuse what is neither a name nor an object of the `ReachAvoidProblem` protocol, and
+    an object whose ``name`` is not a plain name (`beliefcert.problem.check_name`: it becomes
+    part of file paths, models/<name>.pt and runs/train-<name>-s<seed>)."""
+    from .problem import ReachAvoidProblem, check_name, missing_members
 
     if isinstance(env, str):
         return
@@ -279,6 +281,7 @@ def check_problem_object(env) -> None:
             f"env must be an environment name (a string; see `beliefcert list`) or a problem "
             f"object (beliefcert.problem.ReachAvoidProblem), got {env!r}"
             + (f" (missing: {', '.join(missing)})" if missing else ""))
+    check_name(env.name)
 
 
 def make_problem(env, overrides: dict | None = None):

@@ -689,6 +689,7 @@ def validate_parameters(problem: ReachAvoidProblem) -> None:
     from .conformal import min_samples
 
     name = getattr(problem, "name", type(problem).__name__)
+    check_name(name)
 
     def label(attr: str) -> str:
         return f"{name}: {attr}"
@@ -734,6 +735,21 @@ def validate_parameters(problem: ReachAvoidProblem) -> None:
         bad(f"ig_actions must have shape (K, {m}) with K >= 1, got {acts.shape}")
     if np.any(acts < lo - 1e-9) or np.any(acts > hi + 1e-9):
         bad("ig_actions must lie inside the input box [u_low, u_high]")
+
+
+def check_name(name) -> str:
+    """A problem's ``name`` is a plain name (`_NAME_RE`: letters, digits, ``_.+-``, at most
+    64, not starting with a dot); returns it or raises `InvalidParameterError`.
+
+    The name becomes part of file paths (the default checkpoint ``models/<name>.pt``, the run
+    folder ``runs/train-<name>-s<seed>``), so a name such as ``../../x`` would write outside
+    them; registered names obey the same rule (`beliefcert.spec.EnvSpec`)."""
+    if not isinstance(name, str) or not _NAME_RE.fullmatch(name):
+        raise InvalidParameterError(
+            f"a problem's name must be a name of letters, digits and _.+- (at most 64, "
+            f"starting with a letter or digit; it names the problem's files, models/<name>.pt "
+            f"and runs/train-<name>-s<seed>), got {name!r}")
+    return name
 
 
 def rate_steps(period: float, dt: float, what: str) -> int:
@@ -1039,7 +1055,40 @@ def check_problem(problem: ReachAvoidProblem, *, n_samples: int = 256, seed: int
     switch (`_check_geometry`); every overridable numeric field of a dataclass problem holds
     the value it is built with (`_check_overrides_reflected`).  Random states come from ``seed``; ``n_samples``
     sets their number (and the number of boundary segments).
+
+    A member that raises (a user's ``sample_initial`` that fails, a ``sigma`` that is a list
+    and has no ``ndim``) fails the check too: `ProblemDefinitionError` naming the exception
+    and where it was raised (`_raised_in`), not the exception itself.
     """
+    from .errors import BeliefCertError
+
+    try:
+        _conformance(problem, n_samples, seed)
+    except BeliefCertError:
+        raise
+    except Exception as exc:
+        raise ProblemDefinitionError(
+            f"{getattr(problem, 'name', problem)}: the conformance check stopped on "
+            f"{type(exc).__name__}: {exc} ({_raised_in(exc)})") from exc
+
+
+def _raised_in(exc: BaseException) -> str:
+    """Where ``exc`` was raised: the innermost frame outside numpy and the standard library
+    (the problem's own code if it raised there, else the check that called it)."""
+    import os
+    import traceback
+
+    frames = traceback.extract_tb(exc.__traceback__)
+    skip = (os.path.dirname(np.__file__), os.path.dirname(os.__file__))
+    own = [f for f in frames if not f.filename.startswith(skip)] or frames
+    if not own:
+        return "no traceback"
+    f = own[-1]
+    return f"raised in {f.name}, {os.path.basename(f.filename)}:{f.lineno}"
+
+
+def _conformance(problem, n_samples: int, seed: int) -> None:
+    """The checks of `check_problem` (which turns an exception of a member into a failure)."""
     def fail(msg: str) -> None:
         raise ProblemDefinitionError(f"{getattr(problem, 'name', problem)}: {msg}")
 

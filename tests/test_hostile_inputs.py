@@ -1,0 +1,92 @@
+"""Hostile user inputs are refused with one line, before any work and without touching files.
+
+Found by an adversarial pass over the CLI (flags, files, MODULE:FACTORY problems): each test
+names the defect it catches.  See also test_cli_hardening.py, test_untrusted_files.py and
+test_validation.py for the earlier rounds.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from beliefcert import problems
+from beliefcert.errors import InvalidParameterError, ProblemDefinitionError
+from beliefcert.problem import check_name, check_problem
+
+
+class _Wrap:
+    """A user's problem that forwards everything to a shipped one."""
+
+    def __init__(self, inner, **replace):
+        self._inner, self._replace = inner, replace
+
+    def __getattr__(self, item):
+        if item in self._replace:
+            return self._replace[item]
+        return getattr(self._inner, item)
+
+
+class _SamplerRaises(_Wrap):
+    def sample_initial(self, N, rng):
+        raise ValueError("sampler broke")
+
+
+# ------------------------------------------------------------------ problem names
+@pytest.mark.parametrize("name", ["../../etc/x", "a/b", ".hidden", "", "x" * 65, 7, None])
+def test_a_problem_name_that_is_no_plain_name_is_refused(name):
+    """The name becomes part of paths (models/<name>.pt, runs/train-<name>-s<seed>): before
+    the fix `beliefcert train --env mod:factory` with name '../../etc/x' wrote
+    <repo>/models/../../etc/x.pt, outside the repository."""
+    p = _Wrap(problems.make("toy1d"), name=name)
+    with pytest.raises(InvalidParameterError, match="name must be a name of letters"):
+        check_name(name)
+    with pytest.raises(ProblemDefinitionError, match="name must be a name"):
+        check_problem(p, n_samples=16)
+    from beliefcert.evaluate import make_problem
+    with pytest.raises(InvalidParameterError, match="name must be a name"):
+        make_problem(p)
+
+
+def test_train_refuses_a_path_like_name_before_writing_anything(tmp_path):
+    from beliefcert.learning.train import train
+
+    with pytest.raises(InvalidParameterError, match="name must be a name"):
+        train(_Wrap(problems.make("toy1d"), name="../x"), steps=10, out=tmp_path / "m.pt",
+              work_dir=tmp_path / "w", progress=False)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_plain_names_pass():
+    for name in problems.names() + ["my_world-2", "a.b+c"]:
+        assert check_name(name) == name
+
+
+# ------------------------------------------------------------------ check_problem
+@pytest.mark.parametrize("problem, needle", [
+    (lambda: _SamplerRaises(problems.make("toy1d")), r"ValueError: sampler broke \(raised in sample_initial"),
+    (lambda: _Wrap(problems.make("toy1d"), sigma=[[0.3]]), "AttributeError"),
+    (lambda: _Wrap(problems.make("toy1d"), drift=lambda X: 1 / 0), "ZeroDivisionError"),
+], ids=["sampler-raises", "sigma-a-list", "drift-raises"])
+def test_a_member_that_raises_fails_the_check_not_the_caller(problem, needle):
+    """Before the fix the exception escaped `check_problem` (only ProblemDefinitionError was
+    turned into a one-line error by ``--env MODULE:FACTORY``), so the CLI printed a
+    traceback."""
+    with pytest.raises(ProblemDefinitionError, match=needle):
+        check_problem(problem(), n_samples=16)
+
+
+def test_a_raising_factory_problem_is_one_line_on_the_cli(tmp_path, monkeypatch, capsys):
+    (tmp_path / "hostile_world.py").write_text(
+        "from beliefcert.problems.toy1d import Toy1D\n"
+        "class Broken(Toy1D):\n"
+        "    def sample_initial(self, N, rng):\n"
+        "        raise ValueError('sampler broke')\n"
+        "def make():\n"
+        "    return Broken()\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    from beliefcert.cli import main
+
+    assert main(["simulate", "--env", "hostile_world:make"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "sampler broke" in err[0] and "sample_initial" in err[0]
