@@ -90,3 +90,40 @@ def test_a_raising_factory_problem_is_one_line_on_the_cli(tmp_path, monkeypatch,
     assert main(["simulate", "--env", "hostile_world:make"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "sampler broke" in err[0] and "sample_initial" in err[0]
+
+
+# ------------------------------------------------------------------ one file, two roles
+@pytest.mark.parametrize("argv, needle", [
+    (["simulate", "--env", "toy1d", "--plot", "{d}/x.png", "--json", "{d}/x.png"],
+     "--json and --plot name the same file"),
+    (["simulate", "--env", "toy1d", "--plot", "{d}/x.gif", "--animate", "{d}/../{n}/x.gif"],
+     "--plot and --animate name the same file"),
+    (["simulate", "--env", "lightdark", "--controller", "ours", "--model", "{d}/m.pt",
+      "--json", "{d}/m.pt"], "--json '.*m.pt' is the file --model reads"),
+    (["evaluate", "--env", "lightdark", "--controller", "ours", "--opt", "model={d}/m.pt",
+      "--json", "{d}/link.pt"], "--json '.*link.pt' is the file --model reads"),
+    (["evaluate", "--env", "toy1d", "--stream", "{d}/s.jsonl", "--json", "{d}/s.jsonl"],
+     "--json and --stream name the same file"),
+    (["evaluate", "--env", "lightdark", "--controller", "ours", "--model", "{d}/m.pt",
+      "--stream", "{d}/m.pt"], "--stream '.*m.pt' is the file --model reads"),
+    (["analyze", "two-particle", "--model", "{d}/m.pt", "--json", "{d}/m.pt"],
+     "--json '.*m.pt' is the file --model reads"),
+], ids=["plot-json", "plot-animate", "json-model", "json-model-symlink", "json-stream",
+        "stream-model", "analyze-json-model"])
+def test_one_file_in_two_roles_is_refused_before_the_work(tmp_path, argv, needle, capsys):
+    """Before the fix each pair ran: the JSON was written and then replaced by the plot,
+    `--json s.jsonl --stream s.jsonl` replaced the resumable stream with the summary, and
+    `--json m.pt --model m.pt` replaced the checkpoint it had just read."""
+    from beliefcert.cli import main
+
+    model = tmp_path / "m.pt"
+    model.write_bytes(b"checkpoint bytes")
+    (tmp_path / "link.pt").symlink_to(model)
+    argv = [a.format(d=tmp_path, n=tmp_path.name) for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1
+    import re
+    assert re.search(needle, err), err
+    assert model.read_bytes() == b"checkpoint bytes"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link.pt", "m.pt"]

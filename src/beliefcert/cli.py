@@ -7,7 +7,8 @@ Nothing is lost and nothing runs in vain:
 
 * every output (``--json``, ``--plot``, ``--animate``, ``--out``, ``--work-dir``) is checked
   *before* the work (writable place, supported format: `beliefcert.io.plot_formats`, `ANIMATION_FORMATS`),
-  and written atomically (temporary file + rename) afterwards;
+  and written atomically (temporary file + rename) afterwards; no two outputs name one file
+  and no output names a file the command reads (``--model``, ``--stream``; `_check_files`);
 * numeric flags are parsed strictly (integers as integers, floats finite) and range-checked
   (seeds in [0, 2**63 - 1], counts >= 1) before the command starts;
 * `beliefcert.BeliefCertError` -> exit 2 with one line; Ctrl-C -> ``interrupted``, exit 130;
@@ -28,7 +29,7 @@ import numpy as np
 
 from . import validate
 from .errors import BeliefCertError, InvalidParameterError
-from .io import (ANIMATION_FORMATS, atomic_write_text, check_output_dir,
+from .io import (ANIMATION_FORMATS, atomic_write_text, check_distinct_files, check_output_dir,
                  check_output_path, plot_formats)
 
 EPILOG = """examples:
@@ -86,6 +87,19 @@ def _check_args(args) -> None:
             validate.count(f"--{flag.replace('_', '-')}", value)
     if getattr(args, "record_particles", None) is not None:
         validate.count("--record-particles", args.record_particles, lo=0)
+
+
+def _check_files(args) -> None:
+    """The files of one command are distinct (`beliefcert.io.check_distinct_files`): no two
+    outputs (``--json``, ``--plot``, ``--animate``, ``--stream``, ``--readme``) name one
+    file, and none names the checkpoint the command reads (``--model`` or ``--opt model``)
+    or its ``--stream``, before any work."""
+    outputs = {f"--{flag}": getattr(args, flag, None)
+               for flag in ("json", "plot", "animate", "stream", "readme")}
+    model = getattr(args, "model", None)
+    if getattr(args, "opt", None):
+        model = _kv(args.opt, "--opt").get("model", model)
+    check_distinct_files(outputs, {"--model": model, "--stream": getattr(args, "stream", None)})
 
 
 def _controller_flags() -> dict:
@@ -772,6 +786,7 @@ def main(argv: list[str] | None = None) -> int:
         warnings.showwarning = _one_line_warning
         try:
             _check_args(args)
+            _check_files(args)
             status = int(args.func(args) or 0)
             sys.stdout.flush()      # a closed pipe shows here, inside the handlers below
             return status

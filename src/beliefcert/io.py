@@ -156,6 +156,38 @@ def check_output_dir(path: str | os.PathLike, *, what: str = "output folder") ->
     return p
 
 
+def same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Whether two paths name one file: equal once made absolute with symbolic links and
+    ``..`` resolved, or (both existing) the same inode (a hard link)."""
+    if os.path.realpath(os.path.abspath(a)) == os.path.realpath(os.path.abspath(b)):
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except (OSError, ValueError):
+        return False
+
+
+def check_distinct_files(outputs: dict, inputs: dict | None = None) -> None:
+    """Refuse, before any work, two outputs that name one file (the second write would
+    replace the first) and an output that names a file an input flag reads (the output would
+    replace it: ``--json m.pt --model m.pt``).  ``outputs`` and ``inputs`` map a flag to its
+    path (None: not given); a flag in both (``--stream``, read and appended) is compared
+    with the other flags only."""
+    outs = [(k, v) for k, v in outputs.items() if v is not None and str(v) != ""]
+    ins = [(k, v) for k, v in (inputs or {}).items() if v is not None and str(v) != ""]
+    for i, (ka, a) in enumerate(outs):
+        for kb, b in outs[i + 1:]:
+            if same_file(a, b):
+                raise InvalidParameterError(
+                    f"{ka} and {kb} name the same file {str(a)!r} (the second write would "
+                    f"replace the first); give each its own file")
+        for kb, b in ins:
+            if kb != ka and same_file(a, b):
+                raise InvalidParameterError(
+                    f"{ka} {str(a)!r} is the file {kb} reads (writing there would destroy it); "
+                    f"give {ka} another file")
+
+
 #: room a temporary name beside a file needs (``.<name>.<8 random>.tmp<suffix>``, `_tmp_in`)
 _TMP_EXTRA = 16
 
