@@ -127,3 +127,58 @@ def test_one_file_in_two_roles_is_refused_before_the_work(tmp_path, argv, needle
     assert re.search(needle, err), err
     assert model.read_bytes() == b"checkpoint bytes"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["link.pt", "m.pt"]
+
+
+# ------------------------------------------------------------------ numbers as text
+BIG = "1" * 5000        # more digits than int() converts (sys.get_int_max_str_digits: 4300)
+
+
+@pytest.mark.parametrize("text", [BIG, f"0-{BIG}", f"{BIG}-{BIG}"])
+def test_seed_lists_with_a_5000_digit_number_are_refused(text):
+    """Before the fix parse_seeds called int() on the digits: ValueError 'Exceeds the limit
+    (4300 digits) for integer string conversion', a traceback from `train --seeds`."""
+    from beliefcert.learning.sweep import parse_seeds
+
+    with pytest.raises(InvalidParameterError, match=r"--seeds must be an integer in \[0, "
+                                                    r".*\(5002 characters\)"):
+        parse_seeds(text, "--seeds")
+
+
+def test_integer_text_is_read_exactly():
+    """Before the fix a text went through float(): '9007199254740993' (2**53 + 1) became
+    9007199254740992."""
+    from beliefcert import validate
+
+    assert validate.integer("k", str(2**53 + 1)) == 2**53 + 1
+    assert validate.seed(str(2**63 - 1)) == 2**63 - 1
+    assert validate.integer("k", " 12 ") == 12 and validate.integer("k", "3.0") == 3
+    with pytest.raises(InvalidParameterError, match=r"\(5002 characters\)"):
+        validate.integer("k", BIG)
+    with pytest.raises(InvalidParameterError):
+        validate.integer("k", "2.5")
+
+
+@pytest.mark.parametrize("subsets", ["²", BIG, "1,,2", "-1", "2.5"])
+def test_bad_subsets_are_one_line(subsets, capsys):
+    """Before the fix '²' passed str.isdigit() and int('²') raised ValueError (a traceback);
+    so did a 5000-digit view count."""
+    from beliefcert.cli import main
+
+    assert main(["analyze", "decrease-test", "--env", "lightdark", "--subsets", subsets]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--subsets must be integers >= 0" in err
+    assert len(err) < 300
+
+
+def test_out_of_memory_is_one_line(monkeypatch, capsys):
+    """An allocation no guard foresaw (e.g. --opt subsets=99999999 of ours) raised a
+    MemoryError traceback; now one line and exit 2."""
+    from beliefcert import cli
+
+    def oom(args):
+        raise MemoryError("Unable to allocate 7.45 TiB for an array")
+
+    monkeypatch.setattr(cli, "cmd_list", oom)
+    assert cli.main(["list"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("beliefcert: error: out of memory")

@@ -13,7 +13,8 @@ Nothing is lost and nothing runs in vain:
   (seeds in [0, 2**63 - 1], counts >= 1) before the command starts;
 * `beliefcert.BeliefCertError` -> exit 2 with one line; Ctrl-C -> ``interrupted``, exit 130;
   an operating-system error (reading an input, or writing after the preflight: a full
-  disk) -> one line, exit 2;
+  disk) or a `MemoryError` (an allocation no guard of `beliefcert.resources` foresaw)
+  -> one line, exit 2;
 * warnings (e.g. a capped worker count) are printed as one ``beliefcert: warning:`` line.
 """
 from __future__ import annotations
@@ -510,8 +511,7 @@ def _analyze_decrease(args) -> int:
     if args.subsets is None:
         views = [SUBSETS] + [k for k in (0, 16) if k != SUBSETS]
     else:
-        views = [int(v) if v.strip().isdigit() else _bad_subsets(args.subsets)
-                 for v in args.subsets.split(",")]
+        views = [_subset(v, args.subsets) for v in args.subsets.split(",")]
     for flag in ("beliefs", "mc"):
         if getattr(args, flag) is not None:
             validate.count(f"--{flag}", getattr(args, flag), lo=2 if flag == "mc" else 1)
@@ -558,9 +558,14 @@ def _analyze_admissibility(args) -> int:
     return 0
 
 
-def _bad_subsets(text: str):
-    raise InvalidParameterError(f"--subsets must be integers >= 0 separated by commas "
-                                f"(0 = all particles), got {text!r}")
+def _subset(part: str, text: str) -> int:
+    """One view of ``--subsets`` (`validate.integer`: '²' or a 5000-digit number is refused
+    with the rule, not a ValueError)."""
+    try:
+        return validate.integer("--subsets", part, lo=0)
+    except InvalidParameterError:
+        raise InvalidParameterError(f"--subsets must be integers >= 0 separated by commas "
+                                    f"(0 = all particles), got {validate.shown(text)}") from None
 
 
 def cmd_demo(args) -> int:
@@ -801,6 +806,10 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         except OSError as exc:      # e.g. an input file name too long, a full disk
             print(f"beliefcert: error: {exc}", file=sys.stderr)
+            return 2
+        except MemoryError as exc:  # a size no guard foresaw (beliefcert.resources)
+            print(f"beliefcert: error: out of memory ({validate.shown(str(exc), 160)}); use "
+                  f"fewer particles, episodes, workers or views (--opt subsets)", file=sys.stderr)
             return 2
     # only a Ctrl-C gets here: every other path of the try returns
     _drop_interrupted_objects(hook)

@@ -19,7 +19,16 @@ MAX_SEED = 2**63 - 1
 
 
 def _bad(name: str, value, rule: str) -> InvalidParameterError:
-    return InvalidParameterError(f"{name} must be {rule}, got {value!r}")
+    return InvalidParameterError(f"{name} must be {rule}, got {shown(value)}")
+
+
+def shown(value, limit: int = 80) -> str:
+    """``repr(value)``, cut to about ``limit`` characters (a 5000-digit number is named by
+    its start and its length, not printed whole)."""
+    text = repr(value)
+    if len(text) <= limit:
+        return text
+    return f"{text[:limit - 20]}... ({len(text)} characters)"
 
 
 def real(name: str, value, *, lo: float | None = None, hi: float | None = None,
@@ -48,6 +57,8 @@ def integer(name: str, value, *, lo: int | None = None, hi: int | None = None) -
         raise _bad(name, value, rule)
     if isinstance(value, numbers.Integral):
         v = int(value)
+    elif isinstance(value, str) and _exact_int(value) is not None:
+        v = _exact_int(value)      # exact: float() would round 2**53 + 1 to 2**53
     else:
         try:
             f = float(value) if not isinstance(value, str) else float(value.strip())
@@ -59,6 +70,16 @@ def integer(name: str, value, *, lo: int | None = None, hi: int | None = None) -
     if (lo is not None and v < lo) or (hi is not None and v > hi):
         raise _bad(name, value, rule)
     return v
+
+
+def _exact_int(text: str) -> int | None:
+    """The integer a text of digits spells (``int``'s syntax), else None; None too for a
+    text of more digits than Python converts (``sys.get_int_max_str_digits``: 4300), which
+    `integer` then reads as a float (inf: refused) instead of raising ValueError."""
+    try:
+        return int(text.strip())
+    except ValueError:
+        return None
 
 
 def seed(value, name: str = "seed") -> int:

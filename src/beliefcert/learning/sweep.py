@@ -49,14 +49,14 @@ def parse_seeds(text, what: str = "--seeds") -> list[int]:
             part = part.strip()
             m = re.fullmatch(r"(\d+)\s*-\s*(\d+)", part)
             if m:
-                a, b = int(m.group(1)), int(m.group(2))
+                a, b = V.seed(m.group(1), what), V.seed(m.group(2), what)
                 if b < a:
                     raise InvalidParameterError(f"{what}: range {part!r} is empty (end < start)")
                 if b - a + 1 > MAX_SEEDS:
                     raise InvalidParameterError(f"{what}: range {part!r} has more than {MAX_SEEDS} seeds")
                 seeds.extend(V.seed(s, what) for s in range(a, b + 1))
             elif re.fullmatch(r"\d+", part):
-                seeds.append(V.seed(int(part), what))
+                seeds.append(V.seed(part, what))
             else:
                 raise InvalidParameterError(f"{what} must look like 0-3 or 0,2,5 (non-negative "
                                             f"integers), got the part {part!r} in {text!r}")
