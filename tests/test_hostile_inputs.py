@@ -6,6 +6,8 @@ test_validation.py for the earlier rounds.
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -182,3 +184,64 @@ def test_out_of_memory_is_one_line(monkeypatch, capsys):
     assert cli.main(["list"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("beliefcert: error: out of memory")
+
+
+# ------------------------------------------------------------------ checkpoints
+def _deflated_checkpoint(path, n_weights: int) -> None:
+    """A checkpoint whose entries are deflated: small on disk, n_weights * 4 bytes unpacked."""
+    import io
+    import zipfile
+
+    import torch
+
+    buf = io.BytesIO()
+    torch.save({"format": "beliefcert-bclf", "format_version": 1,
+                "state_dict": {"w": torch.zeros(n_weights)}, "meta": {}}, buf)
+    src = zipfile.ZipFile(io.BytesIO(buf.getvalue()))
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as out:
+        for info in src.infolist():
+            out.writestr(info.filename, src.read(info.filename))
+
+
+def test_a_zip_bomb_checkpoint_is_refused_before_torch_unpacks_it(tmp_path, monkeypatch):
+    """torch.load(weights_only=True) reads deflated entries: a 1 MB file may unpack to 1 GB
+    and was allocated whole before MAX_PARAMETERS was looked at.  (The limit is lowered here
+    so that the test file stays small.)"""
+    import torch
+
+    from beliefcert.errors import CheckpointError
+    from beliefcert.learning import checkpoint
+
+    bomb = tmp_path / "bomb.pt"
+    _deflated_checkpoint(bomb, 1_000_000)            # 4 MB of zeros in a few kB
+    assert bomb.stat().st_size < 100_000
+    monkeypatch.setattr(checkpoint, "MAX_UNPACKED_BYTES", 2_000_000)
+
+    def never(*a, **k):
+        raise AssertionError("torch.load was called on the bomb")
+
+    monkeypatch.setattr(torch, "load", never)
+    with pytest.raises(CheckpointError, match="unpacks to 4,00.* bytes, more than a checkpoint"):
+        checkpoint.load_checkpoint(bomb)
+
+
+def test_shipped_models_are_far_below_the_unpacked_limit():
+    import zipfile
+
+    from beliefcert.learning.checkpoint import MAX_UNPACKED_BYTES, default_model_dir
+
+    for p in default_model_dir().glob("*.pt"):
+        with zipfile.ZipFile(p) as z:
+            assert sum(i.file_size for i in z.infolist()) < MAX_UNPACKED_BYTES / 100
+
+
+def test_a_device_as_model_is_not_called_missing(tmp_path):
+    """`--model /dev/null` said 'does not exist'."""
+    from beliefcert.errors import CheckpointError
+    from beliefcert.learning.checkpoint import load_checkpoint
+
+    fifo = tmp_path / "pipe.pt"
+    os.mkfifo(fifo)
+    for p in ("/dev/null", fifo):
+        with pytest.raises(CheckpointError, match="is not a regular file"):
+            load_checkpoint(p)

@@ -117,10 +117,14 @@ def load_checkpoint(path, problem=None) -> BCLFCheckpoint:
         raise CheckpointError(f"BCLF checkpoint {str(path)!r} is a folder, not a checkpoint "
                               f"file (give the .pt file itself"
                               + (f"; it holds {', '.join(inside)})" if inside else ")"))
+    if path.exists() and not path.is_file():
+        raise CheckpointError(f"BCLF checkpoint {str(path)!r} is not a regular file (a device, "
+                              f"pipe or socket); give the .pt file itself")
     if not path.is_file():
         raise CheckpointError(f"BCLF checkpoint {str(path)!r} does not exist"
                               + (" (train one with `beliefcert train --env ENV`)" if problem is None
                                  else f" (train one with `beliefcert train --env {problem.name}`)"))
+    _check_archive_size(path)
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:   # corrupt zip, truncated file, foreign pickle, ...
@@ -198,6 +202,31 @@ def load_checkpoint(path, problem=None) -> BCLFCheckpoint:
 #: the most weights a checkpoint's architecture may declare (the shipped ones have < 0.2 M):
 #: a hostile file cannot make `load_checkpoint` allocate gigabytes
 MAX_PARAMETERS = 50_000_000
+#: the most bytes the entries of a checkpoint archive may unpack to: `MAX_PARAMETERS` float64
+#: weights and 16 MiB of metadata (the shipped ones: < 0.6 MB)
+MAX_UNPACKED_BYTES = 8 * MAX_PARAMETERS + 16 * 2**20
+
+
+def _check_archive_size(path: Path) -> None:
+    """Refuse a checkpoint archive whose entries unpack to more than `MAX_UNPACKED_BYTES`,
+    before `torch.load` unpacks them.  ``torch.save`` stores its entries uncompressed, but
+    ``torch.load`` also reads deflated ones, so a file of 1 MB could unpack to 1 GB of
+    zeros (a zip bomb) and be allocated whole before any check; the sizes come from the
+    archive's directory, which is what the reader allocates by.  A file that is no zip
+    archive is left to `torch.load` (which refuses it or reads torch's legacy format)."""
+    import zipfile
+
+    try:
+        if not zipfile.is_zipfile(path):
+            return
+        with zipfile.ZipFile(path) as z:
+            total = sum(max(0, int(i.file_size)) for i in z.infolist())
+    except (OSError, zipfile.BadZipFile, ValueError, EOFError):
+        return                       # torch.load reports the damage
+    if total > MAX_UNPACKED_BYTES:
+        raise CheckpointError(
+            f"{str(path)!r} unpacks to {total:,} bytes, more than a checkpoint may hold "
+            f"({MAX_UNPACKED_BYTES:,}: {MAX_PARAMETERS:,} weights): a foreign or hostile file")
 _MAX_WIDTH = 65_536
 
 
