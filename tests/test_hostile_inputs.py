@@ -245,3 +245,20 @@ def test_a_device_as_model_is_not_called_missing(tmp_path):
     for p in ("/dev/null", fifo):
         with pytest.raises(CheckpointError, match="is not a regular file"):
             load_checkpoint(p)
+
+
+@pytest.mark.parametrize("argv", [
+    ["simulate", "--env", "lightdark", "--controller", "ours", "--model", ""],
+    ["simulate", "--env", "lightdark", "--controller", "ours", "--opt", "model= "],
+    ["evaluate", "--env", "lightdark", "--controller", "ours", "--model", "", "--episodes", "1"],
+    ["analyze", "two-particle", "--model", "", "--samples", "10"],
+    ["analyze", "decrease-test", "--env", "lightdark", "--model", ""],
+], ids=["simulate", "opt", "evaluate", "two-particle", "decrease-test"])
+def test_an_empty_model_path_is_refused_not_read_as_the_default(argv, capsys):
+    """Before the fix `--model ""` (e.g. `--model "$MODEL"` with MODEL unset) ran with the
+    shipped checkpoint and said nothing."""
+    from beliefcert.cli import main
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "model: empty path" in err

@@ -90,17 +90,26 @@ def _check_args(args) -> None:
         validate.count("--record-particles", args.record_particles, lo=0)
 
 
+#: the flags that name a file or folder (``dest`` names)
+PATH_FLAGS = ("json", "plot", "animate", "stream", "readme", "model", "out", "work_dir", "results")
+
+
 def _check_files(args) -> None:
-    """The files of one command are distinct (`beliefcert.io.check_distinct_files`): no two
-    outputs (``--json``, ``--plot``, ``--animate``, ``--stream``, ``--readme``) name one
-    file, and none names the checkpoint the command reads (``--model`` or ``--opt model``)
-    or its ``--stream``, before any work."""
-    outputs = {f"--{flag}": getattr(args, flag, None)
-               for flag in ("json", "plot", "animate", "stream", "readme")}
-    model = getattr(args, "model", None)
-    if getattr(args, "opt", None):
-        model = _kv(args.opt, "--opt").get("model", model)
-    check_distinct_files(outputs, {"--model": model, "--stream": getattr(args, "stream", None)})
+    """The file flags of one command, before any work: none is empty (``--model ""``, e.g.
+    from an unset shell variable, silently meant the shipped model), and the files are
+    distinct (`beliefcert.io.check_distinct_files`): no two outputs (``--json``, ``--plot``,
+    ``--animate``, ``--stream``, ``--readme``) name one file, and none names the checkpoint
+    the command reads (``--model`` or ``--opt model``) or its ``--stream``."""
+    given = {f"--{flag.replace('_', '-')}": getattr(args, flag, None) for flag in PATH_FLAGS}
+    if getattr(args, "opt", None) and "model" in _kv(args.opt, "--opt"):
+        given["--opt model"] = _kv(args.opt, "--opt")["model"]
+    for flag, value in given.items():
+        if isinstance(value, str) and not value.strip():
+            raise InvalidParameterError(f"{flag}: empty path; name a file, or leave the flag "
+                                        f"out for its default")
+    outputs = {flag: given[flag] for flag in ("--json", "--plot", "--animate", "--stream", "--readme")}
+    model = given.get("--opt model", given["--model"])
+    check_distinct_files(outputs, {"--model": model, "--stream": given["--stream"]})
 
 
 def _controller_flags() -> dict:
