@@ -262,3 +262,33 @@ def test_an_empty_model_path_is_refused_not_read_as_the_default(argv, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "model: empty path" in err
+
+
+# ------------------------------------------------------------------ interrupts
+def test_an_error_raised_while_a_ctrl_c_unwinds_is_the_ctrl_c(monkeypatch, capsys):
+    """matplotlib's PillowWriter, interrupted in its first frame, raises IndexError from its
+    cleanup (seen with `simulate --animate` and Ctrl-C about 2 s in): before the fix that
+    IndexError left main() as a traceback, exit 1, instead of 'interrupted', exit 130."""
+    from beliefcert import cli
+
+    def interrupted_writer(args):
+        frames = []
+        try:
+            raise KeyboardInterrupt
+        finally:
+            frames[0]                      # the writer's cleanup
+
+    monkeypatch.setattr(cli, "cmd_list", interrupted_writer)
+    assert cli.main(["list"]) == 130
+    assert capsys.readouterr().err == "interrupted\n"
+
+
+def test_an_ordinary_error_is_not_taken_for_a_ctrl_c(monkeypatch):
+    from beliefcert import cli
+
+    def broken(args):
+        raise IndexError("a bug")
+
+    monkeypatch.setattr(cli, "cmd_list", broken)
+    with pytest.raises(IndexError, match="a bug"):
+        cli.main(["list"])

@@ -801,7 +801,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             _check_args(args)
             _check_files(args)
-            status = int(args.func(args) or 0)
+            status = int(_run(args) or 0)
             sys.stdout.flush()      # a closed pipe shows here, inside the handlers below
             return status
         except BeliefCertError as exc:
@@ -824,6 +824,31 @@ def main(argv: list[str] | None = None) -> int:
     _drop_interrupted_objects(hook)
     print("interrupted", file=sys.stderr)
     return 130
+
+
+def _run(args):
+    """``args.func(args)``, with an exception raised while a Ctrl-C was being handled turned
+    back into the Ctrl-C: matplotlib's PillowWriter, stopped in its first frame, raises
+    IndexError from its cleanup (``self._frames[0]``), which replaced the KeyboardInterrupt
+    and printed a traceback instead of ``interrupted``."""
+    try:
+        return args.func(args)
+    except Exception as exc:
+        if _during_interrupt(exc):
+            raise KeyboardInterrupt from exc
+        raise
+
+
+def _during_interrupt(exc: BaseException) -> bool:
+    """Whether a KeyboardInterrupt is in ``exc``'s chain of causes and contexts."""
+    seen = set()
+    e = exc
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False
 
 
 def _ignore_unraisable(_unraisable) -> None:
