@@ -7,12 +7,14 @@ Nothing is lost and nothing runs in vain:
 
 * every output (``--json``, ``--plot``, ``--animate``, ``--out``, ``--work-dir``) is checked
   *before* the work (writable place, supported format: `beliefcert.io.plot_formats`, `ANIMATION_FORMATS`),
-  and written atomically (temporary file + rename) afterwards;
+  and written atomically (temporary file + rename) afterwards; no two outputs name one file
+  and no output names a file the command reads (``--model``, ``--stream``; `_check_files`);
 * numeric flags are parsed strictly (integers as integers, floats finite) and range-checked
   (seeds in [0, 2**63 - 1], counts >= 1) before the command starts;
 * `beliefcert.BeliefCertError` -> exit 2 with one line; Ctrl-C -> ``interrupted``, exit 130;
   an operating-system error (reading an input, or writing after the preflight: a full
-  disk) -> one line, exit 2;
+  disk) or a `MemoryError` (an allocation no guard of `beliefcert.resources` foresaw)
+  -> one line, exit 2;
 * warnings (e.g. a capped worker count) are printed as one ``beliefcert: warning:`` line.
 """
 from __future__ import annotations
@@ -28,7 +30,7 @@ import numpy as np
 
 from . import validate
 from .errors import BeliefCertError, InvalidParameterError
-from .io import (ANIMATION_FORMATS, atomic_write_text, check_output_dir,
+from .io import (ANIMATION_FORMATS, atomic_write_text, check_distinct_files, check_output_dir,
                  check_output_path, plot_formats)
 
 EPILOG = """examples:
@@ -86,6 +88,28 @@ def _check_args(args) -> None:
             validate.count(f"--{flag.replace('_', '-')}", value)
     if getattr(args, "record_particles", None) is not None:
         validate.count("--record-particles", args.record_particles, lo=0)
+
+
+#: the flags that name a file or folder (``dest`` names)
+PATH_FLAGS = ("json", "plot", "animate", "stream", "readme", "model", "out", "work_dir", "results")
+
+
+def _check_files(args) -> None:
+    """The file flags of one command, before any work: none is empty (``--model ""``, e.g.
+    from an unset shell variable, silently meant the shipped model), and the files are
+    distinct (`beliefcert.io.check_distinct_files`): no two outputs (``--json``, ``--plot``,
+    ``--animate``, ``--stream``, ``--readme``) name one file, and none names the checkpoint
+    the command reads (``--model`` or ``--opt model``) or its ``--stream``."""
+    given = {f"--{flag.replace('_', '-')}": getattr(args, flag, None) for flag in PATH_FLAGS}
+    if getattr(args, "opt", None) and "model" in _kv(args.opt, "--opt"):
+        given["--opt model"] = _kv(args.opt, "--opt")["model"]
+    for flag, value in given.items():
+        if isinstance(value, str) and not value.strip():
+            raise InvalidParameterError(f"{flag}: empty path; name a file, or leave the flag "
+                                        f"out for its default")
+    outputs = {flag: given[flag] for flag in ("--json", "--plot", "--animate", "--stream", "--readme")}
+    model = given.get("--opt model", given["--model"])
+    check_distinct_files(outputs, {"--model": model, "--stream": given["--stream"]})
 
 
 def _controller_flags() -> dict:
@@ -496,8 +520,7 @@ def _analyze_decrease(args) -> int:
     if args.subsets is None:
         views = [SUBSETS] + [k for k in (0, 16) if k != SUBSETS]
     else:
-        views = [int(v) if v.strip().isdigit() else _bad_subsets(args.subsets)
-                 for v in args.subsets.split(",")]
+        views = [_subset(v, args.subsets) for v in args.subsets.split(",")]
     for flag in ("beliefs", "mc"):
         if getattr(args, flag) is not None:
             validate.count(f"--{flag}", getattr(args, flag), lo=2 if flag == "mc" else 1)
@@ -544,9 +567,14 @@ def _analyze_admissibility(args) -> int:
     return 0
 
 
-def _bad_subsets(text: str):
-    raise InvalidParameterError(f"--subsets must be integers >= 0 separated by commas "
-                                f"(0 = all particles), got {text!r}")
+def _subset(part: str, text: str) -> int:
+    """One view of ``--subsets`` (`validate.integer`: '²' or a 5000-digit number is refused
+    with the rule, not a ValueError)."""
+    try:
+        return validate.integer("--subsets", part, lo=0)
+    except InvalidParameterError:
+        raise InvalidParameterError(f"--subsets must be integers >= 0 separated by commas "
+                                    f"(0 = all particles), got {validate.shown(text)}") from None
 
 
 def cmd_demo(args) -> int:
@@ -772,7 +800,8 @@ def main(argv: list[str] | None = None) -> int:
         warnings.showwarning = _one_line_warning
         try:
             _check_args(args)
-            status = int(args.func(args) or 0)
+            _check_files(args)
+            status = int(_run(args) or 0)
             sys.stdout.flush()      # a closed pipe shows here, inside the handlers below
             return status
         except BeliefCertError as exc:
@@ -787,10 +816,39 @@ def main(argv: list[str] | None = None) -> int:
         except OSError as exc:      # e.g. an input file name too long, a full disk
             print(f"beliefcert: error: {exc}", file=sys.stderr)
             return 2
+        except MemoryError as exc:  # a size no guard foresaw (beliefcert.resources)
+            print(f"beliefcert: error: out of memory ({validate.shown(str(exc), 160)}); use "
+                  f"fewer particles, episodes, workers or views (--opt subsets)", file=sys.stderr)
+            return 2
     # only a Ctrl-C gets here: every other path of the try returns
     _drop_interrupted_objects(hook)
     print("interrupted", file=sys.stderr)
     return 130
+
+
+def _run(args):
+    """``args.func(args)``, with an exception raised while a Ctrl-C was being handled turned
+    back into the Ctrl-C: matplotlib's PillowWriter, stopped in its first frame, raises
+    IndexError from its cleanup (``self._frames[0]``), which replaced the KeyboardInterrupt
+    and printed a traceback instead of ``interrupted``."""
+    try:
+        return args.func(args)
+    except Exception as exc:
+        if _during_interrupt(exc):
+            raise KeyboardInterrupt from exc
+        raise
+
+
+def _during_interrupt(exc: BaseException) -> bool:
+    """Whether a KeyboardInterrupt is in ``exc``'s chain of causes and contexts."""
+    seen = set()
+    e = exc
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False
 
 
 def _ignore_unraisable(_unraisable) -> None:

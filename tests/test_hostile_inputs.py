@@ -1,0 +1,294 @@
+"""Hostile user inputs are refused with one line, before any work and without touching files.
+
+Found by an adversarial pass over the CLI (flags, files, MODULE:FACTORY problems): each test
+names the defect it catches.  See also test_cli_hardening.py, test_untrusted_files.py and
+test_validation.py for the earlier rounds.
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from beliefcert import problems
+from beliefcert.errors import InvalidParameterError, ProblemDefinitionError
+from beliefcert.problem import check_name, check_problem
+
+
+class _Wrap:
+    """A user's problem that forwards everything to a shipped one."""
+
+    def __init__(self, inner, **replace):
+        self._inner, self._replace = inner, replace
+
+    def __getattr__(self, item):
+        if item in self._replace:
+            return self._replace[item]
+        return getattr(self._inner, item)
+
+
+class _SamplerRaises(_Wrap):
+    def sample_initial(self, N, rng):
+        raise ValueError("sampler broke")
+
+
+# ------------------------------------------------------------------ problem names
+@pytest.mark.parametrize("name", ["../../etc/x", "a/b", ".hidden", "", "x" * 65, 7, None])
+def test_a_problem_name_that_is_no_plain_name_is_refused(name):
+    """The name becomes part of paths (models/<name>.pt, runs/train-<name>-s<seed>): before
+    the fix `beliefcert train --env mod:factory` with name '../../etc/x' wrote
+    <repo>/models/../../etc/x.pt, outside the repository."""
+    p = _Wrap(problems.make("toy1d"), name=name)
+    with pytest.raises(InvalidParameterError, match="name must be a name of letters"):
+        check_name(name)
+    with pytest.raises(ProblemDefinitionError, match="name must be a name"):
+        check_problem(p, n_samples=16)
+    from beliefcert.evaluate import make_problem
+    with pytest.raises(InvalidParameterError, match="name must be a name"):
+        make_problem(p)
+
+
+def test_train_refuses_a_path_like_name_before_writing_anything(tmp_path):
+    from beliefcert.learning.train import train
+
+    with pytest.raises(InvalidParameterError, match="name must be a name"):
+        train(_Wrap(problems.make("toy1d"), name="../x"), steps=10, out=tmp_path / "m.pt",
+              work_dir=tmp_path / "w", progress=False)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_plain_names_pass():
+    for name in problems.names() + ["my_world-2", "a.b+c"]:
+        assert check_name(name) == name
+
+
+# ------------------------------------------------------------------ check_problem
+@pytest.mark.parametrize("problem, needle", [
+    (lambda: _SamplerRaises(problems.make("toy1d")), r"ValueError: sampler broke \(raised in sample_initial"),
+    (lambda: _Wrap(problems.make("toy1d"), sigma=[[0.3]]), "AttributeError"),
+    (lambda: _Wrap(problems.make("toy1d"), drift=lambda X: 1 / 0), "ZeroDivisionError"),
+], ids=["sampler-raises", "sigma-a-list", "drift-raises"])
+def test_a_member_that_raises_fails_the_check_not_the_caller(problem, needle):
+    """Before the fix the exception escaped `check_problem` (only ProblemDefinitionError was
+    turned into a one-line error by ``--env MODULE:FACTORY``), so the CLI printed a
+    traceback."""
+    with pytest.raises(ProblemDefinitionError, match=needle):
+        check_problem(problem(), n_samples=16)
+
+
+def test_a_raising_factory_problem_is_one_line_on_the_cli(tmp_path, monkeypatch, capsys):
+    (tmp_path / "hostile_world.py").write_text(
+        "from beliefcert.problems.toy1d import Toy1D\n"
+        "class Broken(Toy1D):\n"
+        "    def sample_initial(self, N, rng):\n"
+        "        raise ValueError('sampler broke')\n"
+        "def make():\n"
+        "    return Broken()\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    from beliefcert.cli import main
+
+    assert main(["simulate", "--env", "hostile_world:make"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "sampler broke" in err[0] and "sample_initial" in err[0]
+
+
+# ------------------------------------------------------------------ one file, two roles
+@pytest.mark.parametrize("argv, needle", [
+    (["simulate", "--env", "toy1d", "--plot", "{d}/x.png", "--json", "{d}/x.png"],
+     "--json and --plot name the same file"),
+    (["simulate", "--env", "toy1d", "--plot", "{d}/x.gif", "--animate", "{d}/../{n}/x.gif"],
+     "--plot and --animate name the same file"),
+    (["simulate", "--env", "lightdark", "--controller", "ours", "--model", "{d}/m.pt",
+      "--json", "{d}/m.pt"], "--json '.*m.pt' is the file --model reads"),
+    (["evaluate", "--env", "lightdark", "--controller", "ours", "--opt", "model={d}/m.pt",
+      "--json", "{d}/link.pt"], "--json '.*link.pt' is the file --model reads"),
+    (["evaluate", "--env", "toy1d", "--stream", "{d}/s.jsonl", "--json", "{d}/s.jsonl"],
+     "--json and --stream name the same file"),
+    (["evaluate", "--env", "lightdark", "--controller", "ours", "--model", "{d}/m.pt",
+      "--stream", "{d}/m.pt"], "--stream '.*m.pt' is the file --model reads"),
+    (["analyze", "two-particle", "--model", "{d}/m.pt", "--json", "{d}/m.pt"],
+     "--json '.*m.pt' is the file --model reads"),
+], ids=["plot-json", "plot-animate", "json-model", "json-model-symlink", "json-stream",
+        "stream-model", "analyze-json-model"])
+def test_one_file_in_two_roles_is_refused_before_the_work(tmp_path, argv, needle, capsys):
+    """Before the fix each pair ran: the JSON was written and then replaced by the plot,
+    `--json s.jsonl --stream s.jsonl` replaced the resumable stream with the summary, and
+    `--json m.pt --model m.pt` replaced the checkpoint it had just read."""
+    from beliefcert.cli import main
+
+    model = tmp_path / "m.pt"
+    model.write_bytes(b"checkpoint bytes")
+    (tmp_path / "link.pt").symlink_to(model)
+    argv = [a.format(d=tmp_path, n=tmp_path.name) for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1
+    import re
+    assert re.search(needle, err), err
+    assert model.read_bytes() == b"checkpoint bytes"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link.pt", "m.pt"]
+
+
+# ------------------------------------------------------------------ numbers as text
+BIG = "1" * 5000        # more digits than int() converts (sys.get_int_max_str_digits: 4300)
+
+
+@pytest.mark.parametrize("text", [BIG, f"0-{BIG}", f"{BIG}-{BIG}"])
+def test_seed_lists_with_a_5000_digit_number_are_refused(text):
+    """Before the fix parse_seeds called int() on the digits: ValueError 'Exceeds the limit
+    (4300 digits) for integer string conversion', a traceback from `train --seeds`."""
+    from beliefcert.learning.sweep import parse_seeds
+
+    with pytest.raises(InvalidParameterError, match=r"--seeds must be an integer in \[0, "
+                                                    r".*\(5002 characters\)"):
+        parse_seeds(text, "--seeds")
+
+
+def test_integer_text_is_read_exactly():
+    """Before the fix a text went through float(): '9007199254740993' (2**53 + 1) became
+    9007199254740992."""
+    from beliefcert import validate
+
+    assert validate.integer("k", str(2**53 + 1)) == 2**53 + 1
+    assert validate.seed(str(2**63 - 1)) == 2**63 - 1
+    assert validate.integer("k", " 12 ") == 12 and validate.integer("k", "3.0") == 3
+    with pytest.raises(InvalidParameterError, match=r"\(5002 characters\)"):
+        validate.integer("k", BIG)
+    with pytest.raises(InvalidParameterError):
+        validate.integer("k", "2.5")
+
+
+@pytest.mark.parametrize("subsets", ["²", BIG, "1,,2", "-1", "2.5"])
+def test_bad_subsets_are_one_line(subsets, capsys):
+    """Before the fix '²' passed str.isdigit() and int('²') raised ValueError (a traceback);
+    so did a 5000-digit view count."""
+    from beliefcert.cli import main
+
+    assert main(["analyze", "decrease-test", "--env", "lightdark", "--subsets", subsets]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--subsets must be integers >= 0" in err
+    assert len(err) < 300
+
+
+def test_out_of_memory_is_one_line(monkeypatch, capsys):
+    """An allocation no guard foresaw (e.g. --opt subsets=99999999 of ours) raised a
+    MemoryError traceback; now one line and exit 2."""
+    from beliefcert import cli
+
+    def oom(args):
+        raise MemoryError("Unable to allocate 7.45 TiB for an array")
+
+    monkeypatch.setattr(cli, "cmd_list", oom)
+    assert cli.main(["list"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("beliefcert: error: out of memory")
+
+
+# ------------------------------------------------------------------ checkpoints
+def _deflated_checkpoint(path, n_weights: int) -> None:
+    """A checkpoint whose entries are deflated: small on disk, n_weights * 4 bytes unpacked."""
+    import io
+    import zipfile
+
+    import torch
+
+    buf = io.BytesIO()
+    torch.save({"format": "beliefcert-bclf", "format_version": 1,
+                "state_dict": {"w": torch.zeros(n_weights)}, "meta": {}}, buf)
+    src = zipfile.ZipFile(io.BytesIO(buf.getvalue()))
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as out:
+        for info in src.infolist():
+            out.writestr(info.filename, src.read(info.filename))
+
+
+def test_a_zip_bomb_checkpoint_is_refused_before_torch_unpacks_it(tmp_path, monkeypatch):
+    """torch.load(weights_only=True) reads deflated entries: a 1 MB file may unpack to 1 GB
+    and was allocated whole before MAX_PARAMETERS was looked at.  (The limit is lowered here
+    so that the test file stays small.)"""
+    import torch
+
+    from beliefcert.errors import CheckpointError
+    from beliefcert.learning import checkpoint
+
+    bomb = tmp_path / "bomb.pt"
+    _deflated_checkpoint(bomb, 1_000_000)            # 4 MB of zeros in a few kB
+    assert bomb.stat().st_size < 100_000
+    monkeypatch.setattr(checkpoint, "MAX_UNPACKED_BYTES", 2_000_000)
+
+    def never(*a, **k):
+        raise AssertionError("torch.load was called on the bomb")
+
+    monkeypatch.setattr(torch, "load", never)
+    with pytest.raises(CheckpointError, match="unpacks to 4,00.* bytes, more than a checkpoint"):
+        checkpoint.load_checkpoint(bomb)
+
+
+def test_shipped_models_are_far_below_the_unpacked_limit():
+    import zipfile
+
+    from beliefcert.learning.checkpoint import MAX_UNPACKED_BYTES, default_model_dir
+
+    for p in default_model_dir().glob("*.pt"):
+        with zipfile.ZipFile(p) as z:
+            assert sum(i.file_size for i in z.infolist()) < MAX_UNPACKED_BYTES / 100
+
+
+def test_a_device_as_model_is_not_called_missing(tmp_path):
+    """`--model /dev/null` said 'does not exist'."""
+    from beliefcert.errors import CheckpointError
+    from beliefcert.learning.checkpoint import load_checkpoint
+
+    fifo = tmp_path / "pipe.pt"
+    os.mkfifo(fifo)
+    for p in ("/dev/null", fifo):
+        with pytest.raises(CheckpointError, match="is not a regular file"):
+            load_checkpoint(p)
+
+
+@pytest.mark.parametrize("argv", [
+    ["simulate", "--env", "lightdark", "--controller", "ours", "--model", ""],
+    ["simulate", "--env", "lightdark", "--controller", "ours", "--opt", "model= "],
+    ["evaluate", "--env", "lightdark", "--controller", "ours", "--model", "", "--episodes", "1"],
+    ["analyze", "two-particle", "--model", "", "--samples", "10"],
+    ["analyze", "decrease-test", "--env", "lightdark", "--model", ""],
+], ids=["simulate", "opt", "evaluate", "two-particle", "decrease-test"])
+def test_an_empty_model_path_is_refused_not_read_as_the_default(argv, capsys):
+    """Before the fix `--model ""` (e.g. `--model "$MODEL"` with MODEL unset) ran with the
+    shipped checkpoint and said nothing."""
+    from beliefcert.cli import main
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "model: empty path" in err
+
+
+# ------------------------------------------------------------------ interrupts
+def test_an_error_raised_while_a_ctrl_c_unwinds_is_the_ctrl_c(monkeypatch, capsys):
+    """matplotlib's PillowWriter, interrupted in its first frame, raises IndexError from its
+    cleanup (seen with `simulate --animate` and Ctrl-C about 2 s in): before the fix that
+    IndexError left main() as a traceback, exit 1, instead of 'interrupted', exit 130."""
+    from beliefcert import cli
+
+    def interrupted_writer(args):
+        frames = []
+        try:
+            raise KeyboardInterrupt
+        finally:
+            frames[0]                      # the writer's cleanup
+
+    monkeypatch.setattr(cli, "cmd_list", interrupted_writer)
+    assert cli.main(["list"]) == 130
+    assert capsys.readouterr().err == "interrupted\n"
+
+
+def test_an_ordinary_error_is_not_taken_for_a_ctrl_c(monkeypatch):
+    from beliefcert import cli
+
+    def broken(args):
+        raise IndexError("a bug")
+
+    monkeypatch.setattr(cli, "cmd_list", broken)
+    with pytest.raises(IndexError, match="a bug"):
+        cli.main(["list"])
