@@ -60,6 +60,55 @@ class _HessOff(_Wrap):
         return h, g, H + 1e-6
 
 
+class _MeasureBatchOff(_Wrap):
+    """Batched measurements that draw the rows' normals from the wrong generators (row b from
+    generator b + 1): each number is a valid measurement, but not the one its episode draws."""
+
+    def measure_batch(self, X, rngs):
+        return self._inner.measure_batch(X, rngs[1:] + rngs[:1])
+
+
+class _LikelihoodBatchOff(_Wrap):
+    """Batched log-likelihoods whose last belief is weighed with the first one's measurement."""
+
+    def log_likelihood_batch(self, Z, X):
+        Z = Z.copy()
+        Z[-1] = Z[0]
+        return self._inner.log_likelihood_batch(Z, X)
+
+
+@pytest.mark.parametrize("wrapper, what", [
+    (_MeasureBatchOff, "measure_batch disagrees with measure row by row"),
+    (_LikelihoodBatchOff, "log_likelihood_batch disagrees with log_likelihood belief by belief"),
+])
+def test_check_rejects_a_batched_measurement_that_disagrees(wrapper, what):
+    inner = problems.make("antenna")
+    check_problem(_Wrap(inner), seed=2)              # the wrapper itself passes
+    with pytest.raises(ProblemDefinitionError, match=what):
+        check_problem(wrapper(inner), seed=2)
+
+
+def test_antenna_batched_measurement_is_the_per_row_numbers_bit_for_bit():
+    """What the batched environment relies on for bit-identical transitions: Antenna's
+    ``measure_batch`` and ``log_likelihood_batch`` give exactly the one-row / one-belief
+    numbers and draw each generator as the one-row call does."""
+    p = problems.make("antenna")
+    rng = np.random.default_rng(5)
+    B, N = 6, 333
+    X = rng.uniform(-1.5, 2.5, (B, N, 2)) * np.array([1.0, 0.8])
+    X[2, :100] = X[2, 0]                                 # copies, as after resampling
+    x = rng.uniform(-1.5, 2.5, (B, 2))
+    seeds = list(range(40, 40 + B))
+    one, batch = [np.random.default_rng(s) for s in seeds], [np.random.default_rng(s) for s in seeds]
+    Z = np.stack([p.measure(x[b:b + 1], one[b])[0] for b in range(B)])
+    Zb = p.measure_batch(x, batch)
+    assert Zb.shape == (B, 1) and Zb.tobytes() == Z.tobytes()
+    assert all(a.random() == b.random() for a, b in zip(one, batch))    # streams in step
+    ref = np.stack([p.log_likelihood(Z[b], X[b]) for b in range(B)])
+    got = p.log_likelihood_batch(Z, X)
+    assert got.dtype == np.float64 and got.tobytes() == ref.tobytes()
+
+
 @pytest.mark.parametrize("wrapper, what", [
     (_GradOff, "barrier_all's grad"),
     (_HessOff, "barrier_all's hess"),
@@ -76,7 +125,7 @@ def test_fast_paths_of_the_shipped_space_platform_are_checked_and_agree():
     p = problems.make("space")
     assert isinstance(p, FusedStep) and isinstance(p, BarrierAll) and isinstance(p, BarrierWithTrace)
     assert set(FAST_PATHS) == {"fused_step", "barrier_all", "barrier_with_trace", "barrier_geometry",
-                               "drift_matrix"}
+                               "drift_matrix", "measure_batch", "log_likelihood_batch"}
     rng = np.random.default_rng(1)
     X = p.sample_initial(64, rng)
     X[:8, 0] = 1e-3                      # next to the left wall, moving into it

@@ -175,6 +175,53 @@ def test_same_transitions_as_single_envs_on_shipped_problems(name, B, kw):
     assert terms + truncs > 0                           # auto-resets were compared
 
 
+@dataclass(frozen=True, eq=False)
+class SkidBatched(Skid):
+    """Skid with the batched measurement fast paths (`problem.MeasureBatch`,
+    `problem.LogLikelihoodBatch`) in stacked numpy.  Its episodes measure at different fine
+    steps (k_meas = 2, per-episode counters), so the batched env hands it all its beliefs at
+    some steps and a subset at others; impossible measurements give rows of -inf."""
+
+    name: str = "skid-batched-test"
+
+    def measure_batch(self, X, rngs):
+        return np.stack([self.measure(X[b:b + 1], g)[0] for b, g in enumerate(rngs)])
+
+    def log_likelihood_batch(self, Z, X):
+        r = np.hypot(X[..., 0] - 0.5, X[..., 1] + 0.5)
+        s = 0.05 + 0.3 * r
+        ok = (X[..., 0] > 0.0) == (Z[:, 1:2] > 0.5)
+        return np.where(ok, -0.5 * ((Z[:, :1] - r) / s) ** 2 - np.log(s), -np.inf)
+
+
+def test_same_transitions_with_batched_measurement_fast_paths(monkeypatch):
+    rows = []
+    batch = SkidBatched.log_likelihood_batch
+
+    def recording(self, Z, X):
+        rows.append(X.shape[0])
+        return batch(self, Z, X)
+
+    monkeypatch.setattr(SkidBatched, "log_likelihood_batch", recording)
+    B = 5
+    terms, truncs, recov = _compare(SkidBatched(), B, 7, 200, obs_particles=40)
+    assert terms > 0 and truncs > 0 and recov > 0
+    assert B in rows and any(r < B for r in rows)       # all beliefs, and a subset of them
+
+
+def test_a_batched_measurement_of_the_wrong_shape_is_refused():
+    @dataclass(frozen=True, eq=False)
+    class Short(SkidBatched):
+        def measure_batch(self, X, rngs):
+            return super().measure_batch(X, rngs)[:, :1]
+
+    vec = BatchedBeliefEnv(Short(), 2, obs_particles=40)
+    vec.seed(0)
+    vec.reset()
+    with pytest.raises(InvalidParameterError, match=r"measure_batch must return \(2, 2\)"):
+        vec.step(np.zeros(2, dtype=int))
+
+
 def test_same_transitions_with_a_fused_step():
     # the space platform declares a compiled fused_step (one input per call: grouped by input)
     p = bc.make("space", horizon=3.0)

@@ -47,6 +47,12 @@ on the workspace's faces, at four inputs and two step sizes):
 * `BarrierWithTrace` ``barrier_with_trace(X) -> (h, grad, tr(sigma sigma^T hess))``: against
   ``barrier``, ``barrier_grad`` and the trace of ``barrier_hess``;
 * `DriftMatrix` ``drift_matrix() -> F (n, n)``: a linear drift, against ``drift(X) = X F^T``;
+* `MeasureBatch` ``measure_batch(X, rngs) -> (B, dz)``: one measurement of each of B states,
+  row b from its own generator ``rngs[b]``, against ``measure(X[b:b+1], rngs[b])`` on copies of
+  the same generators (the batched training environment measures B episodes at once);
+* `LogLikelihoodBatch` ``log_likelihood_batch(Z, X) -> (B, N)``: the log-likelihoods of B
+  beliefs X (B, N, n) of their own measurements Z (B, dz), against ``log_likelihood(Z[b],
+  X[b])`` belief by belief;
 * `BarrierGeometry` ``barrier_geometry() -> beliefcert.geometry.Node``: the barrier as a tree
   of geometry primitives, compiled into one kernel (`beliefcert.geometry_kernel`); its
   compiled value, gradient, trace and Hessian against the tree's numpy evaluation, and the
@@ -205,6 +211,28 @@ class DriftMatrix(Protocol):
     def drift_matrix(self) -> np.ndarray: ...
 
 
+@runtime_checkable
+class MeasureBatch(Protocol):
+    """Optional fast path: ``measure_batch(X, rngs) -> (B, dz)``, one measurement of each of
+    the B states X (B, n), row b drawn from its own generator ``rngs[b]`` with the numbers of
+    ``measure(X[b:b+1], rngs[b])[0]``.  `beliefcert.learning.vec_env.BatchedBeliefEnv` (B
+    training episodes, each with its own stream) uses it in place of B one-row calls of
+    ``measure``; `check_problem` compares the two on copies of the same generators."""
+
+    def measure_batch(self, X: np.ndarray, rngs: list) -> np.ndarray: ...
+
+
+@runtime_checkable
+class LogLikelihoodBatch(Protocol):
+    """Optional fast path: ``log_likelihood_batch(Z, X) -> (B, N)``, row b the log-likelihood
+    ``log_likelihood(Z[b], X[b])`` of belief b's particles X[b] (X is (B, N, n)) of its own
+    measurement Z[b] (Z is (B, dz)).  `beliefcert.learning.vec_env.BatchedBeliefEnv` weighs
+    all its beliefs with it in one call (elementwise numpy on the stacked particles gives the
+    per-belief numbers bit for bit; checked against the per-belief calls)."""
+
+    def log_likelihood_batch(self, Z: np.ndarray, X: np.ndarray) -> np.ndarray: ...
+
+
 #: the optional fast paths: attribute -> the Protocol that declares it
 FAST_PATHS: dict[str, type] = {
     "fused_step": FusedStep,
@@ -212,6 +240,8 @@ FAST_PATHS: dict[str, type] = {
     "barrier_with_trace": BarrierWithTrace,
     "barrier_geometry": BarrierGeometry,
     "drift_matrix": DriftMatrix,
+    "measure_batch": MeasureBatch,
+    "log_likelihood_batch": LogLikelihoodBatch,
 }
 
 def fast_path(problem, name: str):
@@ -770,7 +800,8 @@ def _agree(fast, ref) -> tuple[bool, float, int]:
     if fast.shape != ref.shape:
         return False, math.inf, -1
     N = ref.shape[0]
-    err = np.abs(fast - ref).reshape(N, -1).max(axis=1, initial=0.0)
+    with np.errstate(invalid="ignore"):           # equal entries agree, infinities included
+        err = np.where(fast == ref, 0.0, np.abs(fast - ref)).reshape(N, -1).max(axis=1, initial=0.0)
     scale = 1.0 + np.abs(ref).reshape(N, -1).max(axis=1, initial=0.0)
     rel = np.where(np.isnan(err), math.inf, err / scale)
     worst = int(np.argmax(rel)) if N else -1
@@ -855,6 +886,8 @@ def _check_fast_paths(problem, fail, X: np.ndarray, rng: np.random.Generator) ->
         if not ok:
             fail(f"drift_matrix() disagrees with drift (X F^T vs drift(X): relative error "
                  f"{worst:.3g} > {FAST_TOL:g} at x = {X[i].tolist() if i >= 0 else '?'})")
+    if declared["measure_batch"] or declared["log_likelihood_batch"]:
+        _check_batched_measurement(problem, fail, X, rng, declared)
     h = problem.barrier(X)
     dh = problem.barrier_grad(X)
     needs_hess = declared["barrier_all"] or declared["barrier_with_trace"]
@@ -883,6 +916,39 @@ def _check_fast_paths(problem, fail, X: np.ndarray, rng: np.random.Generator) ->
                 fail(f"barrier_with_trace's {what} disagrees with the generic path (barrier, "
                      f"barrier_grad, tr(sigma sigma^T barrier_hess)) (relative error {worst:.3g} "
                      f"> {FAST_TOL:g} at x = {X[i].tolist() if i >= 0 else '?'})")
+
+
+def _check_batched_measurement(problem, fail, X: np.ndarray, rng: np.random.Generator,
+                               declared: dict) -> None:
+    """``measure_batch`` against ``measure`` row by row (each row's generator copied before
+    either draws) and ``log_likelihood_batch`` against ``log_likelihood`` belief by belief, on
+    4 beliefs drawn from the states ``X`` and measurements of 4 of them."""
+    import copy
+
+    B = min(4, X.shape[0])
+    M = max(1, X.shape[0] // B)
+    beliefs = np.stack([X[rng.permutation(X.shape[0])[:M]] for _ in range(B)])
+    states = X[:B]
+    seeds = [int(s) for s in rng.integers(0, 2**32, B)]
+    rngs = [np.random.default_rng(s) for s in seeds]
+    Z = np.stack([np.asarray(problem.measure(states[b:b + 1], copy.deepcopy(g))[0], dtype=float)
+                  .ravel() for b, g in enumerate(rngs)])
+    if declared["measure_batch"]:
+        fast = np.asarray(problem.measure_batch(states.copy(), [copy.deepcopy(g) for g in rngs]))
+        ok, worst, i = _agree(fast.reshape(Z.shape) if fast.size == Z.size else fast, Z)
+        if not ok:
+            fail(f"measure_batch disagrees with measure row by row on the same generators "
+                 f"(shape {fast.shape}, expected {Z.shape}; relative error {worst:.3g} > "
+                 f"{FAST_TOL:g} at x = {states[i].tolist() if i >= 0 else '?'})")
+    if declared["log_likelihood_batch"]:
+        ref = np.stack([np.asarray(problem.log_likelihood(Z[b], beliefs[b]), dtype=float)
+                        for b in range(B)])
+        fast = np.asarray(problem.log_likelihood_batch(Z.copy(), beliefs.copy()))
+        ok, worst, i = _agree(fast, ref)
+        if not ok:
+            fail(f"log_likelihood_batch disagrees with log_likelihood belief by belief (shape "
+                 f"{fast.shape}, expected {ref.shape}; relative error {worst:.3g} > "
+                 f"{FAST_TOL:g} for the measurement z = {Z[i].tolist() if i >= 0 else '?'})")
 
 
 def _check_geometry(problem, fail, X: np.ndarray, rng: np.random.Generator, n_pairs: int) -> None:
