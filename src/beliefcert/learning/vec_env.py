@@ -193,7 +193,9 @@ class BatchedBeliefEnv(VecEnv):
         self.rngs: list[np.random.Generator | None] = [None] * B
         # the stacked state: rows [0, B) are the true states, rows B + i N ... the particles of i
         self.S = np.zeros((B + B * N, n))
-        self.Z = np.empty((B + B * N, self.q))
+        # the standard normals of one fine step, episode by episode: row 0 of Z[i] for its true
+        # state, rows 1.. for its particles (one generator call each, `_fine_step`)
+        self.Z = np.empty((B, N + 1, self.q))
         self.k = np.zeros(B, dtype=np.int64)
         self.fine = np.zeros(B, dtype=np.int64)
         self.R = np.full(B, math.inf)
@@ -396,10 +398,12 @@ class BatchedBeliefEnv(VecEnv):
         state first, then its particles, as `ClosedLoop.step`), one stacked Euler-Maruyama
         step, then the measurement updates that fall due."""
         p, B, N = self.problem, self.num_envs, self.n_particles
-        Z, q = self.Z, self.q
+        Z = self.Z
         for i, rng in enumerate(self.rngs):
-            rng.standard_normal((1, q), out=Z[i:i + 1])
-            rng.standard_normal((N, q), out=Z[B + i * N:B + (i + 1) * N])
+            # one call for the true state's q normals and then its particles' N x q: the same
+            # numbers as the two calls of `ClosedLoop.step` (a Generator fills in order and
+            # keeps nothing between calls); 16 instead of 32 calls per fine step
+            rng.standard_normal(Z.shape[1:], out=Z[i])
         dt = self.dt
         if self._fused is not None:
             self.S = self._fused_groups(acts, dt)
@@ -427,23 +431,26 @@ class BatchedBeliefEnv(VecEnv):
             self._measure(due)
 
     def _noise(self, Z: np.ndarray, dt: float) -> np.ndarray:
-        """``Z (sqrt(dt) sigma)^T`` as `problem.generic_step` computes it: the true state's row
-        alone (a (1, q) product, as for ``x[None]``), each belief's N rows as one product.
-        Two stacked matmuls (B (1, q) and B (N, q) matrices): numpy's matmul loops over the
-        stack and multiplies each matrix as the 2-D product of that matrix alone (the same
-        BLAS call on the same operands), so these are the per-episode products."""
-        B, N, n, q = self.num_envs, self.n_particles, self.n, self.q
+        """``Z (sqrt(dt) sigma)^T`` in the stacked row order as `problem.generic_step` computes
+        it: the true state's row alone (a (1, q) product, as for ``x[None]``), each belief's N
+        rows as one product.  Two stacked matmuls over the views ``Z[:, :1]`` and ``Z[:, 1:]``
+        (B (1, q) and B (N, q) matrices, each with rows of q contiguous numbers as on its own):
+        numpy's matmul loops over the stack and multiplies each matrix as the 2-D product of
+        that matrix alone (the same BLAS call on the same operands), so these are the
+        per-episode products."""
+        B, N, n = self.num_envs, self.n_particles, self.n
         M = self.problem.sigma.T * math.sqrt(dt)
-        out = np.empty((Z.shape[0], n))
-        np.matmul(Z[:B].reshape(B, 1, q), M, out=out[:B].reshape(B, 1, n))
-        np.matmul(Z[B:].reshape(B, N, q), M, out=out[B:].reshape(B, N, n))
+        out = np.empty((B + B * N, n))
+        np.matmul(Z[:, :1], M, out=out[:B].reshape(B, 1, n))
+        np.matmul(Z[:, 1:], M, out=out[B:].reshape(B, N, n))
         return out
 
     def _fused_groups(self, acts: np.ndarray, dt: float) -> np.ndarray:
         """The problem's ``fused_step`` (one input per call) on the stacked rows of all the
         episodes that hold the same input: one call per distinct input."""
         B, N = self.num_envs, self.n_particles
-        S, Z = self.S, self.Z
+        S = self.S
+        Z = np.concatenate([self.Z[:, 0], self.Z[:, 1:].reshape(B * N, -1)])   # S's row order
         out = np.empty_like(S)
         for a in np.unique(acts):
             envs = np.flatnonzero(acts == a)
