@@ -22,6 +22,41 @@ same replay data (real transitions); ``ratio`` = stock / ours.
 
 ``train_steps_per_s_antenna_vec_b256`` (a variant, not the default): the same loop with batch
 256 and a quarter of the gradient steps (the same samples per transition, 4x fewer updates).
+
+Measured (December 2026, this 2-core host with other jobs on it, load average 1.5-2.5; CPU
+time is the steadier clock).  With the batched measurement fast paths (`problem.MeasureBatch`,
+`problem.LogLikelihoodBatch`, declared by Antenna) and one normal draw per episode and fine
+step, the environment alone takes 0.76-0.92 ms of CPU per transition against main's 0.98-1.09
+(three alternating processes; interleaved in one process, fast paths off / on: 0.98 / 0.82,
+1.20x); transitions and, after 4000 steps of seed 0, the exported weights are identical to
+main's (``tools/compare_vec_transitions.py``; sha256 of the state dict).  ``bench --only
+train`` right after main's: vec 418 steps/s (CPU 418) vs 349 (374), env alone 1304 vs 846,
+single 194 vs 179; alternating training runs alone gave 407 / 399 against main's 413 / 350,
+so the gain on the full loop (env ~0.8 of ~2.3 ms CPU per transition) is within the noise.
+
+Where the CPU goes per vector step (16 transitions) after that: 10 fine steps of 16 x 1000
+particles, each ~0.4 ms of normal draws (16 generators, 32k normals, the same numbers
+required), 0.45 ms range likelihood and measurements (``np.hypot`` ~0.3 ms), ~0.1 ms
+``exp`` of the weights, 0.11 ms resampling and ~0.15 ms Euler step and noise products; then
+four gradient steps of ~5.5 ms: target forward 1.65 (encoder on 64 x 128 particles 1.05,
+head 0.5), online forward 2.0 and backward ~2, gradient clipping 0.33, Adam 0.38, sampling
+0.17.  The head's 64 x 256 x 256 products run at ~36 GMAC/s (117 us each, module overhead
+negligible): compute bound.  SB3's three ``set_training_mode`` calls per vector step cost
+~0.17 ms (0.01 ms per transition; left).  So one thread at this replay ratio is bounded near
+2 ms of CPU per transition (~500 steps/s); 1000 steps/s needs both cores or less learning
+compute per transition (the b256 variant changes what is learnt and was not checked).
+
+Threads (the "2 torch threads were far slower" note): two torch intra-op threads took 44-52 ms
+of CPU (67-78 ms wall) per gradient step against 6.5-7.1 (9.6-10.7) with one
+(``OMP_WAIT_POLICY=PASSIVE``: 11-17 / 24-36 ms; ``GOMP_SPINCOUNT=0``: 12 / 25-28): libgomp's
+barriers around ops of ~0.1 ms, with the second core time-sliced among other jobs.  numba
+runs no parallel kernel in training (``NUMBA_NUM_THREADS`` 2, threading layer "default":
+nothing spins).  Two Python threads (torch and numpy release the GIL) did not help either:
+the target forward beside the online forward and backward took 6.9-13.5 ms against 5.7-9.7
+serial, the 16 per-belief likelihoods in two halves 0.69-3.3 against 0.63-1.7 ms; large numpy
+work in two threads ran 1.7x faster only while a core was free.  The loop therefore stays at
+one thread (``TrainConfig.threads`` = 1), which is also what a sweep of several trainings
+needs (no oversubscription).
 """
 from __future__ import annotations
 

@@ -88,6 +88,48 @@ def test_check_rejects_a_batched_measurement_that_disagrees(wrapper, what):
         check_problem(wrapper(inner), seed=2)
 
 
+class _Truncated(_Wrap):
+    """Antenna with its Gaussian range likelihood truncated at ``cut`` standard deviations (log
+    -inf beyond), per belief and batched alike; a batched ``cut`` of its own moves only the
+    infinities (a fast path that disagrees nowhere else)."""
+
+    cut = batch_cut = 5.0
+
+    def _truncate(self, ll, z, X, cut):
+        r = np.hypot(X[..., 0] - self.antenna_x, X[..., 1] - self.antenna_y)
+        return np.where(np.abs(z - r) > cut * (r + self.noise_floor), -np.inf, ll)
+
+    def log_likelihood(self, z, X):
+        return self._truncate(self._inner.log_likelihood(z, X), z[0], X, self.cut)
+
+    def log_likelihood_batch(self, Z, X):
+        return self._truncate(self._inner.log_likelihood_batch(Z, X), Z[:, :1], X, self.batch_cut)
+
+
+class _TruncatedOff(_Truncated):
+    batch_cut = 1.5
+
+
+def test_equal_infinities_agree_and_misplaced_ones_do_not():
+    p = _Truncated(problems.make("antenna"))
+    X = np.random.default_rng(0).uniform(-1.5, 2.5, (500, 2))
+    ll = p.log_likelihood(np.array([3.0]), X)
+    assert np.isinf(ll).any() and np.isfinite(ll).any()          # both kinds of entries
+    check_problem(p, seed=4)
+    with pytest.raises(ProblemDefinitionError, match="log_likelihood_batch disagrees"):
+        check_problem(_TruncatedOff(problems.make("antenna")), seed=4)
+
+
+def test_agreement_counts_equal_infinities_and_scales_by_finite_entries():
+    from beliefcert.problem import _agree
+
+    inf = np.inf
+    assert _agree([[-inf, 1.0]], [[-inf, 1.0]])[0]
+    assert not _agree([[-inf, 2.0]], [[-inf, 1.0]])[0]     # the -inf hides no error
+    assert not _agree([[0.0, 1.0]], [[-inf, 1.0]])[0]
+    assert not _agree([[np.nan]], [[np.nan]])[0]           # NaN never agrees
+
+
 def test_antenna_batched_measurement_is_the_per_row_numbers_bit_for_bit():
     """What the batched environment relies on for bit-identical transitions: Antenna's
     ``measure_batch`` and ``log_likelihood_batch`` give exactly the one-row / one-belief

@@ -794,15 +794,18 @@ FAST_TOL = 1e-10
 
 
 def _agree(fast, ref) -> tuple[bool, float, int]:
-    """(all rows agree to `FAST_TOL`, worst relative error, index of the worst row)."""
+    """(all rows agree to `FAST_TOL`, worst relative error, index of the worst row).  Equal
+    entries agree, infinities included (a log-likelihood of -inf); the scale of a row is its
+    largest finite magnitude, so an infinity elsewhere in the row hides no error."""
     fast = np.asarray(fast, dtype=float)
     ref = np.asarray(ref, dtype=float)
     if fast.shape != ref.shape:
         return False, math.inf, -1
     N = ref.shape[0]
-    with np.errstate(invalid="ignore"):           # equal entries agree, infinities included
+    with np.errstate(invalid="ignore"):
         err = np.where(fast == ref, 0.0, np.abs(fast - ref)).reshape(N, -1).max(axis=1, initial=0.0)
-    scale = 1.0 + np.abs(ref).reshape(N, -1).max(axis=1, initial=0.0)
+    finite = np.where(np.isfinite(ref), np.abs(ref), 0.0)
+    scale = 1.0 + finite.reshape(N, -1).max(axis=1, initial=0.0)
     rel = np.where(np.isnan(err), math.inf, err / scale)
     worst = int(np.argmax(rel)) if N else -1
     return bool(np.all(rel <= FAST_TOL)), float(rel[worst]) if N else 0.0, worst
