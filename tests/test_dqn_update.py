@@ -147,8 +147,40 @@ def test_belief_dqn_train_gives_sb3s_weights_bit_for_bit(n_steps):
     a, b = ours.policy.state_dict(), theirs.policy.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert ours._n_updates == theirs._n_updates == 5
+    sa, sb = ours.policy.optimizer.state_dict(), theirs.policy.optimizer.state_dict()
+    assert sa["param_groups"] == sb["param_groups"] and sa["state"].keys() == sb["state"].keys()
+    for i in sa["state"]:                                 # Adam's moments and step counts too
+        assert all(torch.equal(sa["state"][i][k], sb["state"][i][k]) for k in sa["state"][i])
+    assert float(sa["state"][0]["step"]) == 5
     fresh = _dqn(DQN, n_steps).policy.state_dict()       # and the updates did change them
     assert not torch.equal(a["q_net.q_net.0.weight"], fresh["q_net.q_net.0.weight"])
+
+
+def test_clipping_and_adam_run_as_their_kernels_after_the_first_step(monkeypatch):
+    """`sb3.clip_and_adam_step` takes the library's calls only where it must (the first step
+    initialises Adam's state; an optimizer with a hook); otherwise its own kernel calls."""
+    from beliefcert.learning import sb3
+
+    calls = {"clip": 0, "step": 0}
+    clip, step = torch.nn.utils.clip_grad_norm_, torch.optim.Adam.step
+
+    def counted_clip(*a, **k):
+        calls["clip"] += 1
+        return clip(*a, **k)
+
+    def counted_step(self, *a, **k):
+        calls["step"] += 1
+        return step(self, *a, **k)
+
+    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", counted_clip)
+    monkeypatch.setattr(torch.optim.Adam, "step", counted_step)
+    model = _dqn(sb3.BeliefDQN, 3)
+    np.random.seed(1)
+    model.train(gradient_steps=4, batch_size=8)
+    assert calls == {"clip": 1, "step": 1}                # the first step only
+    model.policy.optimizer.register_step_post_hook(lambda *a: None)
+    model.train(gradient_steps=2, batch_size=8)
+    assert calls == {"clip": 3, "step": 3}                # a hook: the library's step
 
 
 def test_training_gradient_equals_the_plain_network_and_fused_adam_the_default():

@@ -115,12 +115,74 @@ def fast_sample(buffer, batch_size: int, env=None):
         discounts=t(np.ascontiguousarray(discounts)))
 
 
+def _fused_adam_lists(optimizer, params):
+    """The tensors `torch.optim.Adam.step` hands its fused CPU kernel for ``params`` (one
+    param group, every parameter with a float32 CPU gradient and an initialised state), or
+    None where that step would do anything else (another configuration, hooks, AMP's
+    scaler, a first step that still initialises the state)."""
+    from torch.optim.optimizer import (_global_optimizer_post_hooks,
+                                       _global_optimizer_pre_hooks)
+
+    if (type(optimizer) is not torch.optim.Adam or len(optimizer.param_groups) != 1
+            or optimizer._optimizer_step_pre_hooks or optimizer._optimizer_step_post_hooks
+            or _global_optimizer_pre_hooks or _global_optimizer_post_hooks
+            or getattr(optimizer, "grad_scale", None) is not None
+            or getattr(optimizer, "found_inf", None) is not None):
+        return None
+    group = optimizer.param_groups[0]
+    if (group.get("fused") is not True or group["amsgrad"] or group["maximize"]
+            or group["capturable"] or group["differentiable"]
+            or group.get("decoupled_weight_decay", False) or len(group["params"]) != len(params)
+            or isinstance(group["lr"], torch.Tensor)):
+        return None
+    grads, avgs, sqs, steps = [], [], [], []
+    for p, q in zip(group["params"], params):
+        g = p.grad
+        st = optimizer.state.get(p)
+        if (p is not q or g is None or g.dtype != torch.float32 or g.device.type != "cpu"
+                or p.dtype != torch.float32 or g.is_sparse or not st or "step" not in st):
+            return None
+        grads.append(g)
+        avgs.append(st["exp_avg"])
+        sqs.append(st["exp_avg_sq"])
+        steps.append(st["step"])
+    return group, grads, avgs, sqs, steps
+
+
+def clip_and_adam_step(optimizer, params, max_norm: float) -> None:
+    """``clip_grad_norm_(params, max_norm)`` then ``optimizer.step()``, the same kernels on the
+    same tensors in the same order: `torch.nn.utils.clip_grad_norm_`'s foreach path (the
+    per-tensor norms, the norm of their stack, ``max_norm / (norm + 1e-6)`` clamped at 1,
+    the in-place scaling) and fused Adam's two calls (``_foreach_add_`` of the steps,
+    ``_fused_adam_``), without the Python around them (grouping by device and dtype, the
+    hooks' wrapper, ``_init_group``): 0.42 -> 0.28 ms of CPU per Antenna gradient step here
+    (of about 5 ms; ``tests/test_dqn_update.py`` checks weights and Adam's state bit for bit).  Anything `_fused_adam_lists` does not recognise takes the two library calls."""
+    lists = _fused_adam_lists(optimizer, params)
+    if lists is None:
+        torch.nn.utils.clip_grad_norm_(params, max_norm)
+        optimizer.step()
+        return
+    group, grads, avgs, sqs, steps = lists
+    with torch.no_grad():
+        norms = torch._foreach_norm(grads, 2.0)
+        total_norm = torch.linalg.vector_norm(torch.stack(norms), 2.0)
+        clip_coef = float(max_norm) / (total_norm + 1e-6)
+        torch._foreach_mul_(grads, torch.clamp(clip_coef, max=1.0))
+        beta1, beta2 = group["betas"]
+        torch._foreach_add_(steps, 1)
+        torch._fused_adam_(group["params"], grads, avgs, sqs, [], steps, amsgrad=False,
+                           lr=group["lr"], beta1=float(beta1), beta2=float(beta2),
+                           weight_decay=group["weight_decay"], eps=group["eps"],
+                           maximize=False, grad_scale=None, found_inf=None)
+
+
 class BeliefDQN(DQN):
     """stable-baselines3's DQN with its gradient step (``DQN.train``) unchanged in what it
     computes, minus per-step Python overhead: the clipped parameters are the optimizer's, listed
     once per call (SB3 walks ``policy.parameters()``, target network included, every step; the
     target's parameters never have a gradient, so the clipped set and the norm are the same),
-    and n-step batches are drawn by `fast_sample` (the same samples).
+    clipping and the fused Adam step run as their kernels (`clip_and_adam_step`), and n-step
+    batches are drawn by `fast_sample` (the same samples).
     ``tests/test_learning.py`` checks that it gives bit for bit the weights of ``DQN.train``."""
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
@@ -147,8 +209,7 @@ class BeliefDQN(DQN):
             losses.append(loss.item())
             self.policy.optimizer.zero_grad()
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
-            self.policy.optimizer.step()
+            clip_and_adam_step(self.policy.optimizer, params, self.max_grad_norm)
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/loss", np.mean(losses))
