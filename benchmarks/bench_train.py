@@ -29,10 +29,15 @@ time is the steadier clock).  With the batched measurement fast paths (`problem.
 step, the environment alone takes 0.76-0.92 ms of CPU per transition against main's 0.98-1.09
 (three alternating processes; interleaved in one process, fast paths off / on: 0.98 / 0.82,
 1.20x); transitions and, after 4000 steps of seed 0, the exported weights are identical to
-main's (``tools/compare_vec_transitions.py``; sha256 of the state dict).  ``bench --only
-train`` right after main's: vec 418 steps/s (CPU 418) vs 349 (374), env alone 1304 vs 846,
-single 194 vs 179; alternating training runs alone gave 407 / 399 against main's 413 / 350,
-so the gain on the full loop (env ~0.8 of ~2.3 ms CPU per transition) is within the noise.
+main's (``tools/compare_vec_transitions.py``; sha256 of the state dict).  Gradient clipping
+and the fused Adam step as their kernels (`sb3.clip_and_adam_step`): 0.42 -> 0.28 ms of CPU
+per gradient step, the same weights and Adam state bit for bit.  ``bench --only train``
+right after main's, twice: vec 418 / 436 steps/s (CPU 418 / 438) against 349 / 387 (374 /
+389), env alone 1304 / 1312 against 846 / 776, single (the same code) 194 / 200 against
+179 / 164, b256 578 / 470 against 437 / 450; alternating training runs alone (first two
+commits) 407 / 399 against 413 / 350.  The full loop moves by about the environment's share
+(~0.8 of ~2.3 ms of CPU per transition) times its gain, which the load's noise (the single
+environment's 164-200) hides in any one pair of runs.
 
 Where the CPU goes per vector step (16 transitions) after that: 10 fine steps of 16 x 1000
 particles, each ~0.4 ms of normal draws (16 generators, 32k normals, the same numbers
