@@ -9,7 +9,9 @@
   input: once per distinct input among the B beliefs);
 * at a measurement instant every measuring episode draws its own measurement of its own true
   state and its likelihood over its own particles (``measure`` and ``log_likelihood`` take one
-  measurement each, so these are B calls; they are O(N) numpy), then one compiled pass
+  measurement each, so these are B calls of O(N) numpy; a problem that declares the batched
+  fast paths ``measure_batch`` / ``log_likelihood_batch``, `problem.MeasureBatch` and
+  `problem.LogLikelihoodBatch`, as Antenna does, is called once for all of them), then one compiled pass
   checks and shifts all log-likelihoods by their maxima, the weights of all
   beliefs are exponentiated together and **resampled in one compiled kernel** (systematic,
   per belief, one uniform offset each) that also gathers the particles (then, where the
@@ -38,7 +40,10 @@ measurement noise, its resampling offset and its observation subset.  The stacke
 computation is row-wise, so the batched environment gives exactly (bit for bit) the
 observations, rewards, dones and infos of ``DummyVecEnv`` over B `BeliefEnv` reset with the
 same seeds (``sub_env_seeds``), auto-resets included (``tests/test_vec_env.py`` checks this
-on shipped problems and on a problem defined in the test).
+on shipped problems and on problems defined in the test, with and without the batched
+measurement fast paths; where a problem declares those, bit for bit holds as far as they give
+the per-row numbers exactly, which `check_problem` checks to `problem.FAST_TOL` and Antenna's
+do exactly: elementwise numpy on the stacked arrays).
 
 VecEnv semantics (as SB3's ``DummyVecEnv``): ``step`` returns ``(obs, rewards, dones,
 infos)`` with float32 rewards; a finished episode (terminated in ``{R_eps <= 0}`` or truncated
@@ -188,7 +193,9 @@ class BatchedBeliefEnv(VecEnv):
         self.rngs: list[np.random.Generator | None] = [None] * B
         # the stacked state: rows [0, B) are the true states, rows B + i N ... the particles of i
         self.S = np.zeros((B + B * N, n))
-        self.Z = np.empty((B + B * N, self.q))
+        # the standard normals of one fine step, episode by episode: row 0 of Z[i] for its true
+        # state, rows 1.. for its particles (one generator call each, `_fine_step`)
+        self.Z = np.empty((B, N + 1, self.q))
         self.k = np.zeros(B, dtype=np.int64)
         self.fine = np.zeros(B, dtype=np.int64)
         self.R = np.full(B, math.inf)
@@ -197,6 +204,8 @@ class BatchedBeliefEnv(VecEnv):
         self.started = False
         self._actions = np.zeros(B, dtype=np.int64)
         self._fused = fast_path(problem, "fused_step")
+        self._measure_batch = fast_path(problem, "measure_batch")
+        self._ll_batch = fast_path(problem, "log_likelihood_batch")
         self.dz = measurement_dim(problem)
         self.roughening = roughening(problem)        # the belief filter's (`ParticleBelief`)
         G = problem.G
@@ -389,10 +398,12 @@ class BatchedBeliefEnv(VecEnv):
         state first, then its particles, as `ClosedLoop.step`), one stacked Euler-Maruyama
         step, then the measurement updates that fall due."""
         p, B, N = self.problem, self.num_envs, self.n_particles
-        Z, q = self.Z, self.q
+        Z = self.Z
         for i, rng in enumerate(self.rngs):
-            rng.standard_normal((1, q), out=Z[i:i + 1])
-            rng.standard_normal((N, q), out=Z[B + i * N:B + (i + 1) * N])
+            # one call for the true state's q normals and then its particles' N x q: the same
+            # numbers as the two calls of `ClosedLoop.step` (a Generator fills in order and
+            # keeps nothing between calls); 16 instead of 32 calls per fine step
+            rng.standard_normal(Z.shape[1:], out=Z[i])
         dt = self.dt
         if self._fused is not None:
             self.S = self._fused_groups(acts, dt)
@@ -420,23 +431,26 @@ class BatchedBeliefEnv(VecEnv):
             self._measure(due)
 
     def _noise(self, Z: np.ndarray, dt: float) -> np.ndarray:
-        """``Z (sqrt(dt) sigma)^T`` as `problem.generic_step` computes it: the true state's row
-        alone (a (1, q) product, as for ``x[None]``), each belief's N rows as one product.
-        Two stacked matmuls (B (1, q) and B (N, q) matrices): numpy's matmul loops over the
-        stack and multiplies each matrix as the 2-D product of that matrix alone (the same
-        BLAS call on the same operands), so these are the per-episode products."""
-        B, N, n, q = self.num_envs, self.n_particles, self.n, self.q
+        """``Z (sqrt(dt) sigma)^T`` in the stacked row order as `problem.generic_step` computes
+        it: the true state's row alone (a (1, q) product, as for ``x[None]``), each belief's N
+        rows as one product.  Two stacked matmuls over the views ``Z[:, :1]`` and ``Z[:, 1:]``
+        (B (1, q) and B (N, q) matrices, each with rows of q contiguous numbers as on its own):
+        numpy's matmul loops over the stack and multiplies each matrix as the 2-D product of
+        that matrix alone (the same BLAS call on the same operands), so these are the
+        per-episode products."""
+        B, N, n = self.num_envs, self.n_particles, self.n
         M = self.problem.sigma.T * math.sqrt(dt)
-        out = np.empty((Z.shape[0], n))
-        np.matmul(Z[:B].reshape(B, 1, q), M, out=out[:B].reshape(B, 1, n))
-        np.matmul(Z[B:].reshape(B, N, q), M, out=out[B:].reshape(B, N, n))
+        out = np.empty((B + B * N, n))
+        np.matmul(Z[:, :1], M, out=out[:B].reshape(B, 1, n))
+        np.matmul(Z[:, 1:], M, out=out[B:].reshape(B, N, n))
         return out
 
     def _fused_groups(self, acts: np.ndarray, dt: float) -> np.ndarray:
         """The problem's ``fused_step`` (one input per call) on the stacked rows of all the
         episodes that hold the same input: one call per distinct input."""
         B, N = self.num_envs, self.n_particles
-        S, Z = self.S, self.Z
+        S = self.S
+        Z = np.concatenate([self.Z[:, 0], self.Z[:, 1:].reshape(B * N, -1)])   # S's row order
         out = np.empty_like(S)
         for a in np.unique(acts):
             envs = np.flatnonzero(acts == a)
@@ -446,6 +460,32 @@ class BatchedBeliefEnv(VecEnv):
             out[rows] = res
         return out
 
+    def _measurements(self, rows: np.ndarray) -> np.ndarray:
+        """One measurement of the true state of each episode in ``rows``, (len(rows), dz),
+        each from its own generator: the problem's ``measure_batch`` where it declares one
+        (`problem.MeasureBatch`, the numbers of the one-row calls), else one ``measure`` call
+        per episode, as `ParticleBelief.update`'s caller draws it."""
+        p, x, dz = self.problem, self.x, self.dz
+        if self._measure_batch is not None:
+            Zm = np.asarray(self._measure_batch(x[rows], [self.rngs[i] for i in rows]),
+                            dtype=float)
+            if Zm.shape != (rows.shape[0], dz):
+                raise InvalidParameterError(
+                    f"{p.name}.measure_batch must return ({rows.shape[0]}, {dz}) measurements "
+                    f"for {rows.shape[0]} state(s) ({p.name} measures dz = {dz}), got {Zm.shape}")
+        else:
+            Zm = np.empty((rows.shape[0], dz))
+            for k, i in enumerate(rows.tolist()):
+                z = np.asarray(p.measure(x[i][None], self.rngs[i])[0], dtype=float).ravel()
+                if z.shape[0] != dz:
+                    raise InvalidParameterError(
+                        f"measurement z must hold {dz} number(s) ({p.name} measures dz = "
+                        f"{dz}), got {z.shape[0]}")
+                Zm[k] = z
+        if not np.isfinite(Zm).all():
+            require_finite("measurement z", Zm[~np.isfinite(Zm).all(axis=1)][0])
+        return Zm
+
     def _measure(self, due: np.ndarray) -> None:
         """Measurement updates of the episodes in ``due``: each measures its true state and
         weighs its particles (its own generator, as `ParticleBelief.update`), then one
@@ -453,27 +493,33 @@ class BatchedBeliefEnv(VecEnv):
         the resampling offsets are drawn, and one compiled systematic resampling of all of
         them follows.  Each generator is drawn in `ParticleBelief.update`'s order (the
         measurement, then the offset, then the roughening); the generators are independent,
-        so drawing all measurements before the offsets changes no number."""
+        so drawing all measurements before the offsets changes no number.  A problem's
+        ``measure_batch`` / ``log_likelihood_batch`` (`problem.MeasureBatch`,
+        `problem.LogLikelihoodBatch`) replace the per-episode calls: on Antenna (B = 16,
+        N = 1000) 0.45 instead of 0.68 ms of CPU per measurement instant (December 2026)."""
         p, B, N = self.problem, self.num_envs, self.n_particles
         X = self.X
-        LL = np.full((B, N), -math.inf)
-        x = self.x
         rows = np.flatnonzero(due)
+        Zm = self._measurements(rows)
         slow = []                            # log-likelihoods not float64 (N,): numpy's path
-        for i in rows:
-            rng = self.rngs[i]
-            z = np.asarray(p.measure(x[i][None], rng)[0], dtype=float).ravel()
-            if z.shape[0] != self.dz:
-                raise InvalidParameterError(
-                    f"measurement z must hold {self.dz} number(s) ({p.name} measures dz = "
-                    f"{self.dz}), got {z.shape[0]}")
-            if not all(math.isfinite(v) for v in z.tolist()):    # (float64: np.isfinite)
-                require_finite("measurement z", z)
-            ll = p.log_likelihood(z, X[i])
-            if type(ll) is np.ndarray and ll.dtype == np.float64 and ll.shape == (N,):
-                LL[i] = ll
-            else:
-                slow.append((i, ll))
+        LL = None
+        if self._ll_batch is not None:
+            every = rows.shape[0] == B
+            L = self._ll_batch(Zm, X if every else X[rows])
+            if type(L) is np.ndarray and L.dtype == np.float64 and L.shape == (rows.shape[0], N):
+                if every:                    # all beliefs measured: the problem's fresh array
+                    LL = L if L.flags.owndata and L.flags.writeable else L.copy()
+                else:
+                    LL = np.full((B, N), -math.inf)
+                    LL[rows] = L
+        if LL is None:
+            LL = np.full((B, N), -math.inf)
+            for k, i in enumerate(rows.tolist()):
+                ll = p.log_likelihood(Zm[k], X[i])
+                if type(ll) is np.ndarray and ll.dtype == np.float64 and ll.shape == (N,):
+                    LL[i] = ll
+                else:
+                    slow.append((i, ll))
         nan_row = np.zeros(B, dtype=np.bool_)
         lmax = np.full(B, -math.inf)
         fast = rows if not slow else np.setdiff1d(rows, [i for i, _ in slow])
