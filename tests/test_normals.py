@@ -13,7 +13,39 @@ R_TAIL = 3.6541528853610088          # the ziggurat's base-strip edge: beyond it
 
 
 def test_the_compiled_path_is_the_one_under_test():
+    # on this numpy the state is stepped in place (the layout check passed)
     assert normals.compiled_available()
+    assert normals._compiled_fill is normals._fill_direct
+
+
+@pytest.mark.parametrize("fill", ["_fill_direct", "_fill_via_state"])
+def test_both_state_paths_give_numpys_numbers_and_state(fill):
+    # catches: a state word written back swapped (low/high), the dict path not written back
+    a, b = np.random.default_rng(77), np.random.default_rng(77)
+    got = np.empty(5000)
+    getattr(normals, fill)(b, got)
+    np.testing.assert_array_equal(got, a.standard_normal(5000))
+    assert b.bit_generator.state == a.bit_generator.state
+
+
+def test_a_buffered_32_bit_half_survives_the_draws():
+    # numpy keeps half of a 64-bit output for the next 32-bit draw (has_uint32): the normals
+    # must leave that buffer as numpy's standard_normal does
+    a, b = np.random.default_rng(4), np.random.default_rng(4)
+    for g in (a, b):
+        g.integers(0, 2**31, dtype=np.int32)
+    assert b.bit_generator.state["has_uint32"] == 1
+    np.testing.assert_array_equal(standard_normal(b, 3000), a.standard_normal(3000))
+    assert b.integers(0, 2**31, dtype=np.int32) == a.integers(0, 2**31, dtype=np.int32)
+    assert b.bit_generator.state == a.bit_generator.state
+
+
+def test_the_layout_check_reads_the_state_numpy_reports():
+    bg = np.random.PCG64(123456789)
+    st = bg.state["state"]
+    assert normals._state_words(bg) == (st["state"], st["inc"])
+    np.random.Generator(bg).standard_normal(10)
+    assert normals._state_words(bg)[0] == bg.state["state"]["state"]
 
 
 @pytest.mark.parametrize("seed", [0, 1, 12345, 2**63 + 7])

@@ -12,8 +12,11 @@ so every seeded episode, table and test is unchanged, but draws them in one comp
   with its tables (numba's port of them), its tail (``idx == 0``) and wedge rejections, and
   the sign applied without a branch (a multiply by +-1, exact).
 
-The state goes in and out through ``bit_generator.state`` (about 3 us per call), under the
-bit generator's lock.  Anything else falls back to numpy itself: another bit generator
+The loop steps the generator's state where numpy keeps it (numpy's ``pcg64_state``: a
+pointer to the 128-bit state and increment, low words first; about 1 us per call), under the
+bit generator's lock; where that layout cannot be confirmed (another numpy series, or the
+words read back differ from ``bit_generator.state``) the state goes in and out through
+``bit_generator.state`` instead (a dict of Python ints, about 6 us per call).  Anything else falls back to numpy itself: another bit generator
 (``Philox``, ``MT19937``, a subclass), a non-contiguous ``out``, fewer than `MIN_COMPILED`
 numbers (where numpy's call is cheaper than the state round trip; the stream is the same
 either way), or an installation where the first compiled draw in the process does not
@@ -21,7 +24,7 @@ reproduce numpy's numbers (`compiled_available` checks 20,000 of them once; numb
 are a private module, so a future numba could move them).
 
 Measured on the shared 2-core machine, 2026-12-22: 16,000 normals (8000 particles x 2
-channels) 0.075 ms against numpy's 0.18 ms; 20,000,000 draws from one seed equal to numpy's
+channels) 0.072 ms against numpy's 0.19 ms, 2000 (a training belief) 10 us against 25 us; 20,000,000 draws from one seed equal to numpy's
 bit for bit, the generator's next output equal too (``tests/test_normals.py``).
 """
 from __future__ import annotations
@@ -33,9 +36,9 @@ import numpy as np
 
 __all__ = ["MIN_COMPILED", "compiled_available", "standard_normal"]
 
-#: below this many numbers numpy's own call is used (same stream; the compiled path's state
-#: round trip costs ~3 us, numpy's per-call overhead ~1 us)
-MIN_COMPILED = 256
+#: below this many numbers numpy's own call is used (same stream; at 64 the two take the same
+#: 1.6 us here, at 2000 the compiled path 10 us against numpy's 25 us)
+MIN_COMPILED = 64
 
 _MASK64 = (1 << 64) - 1
 _MUL_HI = np.uint64(2549297995355413924)      # PCG_DEFAULT_MULTIPLIER_128, high and low words
@@ -75,17 +78,27 @@ if _TABLES:
 
     @numba.njit(cache=True, inline="always")
     def _next64(st):
-        """PCG64's next output: state = state * M + inc (mod 2^128), then XSL-RR of it."""
-        s_hi, s_lo = st[0], st[1]
+        """PCG64's next output: state = state * M + inc (mod 2^128), then XSL-RR of it.
+        ``st`` = (state low, state high, inc low, inc high): numpy's own memory order."""
+        s_lo, s_hi = st[0], st[1]
         hi, lo = _mul_128(s_lo, _MUL_LO)
         hi = hi + s_lo * _MUL_HI + s_hi * _MUL_LO
-        lo2 = lo + st[3]
-        hi = hi + st[2] + (np.uint64(1) if lo2 < lo else np.uint64(0))
-        st[0] = hi
-        st[1] = lo2
+        lo2 = lo + st[2]
+        hi = hi + st[3] + (np.uint64(1) if lo2 < lo else np.uint64(0))
+        st[0] = lo2
+        st[1] = hi
         x = hi ^ lo2
         rot = hi >> np.uint64(58)
         return (x >> rot) | (x << ((np.uint64(64) - rot) & np.uint64(63)))
+
+    @intrinsic
+    def _u64_ptr(typingctx, addr):
+        """The integer address ``addr`` as a ``uint64*``."""
+        sig = _types.CPointer(_types.uint64)(_types.intp)
+
+        def codegen(context, builder, signature, args):
+            return builder.inttoptr(args[0], context.get_value_type(signature.return_type))
+        return sig, codegen
 
     @numba.njit(cache=True, inline="always")
     def _next_double(st):
@@ -118,16 +131,64 @@ if _TABLES:
                     break
 
 
-def _compiled_fill(rng: np.random.Generator, flat: np.ndarray) -> None:
+    @numba.njit(cache=True)
+    def _fill_in_place(state_address, out, ki, wi, fi, r_tail, inv_r):
+        """`_fill` on the generator's own state: numpy's ``pcg64_state`` at ``state_address``
+        starts with a pointer to the (state, inc) pair of 128-bit words, low word first."""
+        pcg = _u64_ptr(state_address)[0]
+        _fill(numba.carray(_u64_ptr(numba.intp(pcg)), (4,)), out, ki, wi, fi, r_tail, inv_r)
+
+
+def _fill_via_state(rng: np.random.Generator, flat: np.ndarray) -> None:
+    """`_fill` through ``bit_generator.state`` (a dict of Python ints: ~6 us per call)."""
     bg = rng.bit_generator
     with bg.lock:
         state = bg.state
         pcg = state["state"]
-        st = np.array([pcg["state"] >> 64, pcg["state"] & _MASK64,
-                       pcg["inc"] >> 64, pcg["inc"] & _MASK64], dtype=np.uint64)
+        st = np.array([pcg["state"] & _MASK64, pcg["state"] >> 64,
+                       pcg["inc"] & _MASK64, pcg["inc"] >> 64], dtype=np.uint64)
         _fill(st, flat, _KI, _WI, _FI, _R, _INV_R)
-        pcg["state"] = (int(st[0]) << 64) | int(st[1])
+        pcg["state"] = (int(st[1]) << 64) | int(st[0])
         bg.state = state
+
+
+def _fill_direct(rng: np.random.Generator, flat: np.ndarray) -> None:
+    """`_fill` on the state in the generator's memory (~1 us per call)."""
+    bg = rng.bit_generator
+    with bg.lock:
+        _fill_in_place(bg.ctypes.state_address, flat, _KI, _WI, _FI, _R, _INV_R)
+
+
+def _state_words(bg) -> tuple[int, int] | None:
+    """(state, inc) read from ``bg``'s memory as `_fill_in_place` reads them, or None where
+    that memory is not laid out so (checked before the compiled code ever touches it)."""
+    import ctypes
+
+    try:
+        pcg = ctypes.c_void_p.from_address(bg.ctypes.state_address).value
+        if not pcg:
+            return None
+        w = (ctypes.c_uint64 * 4).from_address(pcg)
+        return (int(w[1]) << 64) | int(w[0]), (int(w[3]) << 64) | int(w[2])
+    except Exception:                          # pragma: no cover - no ctypes interface
+        return None
+
+
+def _direct_layout_ok() -> bool:
+    """Whether numpy keeps PCG64's state as `_fill_in_place` expects: the numpy series whose
+    ``pcg64_state`` is known (1.17-2.x), and the words read from memory equal
+    ``bit_generator.state`` for two generators."""
+    if int(np.__version__.split(".")[0]) not in (1, 2):
+        return False
+    for seed in (1, 2**100 + 3):
+        bg = np.random.PCG64(seed)
+        st = bg.state["state"]
+        if _state_words(bg) != (st["state"], st["inc"]):
+            return False
+    return True
+
+
+_compiled_fill = _fill_via_state
 
 
 _CHECKED: bool | None = None
@@ -136,20 +197,28 @@ _CHECKED: bool | None = None
 def compiled_available() -> bool:
     """True when the compiled path reproduces numpy here (checked once per process: 20,000
     draws and the generator's next output from a fixed seed)."""
-    global _CHECKED
+    global _CHECKED, _compiled_fill
     if _CHECKED is None:
-        ok = _TABLES
-        if ok:
-            try:
-                a, b = np.random.default_rng(20261222), np.random.default_rng(20261222)
-                want = a.standard_normal(20_000)
-                got = np.empty(20_000)
-                _compiled_fill(b, got)
-                ok = bool(np.array_equal(want, got)) and a.random() == b.random()
-            except Exception:                  # pragma: no cover - a numba that cannot build it
-                ok = False
+        ok = False
+        if _TABLES:
+            fills = ([_fill_direct] if _direct_layout_ok() else []) + [_fill_via_state]
+            for fill in fills:                 # the in-place state first, the dict second
+                if _reproduces_numpy(fill):
+                    _compiled_fill, ok = fill, True
+                    break
         _CHECKED = ok
     return _CHECKED
+
+
+def _reproduces_numpy(fill) -> bool:
+    try:
+        a, b = np.random.default_rng(20261222), np.random.default_rng(20261222)
+        want = a.standard_normal(20_000)
+        got = np.empty(20_000)
+        fill(b, got)
+        return bool(np.array_equal(want, got)) and a.random() == b.random()
+    except Exception:                          # pragma: no cover - a numba that cannot build it
+        return False
 
 
 def standard_normal(rng: np.random.Generator, size=None, *, out: np.ndarray | None = None):

@@ -62,6 +62,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 from ..belief import measurement_dim
 from ..conformal import conformal_rank, localization_radius
 from ..errors import InvalidParameterError, NonFiniteError, require_finite
+from ..normals import standard_normal
 from ..particle_stats import _scores, compiled_dims
 from ..problem import fast_path
 from ..resampling import _systematic_kernel, roughen
@@ -402,8 +403,9 @@ class BatchedBeliefEnv(VecEnv):
         for i, rng in enumerate(self.rngs):
             # one call for the true state's q normals and then its particles' N x q: the same
             # numbers as the two calls of `ClosedLoop.step` (a Generator fills in order and
-            # keeps nothing between calls); 16 instead of 32 calls per fine step
-            rng.standard_normal(Z.shape[1:], out=Z[i])
+            # keeps nothing between calls); 16 instead of 32 calls per fine step, each drawn
+            # by `beliefcert.normals` (numpy's numbers, about 2.5x faster)
+            standard_normal(rng, out=Z[i])
         dt = self.dt
         if self._fused is not None:
             self.S = self._fused_groups(acts, dt)
