@@ -292,3 +292,39 @@ def test_an_ordinary_error_is_not_taken_for_a_ctrl_c(monkeypatch):
     monkeypatch.setattr(cli, "cmd_list", broken)
     with pytest.raises(IndexError, match="a bug"):
         cli.main(["list"])
+
+
+# ------------------------------------------------------------------ reproduce all --readme
+@pytest.mark.parametrize("content, needle", [
+    (None, "does not exist"),
+    (b"\xff\xfe not text", "is not UTF-8 text"),
+    (b"# a README without generated blocks\n", "has no generated block to rewrite"),
+    (b"<!-- generated:nope -->\nx\n<!-- /generated -->\n", "'nope' have no renderer"),
+], ids=["missing", "not-utf8", "no-blocks", "unknown-block"])
+def test_a_readme_that_cannot_be_rewritten_is_refused_before_the_run(tmp_path, monkeypatch,
+                                                                     capsys, content, needle):
+    """`reproduce all --readme FILE` read FILE only after the whole run (hours): a missing
+    README was an error after the work, a non-UTF-8 one a UnicodeDecodeError traceback."""
+    from beliefcert import cli
+    from beliefcert.experiments import runner
+
+    ran = []
+    monkeypatch.setattr(runner, "reproduce", lambda *a, **k: ran.append(a) or {})
+    readme = tmp_path / "README.md"
+    if content is not None:
+        readme.write_bytes(content)
+    assert cli.main(["reproduce", "all", "--out", str(tmp_path / "o"), "--readme", str(readme)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and needle in err and not ran
+    assert (readme.read_bytes() == content) if content is not None else not readme.exists()
+
+
+def test_the_shipped_readme_passes_the_readme_check():
+    from pathlib import Path
+
+    from beliefcert.experiments import summary
+
+    text = summary.read_readme(Path(__file__).resolve().parents[1] / "README.md")
+    assert set(summary.README_BLOCKS) == set(summary.readme_blocks(
+        Path(__file__).resolve().parents[1] / "results"))
+    assert "<!-- generated:" in text

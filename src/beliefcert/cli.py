@@ -410,7 +410,10 @@ def cmd_reproduce(args) -> int:
     elif args.name in COMPOSITES:
         kw.update(workers=args.workers, results=args.results)
     if args.readme is not None:
+        from .experiments.summary import read_readme
+
         check_output_path(args.readme, what="--readme")
+        read_readme(args.readme)              # exists, UTF-8, has blocks: before the run
     res = reproduce(args.name, args.out, **kw)
     if "rows" in res and args.name in TABLES:
         print(markdown(res, TABLES.get(args.name)))

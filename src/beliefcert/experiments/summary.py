@@ -228,12 +228,47 @@ def render_summary(results, summary: dict | None = None) -> str:
 _BLOCK = re.compile(r"(<!-- generated:([a-z0-9-]+) -->\n)(.*?)(<!-- /generated -->)", re.S)
 
 
+#: the generated blocks `readme_blocks` renders
+README_BLOCKS = ("table-comparison", "table-bumper", "fig-conflict-counts")
+
+
 def readme_blocks(results) -> dict[str, str]:
     """The README's generated blocks, rendered from the files in ``results``."""
     results = Path(results)
     return {"table-comparison": "\n".join(table_rows("table-comparison", results)) + "\n",
             "table-bumper": "\n".join(table_rows("table-bumper", results)) + "\n",
             "fig-conflict-counts": "\n".join(conflict_rows(results)) + "\n"}
+
+
+def read_readme(path) -> str:
+    """The text of the README at ``path``, checked as `update_readme` needs it: a readable
+    UTF-8 file holding at least one ``<!-- generated:NAME -->`` block, every NAME one of
+    `README_BLOCKS`.  Raises `InvalidParameterError` saying what is wrong.  Called by the CLI
+    before ``reproduce all`` starts, so that a README that does not exist, is not text or
+    has nothing to rewrite fails in a second, not after the whole run."""
+    path = Path(path)
+    what = f"--readme {str(path)!r}"
+    if not path.exists():
+        raise InvalidParameterError(f"{what} does not exist; name the README whose generated "
+                                    f"blocks to rewrite")
+    if not path.is_file():
+        raise InvalidParameterError(f"{what} is not a regular file")
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InvalidParameterError(f"{what} is not UTF-8 text (byte {exc.start})") from None
+    except OSError as exc:
+        raise InvalidParameterError(f"{what} cannot be read ({exc.strerror or exc})") from None
+    names = [m.group(2) for m in _BLOCK.finditer(text)]
+    if not names:
+        raise InvalidParameterError(
+            f"{what} has no generated block to rewrite (a block is '<!-- generated:NAME -->' "
+            f"... '<!-- /generated -->', NAME one of {', '.join(README_BLOCKS)})")
+    unknown = sorted(set(names) - set(README_BLOCKS))
+    if unknown:
+        raise InvalidParameterError(f"{what}: README block(s) {', '.join(map(repr, unknown))} "
+                                    f"have no renderer (valid: {', '.join(README_BLOCKS)})")
+    return text
 
 
 def render_readme(text: str, results) -> str:
@@ -251,7 +286,7 @@ def render_readme(text: str, results) -> str:
 def update_readme(path, results) -> bool:
     """Rewrite the generated blocks of the README at ``path``; True when it changed."""
     path = Path(path)
-    text = path.read_text(encoding="utf-8")
+    text = read_readme(path)
     new = render_readme(text, results)
     if new != text:
         atomic_write_text(path, new)
