@@ -328,3 +328,39 @@ def test_the_shipped_readme_passes_the_readme_check():
     assert set(summary.README_BLOCKS) == set(summary.readme_blocks(
         Path(__file__).resolve().parents[1] / "results"))
     assert "<!-- generated:" in text
+
+
+# ------------------------------------------------------------------ files in the wrong role
+@pytest.mark.parametrize("content, needle", [
+    (b'{"env": "lightdark", "episodes": 2}', "it is JSON text (a --json result or a --stream file?)"),
+    (b'{"header": 1}\n{"episode": 0}\n', "it is JSON text"),
+    (b"# models\n\nThe shipped checkpoints.\n", "it is a text file"),
+    (b"", "it is an empty file"),
+    (b"\xff\xfe\x00\x01", "it is binary data starting with"),
+], ids=["result-json", "stream", "text", "empty", "binary"])
+def test_a_file_that_is_no_torch_file_is_named_not_sent_to_torch(tmp_path, content, needle):
+    """A result JSON, a stream or a README given as --model reached torch.load, whose error
+    (quoted as the reason) advised re-running it with weights_only=False, 'likely to
+    succeed, but it can result in arbitrary code execution': advice for a pickle, about a
+    file that is none, and never to be followed for a file one did not write."""
+    from beliefcert.errors import CheckpointError
+    from beliefcert.learning.checkpoint import load_checkpoint
+
+    p = tmp_path / "model.pt"
+    p.write_bytes(content)
+    with pytest.raises(CheckpointError) as err:
+        load_checkpoint(p)
+    text = str(err.value)
+    assert needle in text and "weights_only" not in text and "\n" not in text
+
+
+def test_a_foreign_pickle_is_refused_without_the_weights_only_advice(tmp_path):
+    import torch
+
+    from beliefcert.errors import CheckpointError
+    from beliefcert.learning.checkpoint import load_checkpoint
+
+    torch.save({"format": "beliefcert-bclf", "rng": np.random.default_rng(0)}, tmp_path / "obj.pt")
+    with pytest.raises(CheckpointError, match="not made of tensors and plain data only") as err:
+        load_checkpoint(tmp_path / "obj.pt")
+    assert "weights_only" not in str(err.value)

@@ -115,13 +115,13 @@ def small_checkpoint(tmp_path):
 def test_corrupt_or_foreign_checkpoints_raise_checkpoint_error(tmp_path, small_checkpoint):
     data = small_checkpoint.read_bytes()
     cases = {
-        "random.pt": np.random.default_rng(0).bytes(4096),
-        "truncated.pt": data[: len(data) // 2],
-        "empty.pt": b"",
+        "random.pt": (np.random.default_rng(0).bytes(4096), "it is binary data starting with"),
+        "truncated.pt": (data[: len(data) // 2], "not a readable"),
+        "empty.pt": (b"", "it is an empty file"),
     }
-    for name, blob in cases.items():
+    for name, (blob, why) in cases.items():
         (tmp_path / name).write_bytes(blob)
-        with pytest.raises(CheckpointError, match="not a readable"):
+        with pytest.raises(CheckpointError, match=why):
             load_checkpoint(tmp_path / name)
     # a pickle that would run code / build arbitrary objects is refused (weights_only=True)
     torch.save({"format": "beliefcert-bclf", "evil": np.random.default_rng(0)}, tmp_path / "obj.pt")

@@ -99,7 +99,7 @@ def test_every_refusal_names_the_file_and_the_reason(tmp_path):
     with pytest.raises(CheckpointError, match=r"is a folder, not a checkpoint file \(give the \.pt file itself; it holds a\.pt\)$"):
         load_checkpoint(tmp_path)                                    # a directory is not a file
     (tmp_path / "empty.pt").write_bytes(b"")
-    with pytest.raises(CheckpointError, match=r"empty\.pt' is not a readable beliefcert checkpoint \(\w+Error: "):
+    with pytest.raises(CheckpointError, match=r"empty\.pt' is not a beliefcert checkpoint: it is an empty file"):
         load_checkpoint(tmp_path / "empty.pt")
     torch.save([1, 2], tmp_path / "list.pt")
     with pytest.raises(CheckpointError, match=r"is not a beliefcert BCLF checkpoint \(missing format tag 'beliefcert-bclf'\)"):
@@ -238,7 +238,7 @@ def test_messages_carry_the_path_and_the_loader_error(tmp_path):
     with pytest.raises(CheckpointError, match=rf"^BCLF checkpoint '{re.escape(str(missing))}' does not exist"):
         load_checkpoint(missing)
     junk = tmp_path / "junk.pt"
-    junk.write_bytes(np.random.default_rng(0).bytes(2048))
+    junk.write_bytes(b"PK\x03\x04" + bytes(30))               # the start of a zip, no more
     try:
         torch.load(junk, weights_only=True)
     except Exception as exc:                                   # what torch itself says
@@ -247,10 +247,11 @@ def test_messages_carry_the_path_and_the_loader_error(tmp_path):
     with pytest.raises(CheckpointError) as err:
         load_checkpoint(junk)
     assert str(err.value) == f"{str(junk)!r} is not a readable beliefcert checkpoint ({kind}: {first})"
-    # an error without a message (an empty file: a bare EOFError) still says something
-    (tmp_path / "empty.pt").write_bytes(b"")
-    with pytest.raises(CheckpointError, match=r"empty\.pt' is not a readable beliefcert checkpoint \(EOFError: no details\)$"):
-        load_checkpoint(tmp_path / "empty.pt")
+    # an error without a message (a pickle cut after its protocol: a bare EOFError) still
+    # says something
+    (tmp_path / "cut.pt").write_bytes(b"\x80\x02")
+    with pytest.raises(CheckpointError, match=r"cut\.pt' is not a readable beliefcert checkpoint \(EOFError: no details\)$"):
+        load_checkpoint(tmp_path / "cut.pt")
 
 
 def test_saved_actions_and_bounds_are_floats(tmp_path):

@@ -124,13 +124,14 @@ def load_checkpoint(path, problem=None) -> BCLFCheckpoint:
         raise CheckpointError(f"BCLF checkpoint {str(path)!r} does not exist"
                               + (" (train one with `beliefcert train --env ENV`)" if problem is None
                                  else f" (train one with `beliefcert train --env {problem.name}`)"))
+    _check_file_kind(path)
     _check_archive_size(path)
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:   # corrupt zip, truncated file, foreign pickle, ...
         raise CheckpointError(
             f"{str(path)!r} is not a readable beliefcert checkpoint ({type(exc).__name__}: "
-            f"{str(exc).splitlines()[0] if str(exc) else 'no details'})") from exc
+            f"{_loader_error(exc)})") from exc
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
         raise CheckpointError(f"{str(path)!r} is not a beliefcert BCLF checkpoint "
                               f"(missing format tag {FORMAT!r})")
@@ -205,6 +206,57 @@ MAX_PARAMETERS = 50_000_000
 #: the most bytes the entries of a checkpoint archive may unpack to: `MAX_PARAMETERS` float64
 #: weights and 16 MiB of metadata (the shipped ones: < 0.6 MB)
 MAX_UNPACKED_BYTES = 8 * MAX_PARAMETERS + 16 * 2**20
+
+
+def _check_file_kind(path: Path) -> None:
+    """Refuse a file that cannot be a ``torch.save`` file, by its first bytes: torch writes
+    a zip archive (``PK``), its legacy format is a pickle (protocol byte 0x80).  Anything
+    else (a ``--json`` result, a ``--stream``, a README: text) was handed to `torch.load`,
+    whose error on it told the user to retry with ``weights_only=False`` ("will likely
+    succeed, but it can result in arbitrary code execution"): wrong for a file that is no
+    pickle at all, and advice never to follow for a file one did not write."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(64)
+    except OSError:
+        return                       # torch.load reports it
+    if head.startswith((b"PK", b"\x80")):
+        return
+    if not head:
+        kind = "an empty file"
+    elif head.lstrip()[:1] in (b"{", b"["):
+        kind = "JSON text (a --json result or a --stream file?)"
+    elif _is_text(head):
+        kind = "a text file"
+    else:
+        kind = f"binary data starting with {head[:8]!r}"
+    raise CheckpointError(f"{str(path)!r} is not a beliefcert checkpoint: it is {kind}, not "
+                          f"the zip archive torch.save writes (give the .pt file of "
+                          f"`beliefcert train`)")
+
+
+def _is_text(head: bytes) -> bool:
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError:       # (a multi-byte character cut at 64 bytes: still text)
+        try:
+            text = head[:-3].decode("utf-8")
+        except UnicodeDecodeError:
+            return False
+    return all(c.isprintable() or c in "\t\r\n" for c in text)
+
+
+def _loader_error(exc: BaseException) -> str:
+    """The first line of the loader's error, except torch's weights-only refusal: that one
+    advises re-running ``torch.load`` with ``weights_only=False`` (arbitrary code), which
+    beliefcert never does; say what the file holds instead."""
+    import pickle
+
+    text = str(exc)
+    if isinstance(exc, pickle.UnpicklingError) and "weights_only" in text:
+        return ("it is not made of tensors and plain data only (a foreign or damaged "
+                "pickle); refused unread, since unpickling it could run code")
+    return text.splitlines()[0] if text else "no details"
 
 
 def _check_archive_size(path: Path) -> None:

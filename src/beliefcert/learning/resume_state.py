@@ -735,8 +735,11 @@ def _fsync_dir(folder: Path) -> None:
 
 
 def _why(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return f"{type(exc).__name__}: {text.splitlines()[0] if text else 'no details'}"
+    """The loader's error in one line (`checkpoint._loader_error`: not torch's advice to
+    load with ``weights_only=False``)."""
+    from .checkpoint import _loader_error
+
+    return f"{type(exc).__name__}: {_loader_error(exc) if str(exc).strip() else 'no details'}"
 
 
 def _sb3_version() -> str:
