@@ -364,3 +364,52 @@ def test_a_foreign_pickle_is_refused_without_the_weights_only_advice(tmp_path):
     with pytest.raises(CheckpointError, match="not made of tensors and plain data only") as err:
         load_checkpoint(tmp_path / "obj.pt")
     assert "weights_only" not in str(err.value)
+
+
+# ------------------------------------------------------------------ a user's problem at run time
+_LATE = (
+    "from beliefcert.problems.toy1d import Toy1D\n"
+    "class Late(Toy1D):\n"
+    "    def drift(self, X):\n"
+    "        if X.shape[0] == 40:            # the run's particles, not the check's states\n"
+    "            raise RuntimeError('drift broke on a state of the run')\n"
+    "        return super().drift(X)\n"
+    "def make():\n"
+    "    return Late()\n")
+
+
+@pytest.mark.parametrize("argv", [
+    ["simulate", "--env", "late_world:make", "--particles", "40", "--set", "horizon=0.2"],
+    ["evaluate", "--env", "late_world:make", "--particles", "40", "--set", "horizon=0.2",
+     "--episodes", "2", "--workers", "2", "--quiet"],
+], ids=["simulate", "evaluate-2-workers"])
+def test_a_user_problem_that_raises_during_the_run_is_one_line(tmp_path, monkeypatch, capsys, argv):
+    """check_problem turns a member's exception at load time into one line; a member that
+    failed later, on a state of the run (here: on the run's 40 particles), printed its
+    traceback (in a worker: the pool's re-raise of it), exit 1."""
+    (tmp_path / "late_world.py").write_text(_LATE)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    from beliefcert.cli import main
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert "drift broke on a state of the run" in err[0] and "raised in drift, late_world.py:5" in err[0]
+
+
+def test_our_own_error_with_a_user_problem_keeps_its_traceback(tmp_path, monkeypatch):
+    """Only an exception raised in the problem's own files is turned into one line: a bug
+    of beliefcert's (here planted in simulate) stays a traceback, also with MODULE:FACTORY."""
+    (tmp_path / "late_world.py").write_text(_LATE)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import beliefcert.sim as sim
+    from beliefcert.cli import main
+
+    def broken(*a, **k):
+        raise IndexError("a bug of ours")
+
+    monkeypatch.setattr(sim, "simulate", broken)
+    with pytest.raises(IndexError, match="a bug of ours"):
+        main(["simulate", "--env", "late_world:make", "--particles", "40"])

@@ -823,6 +823,17 @@ def main(argv: list[str] | None = None) -> int:
             print(f"beliefcert: error: out of memory ({validate.shown(str(exc), 160)}); use "
                   f"fewer particles, episodes, workers or views (--opt subsets)", file=sys.stderr)
             return 2
+        except Exception as exc:    # raised by the code of a --env MODULE:FACTORY problem?
+            where = _raised_in_user_problem(args, exc)
+            if where is None:
+                raise               # ours: a bug, with its traceback
+            text = " ".join(str(exc).split()) or "no details"
+            text = text if len(text) <= 160 else text[:157] + "..."
+            print(f"beliefcert: error: --env {args.env!r}: the problem's own code raised "
+                  f"{type(exc).__name__}: {text} ({where}) on a state of the run (the check "
+                  f"at load time, beliefcert.problem.check_problem, samples states)",
+                  file=sys.stderr)
+            return 2
     # only a Ctrl-C gets here: every other path of the try returns
     _drop_interrupted_objects(hook)
     print("interrupted", file=sys.stderr)
@@ -840,6 +851,55 @@ def _run(args):
         if _during_interrupt(exc):
             raise KeyboardInterrupt from exc
         raise
+
+
+def _user_problem_files(problem) -> set[str]:
+    """The source files of a user's problem: the modules of its class and of the classes it
+    derives from, beliefcert's own and the standard library's left out."""
+    import inspect
+
+    own = os.path.dirname(os.path.abspath(__file__))
+    stdlib = os.path.dirname(os.path.abspath(os.__file__))
+    files = set()
+    for cls in type(problem).__mro__:
+        try:
+            f = inspect.getsourcefile(cls) or inspect.getfile(cls)
+        except (TypeError, OSError):
+            continue
+        f = os.path.abspath(f)
+        if not f.startswith((own + os.sep, stdlib + os.sep)):
+            files.add(f)
+    return files
+
+
+def _raised_in_user_problem(args, exc: BaseException) -> str | None:
+    """Where ``exc`` was raised when it was raised in the code of the ``--env MODULE:FACTORY``
+    problem of this command (a member that fails on a state the load-time check did not
+    sample), as ``"raised in NAME, FILE:LINE"``; else None (our code: a bug, shown with its
+    traceback).  A worker process's exception carries its traceback as text (the
+    ``__cause__`` that `concurrent.futures` attaches), which is searched the same way."""
+    import re
+    import traceback
+
+    problem = getattr(args, "_env_object", None)
+    if problem is None:
+        return None
+    files = _user_problem_files(problem)
+    if not files:
+        return None
+    found = None
+    for f in traceback.extract_tb(exc.__traceback__):
+        if os.path.abspath(f.filename) in files:
+            found = (f.name, f.filename, f.lineno)
+    remote = exc.__cause__
+    if found is None and remote is not None and type(remote).__name__ == "_RemoteTraceback":
+        for m in re.finditer(r'File "([^"]+)", line (\d+), in (\S+)', str(remote)):
+            if os.path.abspath(m.group(1)) in files:
+                found = (m.group(3), m.group(1), int(m.group(2)))
+    if found is None:
+        return None
+    name, filename, lineno = found
+    return f"raised in {name}, {os.path.basename(filename)}:{lineno}"
 
 
 def _during_interrupt(exc: BaseException) -> bool:
