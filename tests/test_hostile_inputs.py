@@ -378,6 +378,17 @@ _LATE = (
     "    return Late()\n")
 
 
+def _late_world(tmp_path, monkeypatch) -> None:
+    """``late_world`` importable from ``tmp_path`` (and only from there: a module cached by an
+    earlier test would be another file than the one the workers import)."""
+    import sys
+
+    (tmp_path / "late_world.py").write_text(_LATE)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "late_world", raising=False)
+
+
 @pytest.mark.parametrize("argv", [
     ["simulate", "--env", "late_world:make", "--particles", "40", "--set", "horizon=0.2"],
     ["evaluate", "--env", "late_world:make", "--particles", "40", "--set", "horizon=0.2",
@@ -387,9 +398,7 @@ def test_a_user_problem_that_raises_during_the_run_is_one_line(tmp_path, monkeyp
     """check_problem turns a member's exception at load time into one line; a member that
     failed later, on a state of the run (here: on the run's 40 particles), printed its
     traceback (in a worker: the pool's re-raise of it), exit 1."""
-    (tmp_path / "late_world.py").write_text(_LATE)
-    monkeypatch.chdir(tmp_path)
-    monkeypatch.syspath_prepend(str(tmp_path))
+    _late_world(tmp_path, monkeypatch)
     from beliefcert.cli import main
 
     assert main(argv) == 2
@@ -401,9 +410,7 @@ def test_a_user_problem_that_raises_during_the_run_is_one_line(tmp_path, monkeyp
 def test_our_own_error_with_a_user_problem_keeps_its_traceback(tmp_path, monkeypatch):
     """Only an exception raised in the problem's own files is turned into one line: a bug
     of beliefcert's (here planted in simulate) stays a traceback, also with MODULE:FACTORY."""
-    (tmp_path / "late_world.py").write_text(_LATE)
-    monkeypatch.chdir(tmp_path)
-    monkeypatch.syspath_prepend(str(tmp_path))
+    _late_world(tmp_path, monkeypatch)
     import beliefcert.sim as sim
     from beliefcert.cli import main
 
@@ -413,3 +420,24 @@ def test_our_own_error_with_a_user_problem_keeps_its_traceback(tmp_path, monkeyp
     monkeypatch.setattr(sim, "simulate", broken)
     with pytest.raises(IndexError, match="a bug of ours"):
         main(["simulate", "--env", "late_world:make", "--particles", "40"])
+
+
+# ------------------------------------------------------------------ small ones
+def test_list_of_an_empty_name_is_refused_not_the_full_list(capsys):
+    """`beliefcert list "$NAME"` with NAME unset printed every environment and controller,
+    as `list` alone does (the empty name was read as no name)."""
+    from beliefcert.cli import main
+
+    assert main(["list", ""]) == 2
+    out = capsys.readouterr()
+    assert out.out == "" and "unknown environment or controller ''; valid: antenna" in out.err
+
+
+def test_a_parameter_rule_names_the_problem_once():
+    """check_problem prefixed validate_parameters' message, which names the problem already:
+    'beacon-world: beacon-world: dt must be ...' on the CLI."""
+    with pytest.raises(ProblemDefinitionError) as err:
+        check_problem(_Wrap(problems.make("toy1d"), dt=0.0), n_samples=16)
+    assert str(err.value) == "toy1d: dt must be a finite number > 0, got 0.0"
+    with pytest.raises(ProblemDefinitionError, match=r"^\.\./x: a problem's name must be"):
+        check_problem(_Wrap(problems.make("toy1d"), name="../x"), n_samples=16)

@@ -267,7 +267,7 @@ def cmd_list(args) -> int:
     from . import problems
     from .control import registry
 
-    if args.name:
+    if args.name is not None:        # `list ""` (an unset variable) is no name, not "all"
         return _list_one(args.name)
     print("environments:")
     for name, summary in problems.summaries().items():

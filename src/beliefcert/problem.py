@@ -1100,8 +1100,11 @@ def _conformance(problem, n_samples: int, seed: int) -> None:
     _check_reference(problem, fail)
     try:
         validate_parameters(problem)
-    except InvalidParameterError as exc:
-        fail(str(exc))
+    except InvalidParameterError as exc:    # its messages mostly start with the name already
+        text = str(exc)
+        if text.startswith(f"{getattr(problem, 'name', problem)}: "):
+            raise ProblemDefinitionError(text) from None
+        fail(text)
     n, m = problem.n, problem.m
     for attr, shape in (("u_low", (m,)), ("u_high", (m,)), ("bounds", (n, 2))):
         if np.shape(getattr(problem, attr)) != shape:
