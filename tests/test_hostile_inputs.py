@@ -441,3 +441,26 @@ def test_a_parameter_rule_names_the_problem_once():
     assert str(err.value) == "toy1d: dt must be a finite number > 0, got 0.0"
     with pytest.raises(ProblemDefinitionError, match=r"^\.\./x: a problem's name must be"):
         check_problem(_Wrap(problems.make("toy1d"), name="../x"), n_samples=16)
+
+
+# ------------------------------------------------------------------ array parameters as text
+def test_an_array_parameter_can_be_set_from_the_command_line():
+    """`--set bounds=[[-3,3]]` (what `beliefcert list toy1d` offers: 'finite array of shape
+    (n, 2)') was refused as 'bounds must be an array of numbers, got '[[-3,3]]'': no text
+    was read as an array, so no array parameter could be set from the command line."""
+    from beliefcert.evaluate import make_problem
+
+    p = make_problem("toy1d", {"bounds": "[[-3, 3]]"})
+    assert p.bounds.tolist() == [[-3.0, 3.0]]
+    with pytest.raises(InvalidParameterError, match=r"lower < upper|containing the initial belief"):
+        make_problem("toy1d", {"bounds": "[[3, -3]]"})
+
+
+@pytest.mark.parametrize("text", ["[[-3, NaN]]", "[[-3, true]]", '[["-3", 3]]', "{}", "abc",
+                                  "[" * 5000, "[[-3, 1e400]]"])
+def test_array_text_that_is_no_list_of_finite_numbers_is_refused(text):
+    from beliefcert.evaluate import make_problem
+
+    with pytest.raises(InvalidParameterError, match=r"^toy1d: bounds must (be an array of numbers "
+                                                    r"\(as text: a JSON list|hold only finite)"):
+        make_problem("toy1d", {"bounds": text})

@@ -93,11 +93,18 @@ def count(name: str, value, *, lo: int = 1, hi: int | None = None) -> int:
 
 
 def finite_array(name: str, value, shape: tuple | None = None) -> np.ndarray:
-    """A float array with only finite entries (and the given shape, if any)."""
+    """A float array with only finite entries (and the given shape, if any).
+
+    A text (``--set bounds=[[-3,3]]`` on the command line) is read as a JSON list of numbers
+    (or one number); before, any text was refused as "not an array of numbers", so no array
+    parameter could be set from the command line although ``beliefcert list`` offers them."""
+    rule = "an array of numbers (as text: a JSON list such as [[-3, 3]])"
+    if isinstance(value, str):
+        value = _json_numbers(name, value, rule)
     try:
         a = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
-        raise InvalidParameterError(f"{name} must be an array of numbers, got {value!r}") from None
+        raise InvalidParameterError(f"{name} must be {rule}, got {shown(value)}") from None
     if shape is not None and a.shape != tuple(shape):
         if a.size == int(np.prod(shape)):
             a = a.reshape(shape)
@@ -106,6 +113,28 @@ def finite_array(name: str, value, shape: tuple | None = None) -> np.ndarray:
     if not np.isfinite(a).all():
         raise InvalidParameterError(f"{name} must hold only finite numbers, got {value!r}")
     return a
+
+
+def _json_numbers(name: str, text: str, rule: str):
+    """The numbers of a JSON text: a number or (nested) lists of numbers; NaN, Infinity,
+    booleans, strings and objects are refused with the rule."""
+    import json
+
+    def refuse(_):
+        raise ValueError
+
+    def numbers_only(v) -> bool:
+        if isinstance(v, list):
+            return all(numbers_only(x) for x in v)
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+    try:
+        v = json.loads(text, parse_constant=refuse)
+    except (ValueError, RecursionError):
+        raise InvalidParameterError(f"{name} must be {rule}, got {shown(text)}") from None
+    if not numbers_only(v):
+        raise InvalidParameterError(f"{name} must be {rule}, got {shown(text)}")
+    return v
 
 
 def _num(x) -> str:
