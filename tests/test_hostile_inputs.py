@@ -464,3 +464,84 @@ def test_array_text_that_is_no_list_of_finite_numbers_is_refused(text):
     with pytest.raises(InvalidParameterError, match=r"^toy1d: bounds must (be an array of numbers "
                                                     r"\(as text: a JSON list|hold only finite)"):
         make_problem("toy1d", {"bounds": text})
+
+
+# ------------------------------------------------------------------ --set on a user's problem
+_MARGIN = (
+    "from dataclasses import dataclass, field\n"
+    "import numpy as np\n"
+    "def a(*rows): return field(default_factory=lambda: np.array(rows, dtype=float))\n"
+    "@dataclass(frozen=True, eq=False)\n"
+    "class Margin:\n"
+    "    name: str = 'margin-world'\n"
+    "    n: int = 1\n"
+    "    m: int = 1\n"
+    "    dt: float = 0.01\n"
+    "    meas_period: float = 0.1\n"
+    "    ig_period: float = 0.1\n"
+    "    horizon: float = 0.2\n"
+    "    n_particles: int = 100\n"
+    "    eps: float = 0.1\n"
+    "    delta_l: float = 0.05\n"
+    "    delta_a_bar: float = 0.05\n"
+    "    ref_gain: float = 1.0\n"
+    "    margin: float = 0.1            # the barrier keeps this much room before x = 2\n"
+    "    u_low: np.ndarray = a(-0.1)\n"
+    "    u_high: np.ndarray = a(0.1)\n"
+    "    sigma: np.ndarray = a([0.1])\n"
+    "    G: np.ndarray = a([1.0])\n"
+    "    bounds: np.ndarray = a([-2.5, 2.5])\n"
+    "    loc_dims: tuple = (0,)\n"
+    "    goal_center: np.ndarray = a(0.8)\n"
+    "    ig_actions: np.ndarray = a([-0.1], [0.0], [0.1])\n"
+    "    def drift(self, X): return np.zeros_like(X)\n"
+    "    def input_matrix(self, X): return np.ones((X.shape[0], 1, 1))\n"
+    "    def measure(self, X, rng): return X + 0.1 * rng.standard_normal(X.shape)\n"
+    "    def log_likelihood(self, z, X): return -0.5 * ((z[0] - X[:, 0]) / 0.1) ** 2\n"
+    "    def barrier(self, X): return 2.0 - self.margin - X[:, 0]\n"
+    "    def barrier_grad(self, X): return -np.ones_like(X)\n"
+    "    def barrier_hess(self, X): return np.zeros((X.shape[0], 1, 1))\n"
+    "    def in_unsafe(self, X): return X[:, 0] >= 2.0\n"
+    "    def goal_margin(self, X): return 0.3 - np.abs(X[:, 0] - 0.8)\n"
+    "    def in_goal(self, X): return self.goal_margin(X) > 0\n"
+    "    def constrain(self, X): return X\n"
+    "    def sample_initial(self, N, rng): return rng.uniform(-1, 1, (N, 1))\n"
+    "    def initial_state(self, rng): return np.array([-0.5])\n")
+
+
+def _margin_world(tmp_path, monkeypatch) -> None:
+    import sys
+
+    (tmp_path / "margin_world.py").write_text(_MARGIN)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "margin_world", raising=False)
+
+
+def test_set_on_a_user_problem_is_checked_like_the_problem(tmp_path, monkeypatch, capsys):
+    """A user's field has no declared range: `--set margin=-0.4` made the barrier
+    under-approximate the avoid set (h >= 0 at unsafe states, so the safety filter certifies
+    them) and the run went on without a word; the factory's problem had passed check_problem."""
+    _margin_world(tmp_path, monkeypatch)
+    from beliefcert.cli import main
+
+    argv = ["simulate", "--env", "margin_world:Margin", "--controller", "ref+bcbf"]
+    assert main(argv + ["--set", "margin=0.2"]) == 0
+    capsys.readouterr()
+    assert main(argv + ["--set", "margin=-0.4"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--set margin=-0.4 is not a valid problem" in err \
+        and "under-approximates the avoid set" in err
+
+
+def test_set_name_on_a_user_problem_is_refused(tmp_path, monkeypatch, capsys):
+    """with_overrides says the name is refused unless unchanged, but a user's dataclass
+    declares no identity field, so `--set name=x` renamed the problem (its default model
+    models/x.pt, its run folder and its results' env)."""
+    _margin_world(tmp_path, monkeypatch)
+    from beliefcert.cli import main
+
+    argv = ["simulate", "--env", "margin_world:Margin"]
+    assert main(argv + ["--set", "name=other"]) == 2
+    assert "the name is the environment's identity" in capsys.readouterr().err
+    assert main(argv + ["--set", "name=margin-world"]) == 0          # unchanged: fine

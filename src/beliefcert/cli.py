@@ -252,8 +252,30 @@ def _env(args):
     cached = getattr(args, "_env_object", None)
     if cached is None:
         cached = load_factory(args.env)
+        overrides = _kv(getattr(args, "set", None), "--set")
+        if overrides:
+            _check_overridden(args.env, cached, overrides)
         args._env_object = cached
     return cached
+
+
+def _check_overridden(text: str, problem, overrides: dict) -> None:
+    """``--set`` on a ``MODULE:FACTORY`` problem: the problem with the overrides passes
+    `check_problem` as the factory's problem did.  A user's field has no declared range (only
+    its type and finiteness are checked), so an override can break the contract: a barrier
+    margin set below zero made the barrier under-approximate the avoid set, and the run went
+    on without a word (the safety filter then certifies states that are unsafe)."""
+    from .errors import ProblemDefinitionError
+    from .evaluate import make_problem
+    from .problem import check_problem
+
+    shown_set = " ".join(f"--set {k}={v}" for k, v in overrides.items())
+    shown_set = shown_set if len(shown_set) <= 120 else shown_set[:117] + "..."
+    try:
+        check_problem(make_problem(problem, overrides))
+    except ProblemDefinitionError as exc:
+        raise InvalidParameterError(f"--env {text!r} with {shown_set} is not a valid "
+                                    f"problem: {exc}") from None
 
 
 def _problem(args):

@@ -589,7 +589,11 @@ def with_overrides(problem: Any, **overrides: Any):
             raise InvalidParameterError(
                 f"{name}: {key} is derived from {', '.join(spec.source)} and cannot be overridden "
                 f"(got {_short(value)}); set {' / '.join(spec.source)} instead")
-        if spec is not None and spec.kind == "identity":
+        if key == "name" and (spec is None or spec.kind != "identity") \
+                and value == getattr(problem, "name", None):
+            continue                         # the name it has: no change
+        if key == "name" or (spec is not None and spec.kind == "identity"):
+            # a user's dataclass declares no identity field; its name is its identity too
             raise InvalidParameterError(
                 f"{name}: the name is the environment's identity (it selects the shipped BCLF and "
                 f"the planners' settings) and cannot be overridden (got {value!r}); construct the "
