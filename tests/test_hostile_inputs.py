@@ -545,3 +545,58 @@ def test_set_name_on_a_user_problem_is_refused(tmp_path, monkeypatch, capsys):
     assert main(argv + ["--set", "name=other"]) == 2
     assert "the name is the environment's identity" in capsys.readouterr().err
     assert main(argv + ["--set", "name=margin-world"]) == 0          # unchanged: fine
+
+
+# ------------------------------------------------------------------ cached runs of composite figures
+def _damage_duration_nan(d):
+    d["record"]["metrics"]["duration"] = float("nan")
+
+
+def _damage_path_text(d):
+    d["record"]["metrics"]["path_length"] = "12.5"
+
+
+def _damage_short_w(d):
+    d["record"]["W"] = d["record"]["W"][:-1]
+
+
+def _damage_mean_list(d):
+    d["record"]["mean"] = [[1.0], "x"]
+
+
+@pytest.mark.parametrize("damage", [_damage_duration_nan, _damage_path_text, _damage_short_w,
+                                    _damage_mean_list, "truncated"],
+                         ids=["nan-duration", "text-path", "short-W", "bad-mean", "truncated"])
+def test_a_damaged_cached_run_is_reported_and_recomputed(tmp_path, damage):
+    """A composite figure's cached run (fig-antenna-all, fig-conflict) with a matching key
+    was used whatever its record held: a NaN duration or a text path length reached the
+    plot (a TypeError traceback from outcome_text's format) or the figure; a truncated file
+    was recomputed without a word."""
+    import json
+
+    from beliefcert.experiments import Cell
+    from beliefcert.experiments.composite import cached_run, check_run_record
+
+    cell = Cell("toy1d", "ref", "ref", {}, {"horizon": 0.3})
+    path = tmp_path / "run.json"
+    rec, cached = cached_run(path, cell, 3, echo=lambda *_: None)
+    assert not cached
+    check_run_record(rec)
+    good = json.loads(path.read_text())
+    if damage == "truncated":
+        path.write_text(path.read_text()[:100])
+    else:
+        bad = json.loads(path.read_text())
+        damage(bad)
+        path.write_text(json.dumps(bad))
+    said = []
+    rec2, cached2 = cached_run(path, cell, 3, echo=said.append)
+    assert not cached2 and len(said) == 2 and "is unusable" in said[0] and "recomputing" in said[0]
+
+    def timeless(r):                 # the same episode again, but not in the same wall time
+        return {**r, "metrics": {k: v for k, v in r["metrics"].items() if k != "wall_time"}}
+
+    assert timeless(rec2) == timeless(good["record"])
+    assert timeless(json.loads(path.read_text())["record"]) == timeless(good["record"])
+    said.clear()
+    assert cached_run(path, cell, 3, echo=said.append) == (rec2, True) and not said

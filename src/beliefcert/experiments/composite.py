@@ -70,16 +70,81 @@ def _read_json(path: Path):
         return None
 
 
+#: the outcome fields of a run record's metrics the figures read, with their types
+_METRICS = {"success": bool, "reached": bool, "avoided": bool, "terminated": str,
+            "duration": float, "path_length": float, "seed": int}
+
+
+def check_run_record(rec) -> None:
+    """Raise ValueError saying what is wrong unless ``rec`` is a run record as `run_record`
+    writes it: what the figures draw from it (metrics' outcome fields of the right types,
+    the time series of one length, the paths and particle snapshots finite 2-D arrays).  A
+    cached record is drawn without being simulated again, so a damaged one (NaN, a list
+    where a number belongs, a field missing) must be refused here, not met by a plot."""
+    if not isinstance(rec, dict):
+        raise ValueError("the record is not an object")
+    m = rec.get("metrics")
+    if not isinstance(m, dict):
+        raise ValueError("'metrics' is not an object")
+    for k, kind in _METRICS.items():
+        v = m.get(k)
+        ok = (isinstance(v, bool) if kind is bool else isinstance(v, str) if kind is str
+              else isinstance(v, int) and not isinstance(v, bool) and v >= 0 if kind is int
+              else isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v))
+        if not ok:
+            raise ValueError(f"metrics {k!r} must be {kind.__name__}, got {v!r}")
+    for k in ("label", "controller", "env"):
+        if not isinstance(rec.get(k), str):
+            raise ValueError(f"{k!r} must be a text")
+    t = rec.get("t")
+    if not isinstance(t, list) or not t:
+        raise ValueError("'t' must be a non-empty list")
+    for k in ("t", "W", "R_eps", "mode"):
+        v = rec.get(k)
+        if not isinstance(v, list) or len(v) != len(t):
+            raise ValueError(f"{k!r} must be a list as long as 't' ({len(t)})")
+        if k == "mode":
+            ok = all(isinstance(x, str) for x in v)
+        else:
+            ok = all((x is None and k != "t") or (isinstance(x, (int, float))
+                     and not isinstance(x, bool) and math.isfinite(x)) for x in v)
+        if not ok:
+            raise ValueError(f"{k!r} holds an entry that is not a "
+                             f"{'text' if k == 'mode' else 'finite number'}")
+    for k in ("mean", "true_state", "x_fine", "particles_first", "particles_last"):
+        v = rec.get(k)
+        try:
+            a = np.asarray(v, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{k!r} is not an array of numbers") from None
+        empty_ok = k.startswith("particles") and isinstance(v, list) and not v
+        if not empty_ok and (a.ndim != 2 or a.shape[0] < 1 or not np.isfinite(a).all()):
+            raise ValueError(f"{k!r} must be a finite 2-D array, got shape {a.shape}")
+
+
 def cached_run(path: Path, cell: Cell, seed: int, echo=print) -> tuple[dict, bool]:
-    """The run record of ``cell`` at ``seed``: read from ``path`` when its key matches, else
-    simulated (particle snapshots recorded) and written there.  Returns ``(record, cached)``."""
+    """The run record of ``cell`` at ``seed``: read from ``path`` when its key matches and
+    the record passes `check_run_record`, else simulated (particle snapshots recorded) and
+    written there; a file that is no valid record is reported (one line) before it is
+    replaced.  Returns ``(record, cached)``."""
     from ..evaluate import make_problem
     from ..sim import simulate
 
     key = run_key(cell, seed)
     data = _read_json(path)
-    if isinstance(data, dict) and data.get("key") == key and isinstance(data.get("record"), dict):
-        return data["record"], True
+    why = None
+    if data is None and (path.exists() or path.is_symlink()):
+        why = "not readable JSON"
+    elif data is not None and not (isinstance(data, dict) and isinstance(data.get("key"), dict)):
+        why = "not a run file (expected an object with 'key' and 'record')"
+    elif isinstance(data, dict) and data.get("key") == key:
+        try:
+            check_run_record(data.get("record"))
+            return data["record"], True
+        except ValueError as exc:
+            why = str(exc)
+    if why is not None:
+        echo(f"  warning: cached run {path} is unusable ({why[:160]}); recomputing it")
     problem = make_problem(cell.env, cell.env_overrides)
     traj = simulate(problem, cell.controller, seed=seed, controller_options=cell.options,
                     record_particles=SNAPSHOT)
