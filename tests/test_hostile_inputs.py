@@ -600,3 +600,28 @@ def test_a_damaged_cached_run_is_reported_and_recomputed(tmp_path, damage):
     assert timeless(json.loads(path.read_text())["record"]) == timeless(good["record"])
     said.clear()
     assert cached_run(path, cell, 3, echo=said.append) == (rec2, True) and not said
+
+
+@pytest.mark.parametrize("metrics", [None, 5, {"success": "yes"}, "drop-duration"])
+def test_a_figure_json_with_damaged_metrics_is_not_current(tmp_path, metrics):
+    """`reproduce all` keeps a single-episode figure whose JSON has the current key, and the
+    summary then formats its metrics (outcome_text): a damaged 'metrics' with the right key
+    was kept and failed there with a TypeError/KeyError traceback after the run."""
+    import json
+    import shutil
+    from pathlib import Path
+
+    from beliefcert.experiments import FIGURES
+    from beliefcert.experiments.runner import figure_is_current
+
+    shipped = Path(__file__).resolve().parents[1] / "results" / "figures"
+    for ext in (".png", ".gif", ".json"):
+        shutil.copy(shipped / f"fig-uq{ext}", tmp_path / f"fig-uq{ext}")
+    assert figure_is_current(FIGURES["fig-uq"], tmp_path)
+    js = json.loads((tmp_path / "fig-uq.json").read_text())
+    if metrics == "drop-duration":
+        js["metrics"].pop("duration")
+    else:
+        js["metrics"] = metrics
+    (tmp_path / "fig-uq.json").write_text(json.dumps(js))
+    assert not figure_is_current(FIGURES["fig-uq"], tmp_path)

@@ -75,15 +75,9 @@ _METRICS = {"success": bool, "reached": bool, "avoided": bool, "terminated": str
             "duration": float, "path_length": float, "seed": int}
 
 
-def check_run_record(rec) -> None:
-    """Raise ValueError saying what is wrong unless ``rec`` is a run record as `run_record`
-    writes it: what the figures draw from it (metrics' outcome fields of the right types,
-    the time series of one length, the paths and particle snapshots finite 2-D arrays).  A
-    cached record is drawn without being simulated again, so a damaged one (NaN, a list
-    where a number belongs, a field missing) must be refused here, not met by a plot."""
-    if not isinstance(rec, dict):
-        raise ValueError("the record is not an object")
-    m = rec.get("metrics")
+def check_outcome_metrics(m) -> None:
+    """Raise ValueError unless ``m`` holds the outcome fields the figures and the summary
+    read (`_METRICS`, of their types; numbers finite)."""
     if not isinstance(m, dict):
         raise ValueError("'metrics' is not an object")
     for k, kind in _METRICS.items():
@@ -93,6 +87,17 @@ def check_run_record(rec) -> None:
               else isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v))
         if not ok:
             raise ValueError(f"metrics {k!r} must be {kind.__name__}, got {v!r}")
+
+
+def check_run_record(rec) -> None:
+    """Raise ValueError saying what is wrong unless ``rec`` is a run record as `run_record`
+    writes it: what the figures draw from it (metrics' outcome fields of the right types,
+    the time series of one length, the paths and particle snapshots finite 2-D arrays).  A
+    cached record is drawn without being simulated again, so a damaged one (NaN, a list
+    where a number belongs, a field missing) must be refused here, not met by a plot."""
+    if not isinstance(rec, dict):
+        raise ValueError("the record is not an object")
+    check_outcome_metrics(rec.get("metrics"))
     for k in ("label", "controller", "env"):
         if not isinstance(rec.get(k), str):
             raise ValueError(f"{k!r} must be a text")

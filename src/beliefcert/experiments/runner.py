@@ -562,11 +562,19 @@ def figure_is_current(fig: Figure, out) -> bool:
     paths = [out / f"{fig.name}{ext}" for ext in (".png", ".gif", ".json")]
     if not all(p.is_file() and p.stat().st_size > 0 for p in paths):
         return False
+    from .composite import check_outcome_metrics
+
     try:
         data = json.loads(paths[2].read_text(encoding="utf-8"))
     except (OSError, ValueError, UnicodeDecodeError):
         return False
-    return isinstance(data, dict) and data.get("key") == figure_key(fig)
+    if not (isinstance(data, dict) and data.get("key") == figure_key(fig)):
+        return False
+    try:       # what the summary reads of it (a damaged one is drawn again, not read)
+        check_outcome_metrics(data.get("metrics"))
+    except ValueError:
+        return False
+    return True
 
 
 def run_figure(fig: Figure, out: Path, echo=print, *, reuse: bool = False) -> dict:
