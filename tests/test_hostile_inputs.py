@@ -625,3 +625,19 @@ def test_a_figure_json_with_damaged_metrics_is_not_current(tmp_path, metrics):
         js["metrics"] = metrics
     (tmp_path / "fig-uq.json").write_text(json.dumps(js))
     assert not figure_is_current(FIGURES["fig-uq"], tmp_path)
+
+
+def test_demo_refuses_an_evaluation_too_large_before_fig_uq(tmp_path, monkeypatch, capsys):
+    """`demo --episodes 10000000000000` drew and wrote Fig. UQ first, then the evaluation's
+    memory guard refused: an error after part of the work, with a file written."""
+    import beliefcert.sim
+    from beliefcert.cli import main
+
+    def boom(*a, **k):
+        raise AssertionError("simulated although the evaluation cannot run")
+
+    monkeypatch.setattr(beliefcert.sim, "simulate", boom)
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--episodes", str(10**13)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "needs about" in err and not out.exists()

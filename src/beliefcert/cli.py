@@ -616,6 +616,11 @@ def cmd_demo(args) -> int:
     controllers = [c.strip() for c in args.controllers.split(",")]
     for ctrl in controllers:
         registry.spec(ctrl)                      # unknown names fail now, not after Fig. UQ
+    from . import resources
+    for env in ("lightdark", "antenna"):         # so does an evaluation too large for memory
+        resources.check_evaluation(problems.make(env), args.episodes,
+                                   resources.worker_count(args.workers, args.episodes),
+                                   in_process=args.workers == 1)
     out.mkdir(parents=True, exist_ok=True)
 
     uq = FIGURES["fig-uq"]
