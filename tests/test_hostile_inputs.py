@@ -641,3 +641,28 @@ def test_demo_refuses_an_evaluation_too_large_before_fig_uq(tmp_path, monkeypatc
     assert main(["demo", "--out", str(out), "--episodes", str(10**13)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "needs about" in err and not out.exists()
+
+
+# ------------------------------------------------------------------ sys.exit in a user's module
+@pytest.mark.parametrize("source, argv, needle", [
+    ("import sys\nsys.exit(0)\n", [], "importing module 'exit_world' called sys.exit(0)"),
+    ("import sys\ndef make():\n    sys.exit(0)\n", [], "calling exit_world:make() called sys.exit(0)"),
+    (_LATE.replace("raise RuntimeError('drift broke on a state of the run')", "import sys; sys.exit(0)"),
+     ["--particles", "40", "--set", "horizon=0.2"], "SystemExit: sys.exit(0) was called (raised in drift"),
+], ids=["at-import", "in-the-factory", "during-the-run"])
+def test_a_user_module_that_calls_sys_exit_does_not_end_the_command_as_a_success(
+        tmp_path, monkeypatch, capsys, source, argv, needle):
+    """SystemExit is no Exception: a MODULE:FACTORY module (or its factory, or a member during
+    the run) calling sys.exit(0) ended `beliefcert simulate` with status 0 and no output, a
+    success with nothing done."""
+    import sys
+
+    (tmp_path / "exit_world.py").write_text(source)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "exit_world", raising=False)
+    from beliefcert.cli import main
+
+    assert main(["simulate", "--env", "exit_world:make", *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and needle in err

@@ -211,16 +211,24 @@ def load_factory(text: str):
         raise InvalidParameterError(
             f"--env {text!r}: cannot import module {module!r} ({exc}); it must be importable "
             f"from the current directory or PYTHONPATH") from None
+    except SystemExit as exc:
+        raise InvalidParameterError(f"--env {text!r}: importing module {module!r} called "
+                                    f"{_exit_text(exc)} (a script, not a module of problems?)"
+                                    ) from None
     except Exception as exc:
         raise InvalidParameterError(
             f"--env {text!r}: importing module {module!r} failed: {type(exc).__name__}: {exc}"
         ) from None
     obj = mod
     for part in attr.split("."):
-        if not hasattr(obj, part):
+        try:
+            obj = getattr(obj, part)
+        except AttributeError:
             raise InvalidParameterError(
-                f"--env {text!r}: module {module!r} has no attribute {attr!r}")
-        obj = getattr(obj, part)
+                f"--env {text!r}: module {module!r} has no attribute {attr!r}") from None
+        except Exception as exc:            # a module __getattr__ or a property that raises
+            raise InvalidParameterError(f"--env {text!r}: reading {module}:{attr} failed: "
+                                        f"{type(exc).__name__}: {exc}") from None
     if not callable(obj):
         raise InvalidParameterError(f"--env {text!r}: {module}:{attr} is not callable (a "
                                     f"factory or class returning a problem)")
@@ -228,6 +236,9 @@ def load_factory(text: str):
         problem = obj()
     except BeliefCertError:
         raise
+    except SystemExit as exc:
+        raise InvalidParameterError(f"--env {text!r}: calling {module}:{attr}() called "
+                                    f"{_exit_text(exc)}; a factory returns a problem") from None
     except Exception as exc:
         raise InvalidParameterError(
             f"--env {text!r}: calling {module}:{attr}() failed: {type(exc).__name__}: {exc}"
@@ -241,7 +252,16 @@ def load_factory(text: str):
     except ProblemDefinitionError as exc:
         raise InvalidParameterError(f"--env {text!r}: {module}:{attr}() is not a valid "
                                     f"problem: {exc}") from None
+    except SystemExit as exc:
+        raise InvalidParameterError(f"--env {text!r}: a member of {module}:{attr}() called "
+                                    f"{_exit_text(exc)} during the problem's check") from None
     return problem
+
+
+def _exit_text(exc: SystemExit) -> str:
+    """``sys.exit(CODE)`` as the user's code called it: a SystemExit that left the CLI ended
+    the command silently with the code it named (``sys.exit(0)``: success, no work done)."""
+    return f"sys.exit({exc.code!r})"
 
 
 def _env(args):
@@ -850,12 +870,15 @@ def main(argv: list[str] | None = None) -> int:
             print(f"beliefcert: error: out of memory ({validate.shown(str(exc), 160)}); use "
                   f"fewer particles, episodes, workers or views (--opt subsets)", file=sys.stderr)
             return 2
-        except Exception as exc:    # raised by the code of a --env MODULE:FACTORY problem?
+        except (Exception, SystemExit) as exc:   # raised by a --env MODULE:FACTORY problem?
             where = _raised_in_user_problem(args, exc)
             if where is None:
                 raise               # ours: a bug, with its traceback
-            text = " ".join(str(exc).split()) or "no details"
-            text = text if len(text) <= 160 else text[:157] + "..."
+            if isinstance(exc, SystemExit):   # it would end the command silently, status CODE
+                text = f"{_exit_text(exc)} was called"
+            else:
+                text = " ".join(str(exc).split()) or "no details"
+                text = text if len(text) <= 160 else text[:157] + "..."
             print(f"beliefcert: error: --env {args.env!r}: the problem's own code raised "
                   f"{type(exc).__name__}: {text} ({where}) on a state of the run (the check "
                   f"at load time, beliefcert.problem.check_problem, samples states)",
