@@ -666,3 +666,34 @@ def test_a_user_module_that_calls_sys_exit_does_not_end_the_command_as_a_success
     assert main(["simulate", "--env", "exit_world:make", *argv]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and needle in err
+
+
+# ------------------------------------------------------------------ a key given twice
+@pytest.mark.parametrize("argv, needle", [
+    (["simulate", "--env", "toy1d", "--set", "dt=0.01", "--set", "dt=0.02"],
+     "--set dt is given twice, as '0.01' and '0.02'; give it once"),
+    (["simulate", "--env", "toy1d", "--set", "horizon=1", "--set", "horizon = 2"], "--set horizon is given twice"),
+    (["simulate", "--env", "lightdark", "--controller", "ours", "--opt", "eta=1", "--opt", "eta=2"],
+     "--opt eta is given twice"),
+    (["simulate", "--env", "lightdark", "--controller", "ours", "--opt", "eta=1", "--eta", "2"],
+     "--eta 2.0 and --opt eta=1 name two values"),
+    (["simulate", "--env", "lightdark", "--controller", "ours", "--opt", "model=a.pt", "--model", "b.pt"],
+     "--model 'b.pt' and --opt model=a.pt name two values"),
+], ids=["set", "set-spaced", "opt", "opt-and-flag", "model"])
+def test_a_key_given_twice_with_two_values_is_refused(argv, needle, capsys, monkeypatch):
+    """The last value silently won (`--set dt=0.01 ... --set dt=0.02` ran with 0.02; a flag
+    won over `--opt`), so a command line holding two values ran with one of them unsaid."""
+    import beliefcert.sim
+    from beliefcert.cli import main
+
+    monkeypatch.setattr(beliefcert.sim, "simulate", lambda *a, **k: pytest.fail("ran"))
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and needle in err
+
+
+def test_the_same_value_twice_is_not_a_conflict():
+    from beliefcert.cli import _kv, _same_option_value
+
+    assert _kv(["dt=0.01", " dt = 0.01"], "--set") == {"dt": "0.01"}
+    assert _same_option_value("1", 1.0) and not _same_option_value("2", 1.0)

@@ -53,12 +53,19 @@ EPILOG = """examples:
 
 # ------------------------------------------------------------------------ helpers
 def _kv(items: list[str] | None, what: str) -> dict:
+    """``KEY=VALUE`` items as a dict (keys with ``-`` read as ``_``).  A key given twice
+    with two values is refused: which one was meant is a guess (the last silently won:
+    ``--set dt=0.01 ... --set dt=0.02``); the same value twice is fine."""
     out = {}
     for item in items or []:
         if "=" not in item:
             raise BeliefCertError(f"{what} must look like KEY=VALUE, got {item!r}")
         k, v = item.split("=", 1)
-        out[k.strip().replace("-", "_")] = v.strip()
+        k, v = k.strip().replace("-", "_"), v.strip()
+        if k in out and out[k] != v:
+            raise InvalidParameterError(f"{what} {k} is given twice, as {validate.shown(out[k])} "
+                                        f"and {validate.shown(v)}; give it once")
+        out[k] = v
     return out
 
 
@@ -128,12 +135,28 @@ def _controller_flags() -> dict:
 
 
 def _controller_options(args) -> dict:
+    """``--opt KEY=VALUE`` and the option flags; an option given both ways with two values
+    is refused (the flag silently won over ``--opt``)."""
     opts = _kv(args.opt, "--opt")
     for key in _controller_flags():
         value = getattr(args, key, None)
         if value is not None:
+            if key in opts and not _same_option_value(opts[key], value):
+                flag = "--" + key.replace("_", "-")
+                raise InvalidParameterError(f"{flag} {value!r} and --opt {key}="
+                                            f"{opts[key]} name two values; give it once")
             opts[key] = value
     return opts
+
+
+def _same_option_value(text: str, value) -> bool:
+    """Whether ``--opt key=TEXT`` says what a flag's parsed ``value`` says (1.0 and '1')."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        try:
+            return float(text) == float(value)
+        except ValueError:
+            return False
+    return str(value) == text
 
 
 def _add_env_ctrl(p: argparse.ArgumentParser) -> None:
