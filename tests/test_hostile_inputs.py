@@ -697,3 +697,18 @@ def test_the_same_value_twice_is_not_a_conflict():
 
     assert _kv(["dt=0.01", " dt = 0.01"], "--set") == {"dt": "0.01"}
     assert _same_option_value("1", 1.0) and not _same_option_value("2", 1.0)
+
+
+def test_a_missing_model_of_a_user_problem_gives_advice_that_works(tmp_path):
+    """The hint said `beliefcert train --env beacon-world` for a MODULE:FACTORY problem named
+    beacon-world: no registered name, so the advised command fails as an unknown
+    environment."""
+    from beliefcert.errors import CheckpointError
+    from beliefcert.learning.checkpoint import load_checkpoint
+
+    with pytest.raises(CheckpointError) as err:
+        load_checkpoint(tmp_path / "none.pt", _Wrap(problems.make("toy1d"), name="my-world"))
+    assert "--env my-world" not in str(err.value)
+    assert "is your own problem: train one with `beliefcert train --env MODULE:FACTORY`" in str(err.value)
+    with pytest.raises(CheckpointError, match=r"\(train one with `beliefcert train --env toy1d`\)$"):
+        load_checkpoint(tmp_path / "none.pt", problems.make("toy1d"))

@@ -121,9 +121,7 @@ def load_checkpoint(path, problem=None) -> BCLFCheckpoint:
         raise CheckpointError(f"BCLF checkpoint {str(path)!r} is not a regular file (a device, "
                               f"pipe or socket); give the .pt file itself")
     if not path.is_file():
-        raise CheckpointError(f"BCLF checkpoint {str(path)!r} does not exist"
-                              + (" (train one with `beliefcert train --env ENV`)" if problem is None
-                                 else f" (train one with `beliefcert train --env {problem.name}`)"))
+        raise CheckpointError(f"BCLF checkpoint {str(path)!r} does not exist ({_train_hint(problem)})")
     _check_file_kind(path)
     _check_archive_size(path)
     try:
@@ -206,6 +204,21 @@ MAX_PARAMETERS = 50_000_000
 #: the most bytes the entries of a checkpoint archive may unpack to: `MAX_PARAMETERS` float64
 #: weights and 16 MiB of metadata (the shipped ones: < 0.6 MB)
 MAX_UNPACKED_BYTES = 8 * MAX_PARAMETERS + 16 * 2**20
+
+
+def _train_hint(problem) -> str:
+    """How to make the missing checkpoint: ``beliefcert train --env NAME`` for a registered
+    environment; a problem of one's own (``--env MODULE:FACTORY``) is no name the CLI knows,
+    so ``--env <its name>`` would fail as an unknown environment."""
+    if problem is None:
+        return "train one with `beliefcert train --env ENV`"
+    from .. import problems
+
+    name = getattr(problem, "name", None)
+    if isinstance(name, str) and name in problems.names():
+        return f"train one with `beliefcert train --env {name}`"
+    return (f"{name!r} is your own problem: train one with `beliefcert train --env "
+            f"MODULE:FACTORY` naming its factory, or give a checkpoint with --model")
 
 
 def _check_file_kind(path: Path) -> None:
