@@ -712,3 +712,17 @@ def test_a_missing_model_of_a_user_problem_gives_advice_that_works(tmp_path):
     assert "is your own problem: train one with `beliefcert train --env MODULE:FACTORY`" in str(err.value)
     with pytest.raises(CheckpointError, match=r"\(train one with `beliefcert train --env toy1d`\)$"):
         load_checkpoint(tmp_path / "none.pt", problems.make("toy1d"))
+
+
+@pytest.mark.parametrize("kw", [{"beliefs": 10**8}, {"mc": 10**9}], ids=["beliefs", "mc"])
+def test_a_decrease_test_too_large_for_memory_is_refused_before_any_episode(kw, monkeypatch):
+    """`analyze decrease-test --beliefs 100000000` started ten million episodes while the
+    belief pool grew (a copy of the particles at every constrained decision) towards
+    terabytes: an out-of-memory kill much later, the run lost; --mc 10**9 allocated its
+    (mc, N, n) block only after the episodes."""
+    import beliefcert.sim
+    from beliefcert.learning.decrease_test import decrease_test
+
+    monkeypatch.setattr(beliefcert.sim, "simulate", lambda *a, **k: pytest.fail("an episode ran"))
+    with pytest.raises(InvalidParameterError, match=r"^a decrease test of .* needs about .* of memory"):
+        decrease_test("lightdark", **kw)

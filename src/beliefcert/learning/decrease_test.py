@@ -101,6 +101,26 @@ def collect_beliefs(problem, n: int, *, seed: int = 0, episodes: int | None = No
     return [pool[i] for i in sorted(pick)]
 
 
+def _check_memory(problem, beliefs: int, mc: int, episodes: int | None) -> None:
+    """Refuse, before any episode, a test whose beliefs cannot be held: `collect_beliefs`
+    keeps a copy of the particles at every constrained IG decision of its episodes (at most
+    horizon / ig_period per episode), and `next_beliefs` holds ``mc`` next beliefs at once
+    (with the network's features of them, counted twice more).  Without this guard
+    ``--beliefs 100000000`` ran ten million episodes while the pool grew towards terabytes,
+    to end in an out-of-memory kill that loses the run."""
+    from .. import resources
+
+    N, n = int(problem.n_particles), int(problem.n)
+    belief = N * n * 8
+    runs = max(2, math.ceil(beliefs / 10)) if episodes is None else int(episodes)
+    decisions = max(1, math.ceil(float(problem.horizon) / float(problem.ig_period)))
+    pool = runs * decisions * belief
+    resources.require_memory(pool + 3 * mc * belief,
+                             f"a decrease test of {beliefs:,} beliefs ({runs:,} episodes of up "
+                             f"to {decisions:,} decisions of {N:,} particles) with {mc:,} Monte "
+                             f"Carlo next beliefs", hint="use fewer --beliefs or --mc")
+
+
 # --------------------------------------------------------------------------- Monte Carlo
 def next_beliefs(env, X: np.ndarray, action: int, M: int,
                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -287,6 +307,7 @@ def decrease_test(env, *, beliefs: int = DEFAULT_BELIEFS, mc: int = DEFAULT_MC, 
     subsets = [validate.integer("subsets", k, lo=0) for k in subsets]
     if not subsets:
         raise InvalidParameterError("subsets: name at least one view (0 = all particles)")
+    _check_memory(problem, beliefs, mc, episodes)
     t0 = time.perf_counter()
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
