@@ -726,3 +726,15 @@ def test_a_decrease_test_too_large_for_memory_is_refused_before_any_episode(kw, 
     monkeypatch.setattr(beliefcert.sim, "simulate", lambda *a, **k: pytest.fail("an episode ran"))
     with pytest.raises(InvalidParameterError, match=r"^a decrease test of .* needs about .* of memory"):
         decrease_test("lightdark", **kw)
+
+
+def test_an_admissibility_trace_too_large_for_memory_is_refused_before_any_episode(monkeypatch):
+    """`analyze admissibility --episodes 10000000000000` ran episode after episode, keeping
+    every decision's row, towards an out-of-memory kill."""
+    import beliefcert.sim
+    from beliefcert.learning.admissibility import admissibility_trace
+
+    monkeypatch.setattr(beliefcert.sim, "simulate", lambda *a, **k: pytest.fail("an episode ran"))
+    with pytest.raises(InvalidParameterError, match=r"^an admissibility trace of 10,000,000,000,000 "
+                                                    r"episodes .* needs about"):
+        admissibility_trace("bumper", episodes=10**13, progress=False)

@@ -118,6 +118,7 @@ def admissibility_trace(env, controller: str = "ours", *, episodes: int = 20, se
     if json_path is not None:
         check_output_path(json_path, what="--json")
     problem = make_problem(env)
+    _check_memory(problem, episodes)
     options = dict(options or {})
     if "depart" in registry.spec(controller).options:   # Eq. LyapControl's decisions, no hold
         options.setdefault("depart", math.inf)
@@ -173,6 +174,23 @@ def admissibility_trace(env, controller: str = "ours", *, episodes: int = 20, se
     if json_path is not None:
         atomic_write_json(json_path, res.to_dict())
     return res
+
+
+#: bytes a decision row of `admissibility_trace` holds (a dict of eight entries and its u)
+ROW_BYTES = 1024
+
+
+def _check_memory(problem, episodes: int) -> None:
+    """Refuse, before any episode, a trace whose records cannot be held: every IG decision
+    (at most horizon / ig_period per episode) keeps a row until the summary.  Without it
+    ``--episodes 10000000000000`` ran episode after episode towards an out-of-memory kill."""
+    from .. import resources
+
+    decisions = max(1, math.ceil(float(problem.horizon) / float(problem.ig_period)))
+    resources.require_memory(
+        episodes * (resources.RESULT_BYTES + decisions * ROW_BYTES),
+        f"an admissibility trace of {episodes:,} episodes (up to {decisions:,} decisions each)",
+        hint="use fewer episodes")
 
 
 def _summary(per_episode: list, has_condition: bool) -> dict:
