@@ -10,7 +10,13 @@ Nothing is lost and nothing runs in vain:
   and written atomically (temporary file + rename) afterwards; no two outputs name one file
   and no output names a file the command reads (``--model``, ``--stream``; `_check_files`);
 * numeric flags are parsed strictly (integers as integers, floats finite) and range-checked
-  (seeds in [0, 2**63 - 1], counts >= 1) before the command starts;
+  (seeds in [0, 2**63 - 1], counts >= 1) before the command starts; a ``--set``/``--opt``
+  key given twice with two values is refused (`_kv`), an array value is a JSON list
+  (``--set bounds=[[-3,3]]``, `beliefcert.validate.finite_array`);
+* a ``--env MODULE:FACTORY`` problem is checked when loaded and again with its ``--set``
+  overrides (`load_factory`, `_check_overridden`); an exception (or ``sys.exit``) raised
+  in its own code during the run is one line naming the member and its file:line
+  (`_raised_in_user_problem`), one raised in ours stays a traceback (a bug);
 * `beliefcert.BeliefCertError` -> exit 2 with one line; Ctrl-C -> ``interrupted``, exit 130;
   an operating-system error (reading an input, or writing after the preflight: a full
   disk) or a `MemoryError` (an allocation no guard of `beliefcert.resources` foresaw)
