@@ -10,7 +10,13 @@ Nothing is lost and nothing runs in vain:
   and written atomically (temporary file + rename) afterwards; no two outputs name one file
   and no output names a file the command reads (``--model``, ``--stream``; `_check_files`);
 * numeric flags are parsed strictly (integers as integers, floats finite) and range-checked
-  (seeds in [0, 2**63 - 1], counts >= 1) before the command starts;
+  (seeds in [0, 2**63 - 1], counts >= 1) before the command starts; a ``--set``/``--opt``
+  key given twice with two values is refused (`_kv`), an array value is a JSON list
+  (``--set bounds=[[-3,3]]``, `beliefcert.validate.finite_array`);
+* a ``--env MODULE:FACTORY`` problem is checked when loaded and again with its ``--set``
+  overrides (`load_factory`, `_check_overridden`); an exception (or ``sys.exit``) raised
+  in its own code during the run is one line naming the member and its file:line
+  (`_raised_in_user_problem`), one raised in ours stays a traceback (a bug);
 * `beliefcert.BeliefCertError` -> exit 2 with one line; Ctrl-C -> ``interrupted``, exit 130;
   an operating-system error (reading an input, or writing after the preflight: a full
   disk) or a `MemoryError` (an allocation no guard of `beliefcert.resources` foresaw)
@@ -53,12 +59,19 @@ EPILOG = """examples:
 
 # ------------------------------------------------------------------------ helpers
 def _kv(items: list[str] | None, what: str) -> dict:
+    """``KEY=VALUE`` items as a dict (keys with ``-`` read as ``_``).  A key given twice
+    with two values is refused: which one was meant is a guess (the last silently won:
+    ``--set dt=0.01 ... --set dt=0.02``); the same value twice is fine."""
     out = {}
     for item in items or []:
         if "=" not in item:
             raise BeliefCertError(f"{what} must look like KEY=VALUE, got {item!r}")
         k, v = item.split("=", 1)
-        out[k.strip().replace("-", "_")] = v.strip()
+        k, v = k.strip().replace("-", "_"), v.strip()
+        if k in out and out[k] != v:
+            raise InvalidParameterError(f"{what} {k} is given twice, as {validate.shown(out[k])} "
+                                        f"and {validate.shown(v)}; give it once")
+        out[k] = v
     return out
 
 
@@ -128,12 +141,28 @@ def _controller_flags() -> dict:
 
 
 def _controller_options(args) -> dict:
+    """``--opt KEY=VALUE`` and the option flags; an option given both ways with two values
+    is refused (the flag silently won over ``--opt``)."""
     opts = _kv(args.opt, "--opt")
     for key in _controller_flags():
         value = getattr(args, key, None)
         if value is not None:
+            if key in opts and not _same_option_value(opts[key], value):
+                flag = "--" + key.replace("_", "-")
+                raise InvalidParameterError(f"{flag} {value!r} and --opt {key}="
+                                            f"{opts[key]} name two values; give it once")
             opts[key] = value
     return opts
+
+
+def _same_option_value(text: str, value) -> bool:
+    """Whether ``--opt key=TEXT`` says what a flag's parsed ``value`` says (1.0 and '1')."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        try:
+            return float(text) == float(value)
+        except ValueError:
+            return False
+    return str(value) == text
 
 
 def _add_env_ctrl(p: argparse.ArgumentParser) -> None:
@@ -211,16 +240,24 @@ def load_factory(text: str):
         raise InvalidParameterError(
             f"--env {text!r}: cannot import module {module!r} ({exc}); it must be importable "
             f"from the current directory or PYTHONPATH") from None
+    except SystemExit as exc:
+        raise InvalidParameterError(f"--env {text!r}: importing module {module!r} called "
+                                    f"{_exit_text(exc)} (a script, not a module of problems?)"
+                                    ) from None
     except Exception as exc:
         raise InvalidParameterError(
             f"--env {text!r}: importing module {module!r} failed: {type(exc).__name__}: {exc}"
         ) from None
     obj = mod
     for part in attr.split("."):
-        if not hasattr(obj, part):
+        try:
+            obj = getattr(obj, part)
+        except AttributeError:
             raise InvalidParameterError(
-                f"--env {text!r}: module {module!r} has no attribute {attr!r}")
-        obj = getattr(obj, part)
+                f"--env {text!r}: module {module!r} has no attribute {attr!r}") from None
+        except Exception as exc:            # a module __getattr__ or a property that raises
+            raise InvalidParameterError(f"--env {text!r}: reading {module}:{attr} failed: "
+                                        f"{type(exc).__name__}: {exc}") from None
     if not callable(obj):
         raise InvalidParameterError(f"--env {text!r}: {module}:{attr} is not callable (a "
                                     f"factory or class returning a problem)")
@@ -228,6 +265,9 @@ def load_factory(text: str):
         problem = obj()
     except BeliefCertError:
         raise
+    except SystemExit as exc:
+        raise InvalidParameterError(f"--env {text!r}: calling {module}:{attr}() called "
+                                    f"{_exit_text(exc)}; a factory returns a problem") from None
     except Exception as exc:
         raise InvalidParameterError(
             f"--env {text!r}: calling {module}:{attr}() failed: {type(exc).__name__}: {exc}"
@@ -241,7 +281,16 @@ def load_factory(text: str):
     except ProblemDefinitionError as exc:
         raise InvalidParameterError(f"--env {text!r}: {module}:{attr}() is not a valid "
                                     f"problem: {exc}") from None
+    except SystemExit as exc:
+        raise InvalidParameterError(f"--env {text!r}: a member of {module}:{attr}() called "
+                                    f"{_exit_text(exc)} during the problem's check") from None
     return problem
+
+
+def _exit_text(exc: SystemExit) -> str:
+    """``sys.exit(CODE)`` as the user's code called it: a SystemExit that left the CLI ended
+    the command silently with the code it named (``sys.exit(0)``: success, no work done)."""
+    return f"sys.exit({exc.code!r})"
 
 
 def _env(args):
@@ -252,8 +301,30 @@ def _env(args):
     cached = getattr(args, "_env_object", None)
     if cached is None:
         cached = load_factory(args.env)
+        overrides = _kv(getattr(args, "set", None), "--set")
+        if overrides:
+            _check_overridden(args.env, cached, overrides)
         args._env_object = cached
     return cached
+
+
+def _check_overridden(text: str, problem, overrides: dict) -> None:
+    """``--set`` on a ``MODULE:FACTORY`` problem: the problem with the overrides passes
+    `check_problem` as the factory's problem did.  A user's field has no declared range (only
+    its type and finiteness are checked), so an override can break the contract: a barrier
+    margin set below zero made the barrier under-approximate the avoid set, and the run went
+    on without a word (the safety filter then certifies states that are unsafe)."""
+    from .errors import ProblemDefinitionError
+    from .evaluate import make_problem
+    from .problem import check_problem
+
+    shown_set = " ".join(f"--set {k}={v}" for k, v in overrides.items())
+    shown_set = shown_set if len(shown_set) <= 120 else shown_set[:117] + "..."
+    try:
+        check_problem(make_problem(problem, overrides))
+    except ProblemDefinitionError as exc:
+        raise InvalidParameterError(f"--env {text!r} with {shown_set} is not a valid "
+                                    f"problem: {exc}") from None
 
 
 def _problem(args):
@@ -267,7 +338,7 @@ def cmd_list(args) -> int:
     from . import problems
     from .control import registry
 
-    if args.name:
+    if args.name is not None:        # `list ""` (an unset variable) is no name, not "all"
         return _list_one(args.name)
     print("environments:")
     for name, summary in problems.summaries().items():
@@ -410,7 +481,10 @@ def cmd_reproduce(args) -> int:
     elif args.name in COMPOSITES:
         kw.update(workers=args.workers, results=args.results)
     if args.readme is not None:
+        from .experiments.summary import read_readme
+
         check_output_path(args.readme, what="--readme")
+        read_readme(args.readme)              # exists, UTF-8, has blocks: before the run
     res = reproduce(args.name, args.out, **kw)
     if "rows" in res and args.name in TABLES:
         print(markdown(res, TABLES.get(args.name)))
@@ -591,6 +665,11 @@ def cmd_demo(args) -> int:
     controllers = [c.strip() for c in args.controllers.split(",")]
     for ctrl in controllers:
         registry.spec(ctrl)                      # unknown names fail now, not after Fig. UQ
+    from . import resources
+    for env in ("lightdark", "antenna"):         # so does an evaluation too large for memory
+        resources.check_evaluation(problems.make(env), args.episodes,
+                                   resources.worker_count(args.workers, args.episodes),
+                                   in_process=args.workers == 1)
     out.mkdir(parents=True, exist_ok=True)
 
     uq = FIGURES["fig-uq"]
@@ -820,6 +899,20 @@ def main(argv: list[str] | None = None) -> int:
             print(f"beliefcert: error: out of memory ({validate.shown(str(exc), 160)}); use "
                   f"fewer particles, episodes, workers or views (--opt subsets)", file=sys.stderr)
             return 2
+        except (Exception, SystemExit) as exc:   # raised by a --env MODULE:FACTORY problem?
+            where = _raised_in_user_problem(args, exc)
+            if where is None:
+                raise               # ours: a bug, with its traceback
+            if isinstance(exc, SystemExit):   # it would end the command silently, status CODE
+                text = f"{_exit_text(exc)} was called"
+            else:
+                text = " ".join(str(exc).split()) or "no details"
+                text = text if len(text) <= 160 else text[:157] + "..."
+            print(f"beliefcert: error: --env {args.env!r}: the problem's own code raised "
+                  f"{type(exc).__name__}: {text} ({where}) on a state of the run (the check "
+                  f"at load time, beliefcert.problem.check_problem, samples states)",
+                  file=sys.stderr)
+            return 2
     # only a Ctrl-C gets here: every other path of the try returns
     _drop_interrupted_objects(hook)
     print("interrupted", file=sys.stderr)
@@ -837,6 +930,55 @@ def _run(args):
         if _during_interrupt(exc):
             raise KeyboardInterrupt from exc
         raise
+
+
+def _user_problem_files(problem) -> set[str]:
+    """The source files of a user's problem: the modules of its class and of the classes it
+    derives from, beliefcert's own and the standard library's left out."""
+    import inspect
+
+    own = os.path.dirname(os.path.abspath(__file__))
+    stdlib = os.path.dirname(os.path.abspath(os.__file__))
+    files = set()
+    for cls in type(problem).__mro__:
+        try:
+            f = inspect.getsourcefile(cls) or inspect.getfile(cls)
+        except (TypeError, OSError):
+            continue
+        f = os.path.abspath(f)
+        if not f.startswith((own + os.sep, stdlib + os.sep)):
+            files.add(f)
+    return files
+
+
+def _raised_in_user_problem(args, exc: BaseException) -> str | None:
+    """Where ``exc`` was raised when it was raised in the code of the ``--env MODULE:FACTORY``
+    problem of this command (a member that fails on a state the load-time check did not
+    sample), as ``"raised in NAME, FILE:LINE"``; else None (our code: a bug, shown with its
+    traceback).  A worker process's exception carries its traceback as text (the
+    ``__cause__`` that `concurrent.futures` attaches), which is searched the same way."""
+    import re
+    import traceback
+
+    problem = getattr(args, "_env_object", None)
+    if problem is None:
+        return None
+    files = _user_problem_files(problem)
+    if not files:
+        return None
+    found = None
+    for f in traceback.extract_tb(exc.__traceback__):
+        if os.path.abspath(f.filename) in files:
+            found = (f.name, f.filename, f.lineno)
+    remote = exc.__cause__
+    if found is None and remote is not None and type(remote).__name__ == "_RemoteTraceback":
+        for m in re.finditer(r'File "([^"]+)", line (\d+), in (\S+)', str(remote)):
+            if os.path.abspath(m.group(1)) in files:
+                found = (m.group(3), m.group(1), int(m.group(2)))
+    if found is None:
+        return None
+    name, filename, lineno = found
+    return f"raised in {name}, {os.path.basename(filename)}:{lineno}"
 
 
 def _during_interrupt(exc: BaseException) -> bool:

@@ -619,7 +619,11 @@ def with_overrides(problem: Any, **overrides: Any):
             raise InvalidParameterError(
                 f"{name}: {key} is derived from {', '.join(spec.source)} and cannot be overridden "
                 f"(got {_short(value)}); set {' / '.join(spec.source)} instead")
-        if spec is not None and spec.kind == "identity":
+        if key == "name" and (spec is None or spec.kind != "identity") \
+                and value == getattr(problem, "name", None):
+            continue                         # the name it has: no change
+        if key == "name" or (spec is not None and spec.kind == "identity"):
+            # a user's dataclass declares no identity field; its name is its identity too
             raise InvalidParameterError(
                 f"{name}: the name is the environment's identity (it selects the shipped BCLF and "
                 f"the planners' settings) and cannot be overridden (got {value!r}); construct the "
@@ -1169,8 +1173,11 @@ def _conformance(problem, n_samples: int, seed: int) -> None:
     _check_reference(problem, fail)
     try:
         validate_parameters(problem)
-    except InvalidParameterError as exc:
-        fail(str(exc))
+    except InvalidParameterError as exc:    # its messages mostly start with the name already
+        text = str(exc)
+        if text.startswith(f"{getattr(problem, 'name', problem)}: "):
+            raise ProblemDefinitionError(text) from None
+        fail(text)
     n, m = problem.n, problem.m
     for attr, shape in (("u_low", (m,)), ("u_high", (m,)), ("bounds", (n, 2))):
         if np.shape(getattr(problem, attr)) != shape:
