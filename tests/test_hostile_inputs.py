@@ -738,3 +738,65 @@ def test_an_admissibility_trace_too_large_for_memory_is_refused_before_any_episo
     with pytest.raises(InvalidParameterError, match=r"^an admissibility trace of 10,000,000,000,000 "
                                                     r"episodes .* needs about"):
         admissibility_trace("bumper", episodes=10**13, progress=False)
+
+
+# ------------------------------------------------------------------ a run's member outputs
+# A user's problem can pass check_problem on its sample states and misbehave on the run's:
+# each member output the library reads per particle is checked where it is read
+# (`problem.per_particle`), so the run stops with one line instead of going on wrong.
+def _bumper_with(**replace):
+    return _Wrap(problems.bumper.Bumper(), **replace)
+
+
+def test_a_plus_inf_log_likelihood_is_refused_not_turned_into_nan_weights():
+    # before: the weights became NaN (a numpy RuntimeWarning) and the belief went on as garbage
+    from beliefcert import ParticleBelief
+    from beliefcert.errors import NonFiniteError
+
+    inner = problems.bumper.Bumper()
+
+    def ll(z, X):
+        out = inner.log_likelihood(z, X)
+        out[3] = np.inf
+        return out
+    p = _bumper_with(log_likelihood=ll)
+    rng = np.random.default_rng(0)
+    b = ParticleBelief(p, inner.sample_initial(100, rng), rng)
+    z = inner.measure(inner.initial_state(rng)[None], rng)[0]
+    X0 = b.X.copy()
+    with pytest.raises(NonFiniteError, match=r"log_likelihood returned \+inf"):
+        b.update(z)
+    assert np.array_equal(b.X, X0) and b.n_updates == 0        # nothing half-applied
+
+
+@pytest.mark.parametrize("member, bad", [
+    ("log_likelihood", lambda inner: lambda z, X: inner.log_likelihood(z, X)[:-1]),   # N - 1
+    ("log_likelihood", lambda inner: lambda z, X: inner.log_likelihood(z, X)[:, None]),
+    ("barrier", lambda inner: lambda X: inner.barrier(X)[:, None]),                   # (N, 1)
+    ("constrain", lambda inner: lambda X: inner.constrain(X)[:, :1]),                 # (N, 1)
+], ids=["ll-short", "ll-column", "barrier-column", "constrain-column"])
+def test_a_member_output_of_the_wrong_shape_is_one_error_naming_it(member, bad):
+    # before: N - 1 likelihoods silently dropped a particle at each update; an (N, 1)
+    # barrier failed in the BCBF's threshold with a ValueError traceback; an (N, 1)
+    # constrain failed in propagate with a broadcasting traceback
+    from beliefcert import simulate
+
+    inner = problems.bumper.Bumper(horizon=0.5)
+    p = _Wrap(inner, **{member: bad(inner)})
+    with pytest.raises(ProblemDefinitionError, match=rf"bumper\.{member} must return an array of shape"):
+        simulate(p, "ref+bcbf", seed=0, n_particles=100)
+
+
+def test_the_batched_training_env_refuses_the_same_outputs():
+    from beliefcert.errors import NonFiniteError
+    from beliefcert.learning.vec_env import BatchedBeliefEnv
+
+    inner = problems.bumper.Bumper()
+    for ll, err in ((lambda z, X: inner.log_likelihood(z, X)[:-1], ProblemDefinitionError),
+                    (lambda z, X: np.full(X.shape[0], np.inf), NonFiniteError)):
+        env = BatchedBeliefEnv(_bumper_with(log_likelihood=ll), 2, n_particles=200)
+        env.seed(0)
+        env.reset()
+        with pytest.raises(err, match="log_likelihood"):
+            for _ in range(50):
+                env.step(np.zeros(2, dtype=np.int64))

@@ -30,7 +30,7 @@ import numpy as np
 from . import particle_stats, resampling, validate
 from .conformal import goal_test, localization_radius, min_samples
 from .errors import InvalidParameterError, NonFiniteError, require_finite
-from .problem import ReachAvoidProblem, em_step
+from .problem import ReachAvoidProblem, em_step, per_particle
 from .spec import declared_dz, roughening
 
 
@@ -65,6 +65,16 @@ def _time_step(dt) -> float:
     if type(dt) is float and 0.0 < dt < math.inf:      # the hot path: one comparison
         return dt
     return validate.real("propagation step dt", dt, lo=0.0, lo_open=True)
+
+
+#: why a log-likelihood of +inf is refused (`ParticleBelief.update`, the batched environment)
+PLUS_INF = ("{}.log_likelihood returned +inf: a log-likelihood is finite or -inf (an impossible "
+            "measurement), and +inf would make every weight NaN")
+
+
+def _barrier(problem, X: np.ndarray) -> np.ndarray:
+    """h of every particle, checked to be one number per particle (`per_particle`)."""
+    return per_particle(problem, "barrier", problem.barrier(X), (X.shape[0],))
 
 
 @dataclass(frozen=True)
@@ -109,7 +119,7 @@ class ParticleBelief:
         self.X = X
         self.rng = rng
         self.track_history = track_history
-        self._h = problem.barrier(X) if track_history else None   # h at the current particles
+        self._h = _barrier(problem, X) if track_history else None   # h at the current particles
         self.xi = self._h.copy() if track_history else np.full(X.shape[0], np.inf)
         self.n_updates = 0
         self.n_recoveries = 0
@@ -170,7 +180,7 @@ class ParticleBelief:
             dt = _time_step(dt)
         self.X = em_step(self.problem, self.X, u, dt, self.rng)
         if self.track_history:
-            self._h = self.problem.barrier(self.X)
+            self._h = _barrier(self.problem, self.X)
             np.minimum(self.xi, self._h, out=self.xi)
 
     def update(self, z) -> UpdateInfo:
@@ -194,11 +204,14 @@ class ParticleBelief:
                 f"measurement z must hold {dz} number(s) ({self.problem.name} measures dz = {dz}), "
                 f"got {z.shape[0]}")
         require_finite("measurement z", z)
-        ll = self.problem.log_likelihood(z, self.X)
+        ll = per_particle(self.problem, "log_likelihood", self.problem.log_likelihood(z, self.X),
+                          (self.X.shape[0],))
         if np.isnan(ll).any():
             raise NonFiniteError(f"{self.problem.name}.log_likelihood returned NaN")
-        self.n_updates += 1
         lmax = float(ll.max())
+        if lmax == math.inf:
+            raise NonFiniteError(PLUS_INF.format(self.problem.name))
+        self.n_updates += 1
         if lmax == -math.inf:
             self.n_recoveries += 1
             if self.track_history:
@@ -211,11 +224,11 @@ class ParticleBelief:
             # roughening (the problem's declaration): jitter the copies apart, then the walls;
             # the history state restarts at h of the jittered particles
             idx = resampling.systematic(w, self.rng)
-            self.X = np.ascontiguousarray(self.problem.constrain(
+            self.X = np.ascontiguousarray(per_particle(self.problem, "constrain", self.problem.constrain(
                 resampling.roughen(np.take(self.X, idx, axis=0), self.roughening, self.rng)),
-                dtype=float)
+                self.X.shape), dtype=float)
             if self.track_history:
-                self._h = self.problem.barrier(self.X)
+                self._h = _barrier(self.problem, self.X)
                 self.xi = self._h.copy()
         elif (self.track_history and isinstance(self._h, np.ndarray) and self._h.dtype == np.float64
                 and self._h.shape == w.shape):

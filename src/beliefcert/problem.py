@@ -345,9 +345,25 @@ def em_step(problem: ReachAvoidProblem, X: np.ndarray, u: np.ndarray, dt: float,
     sig = problem.sigma
     fused = fast_path(problem, "fused_step")
     Z = standard_normal(rng, (X.shape[0], sig.shape[1]))     # numpy's numbers, compiled
-    if fused is not None:
-        return fused(X, u, dt, Z)
-    return generic_step(problem, X, u, dt, Z)
+    Xn = fused(X, u, dt, Z) if fused is not None else generic_step(problem, X, u, dt, Z)
+    return per_particle(problem, "fused_step" if fused is not None else "constrain", Xn, X.shape)
+
+
+def per_particle(problem, member: str, value, shape: tuple):
+    """``value``, what ``problem.<member>`` returned for a set of particles, if it has the
+    shape the library reads it as: (N,) for ``barrier`` and ``log_likelihood`` (one number
+    per particle), (N, n) for ``constrain`` / ``fused_step`` (the particles).  Otherwise
+    `ProblemDefinitionError` naming the member and both shapes: a user's problem can pass
+    `check_problem` on its sample states and still return, on a run's states, an (N, 1)
+    barrier (which failed deep in the filter with a traceback) or N - 1 likelihoods (which
+    silently dropped a particle at every update).  A shape check per call (~0.1 us)."""
+    got = getattr(value, "shape", None)
+    if got != shape:
+        what = f"shape {got}" if got is not None else type(value).__name__
+        raise ProblemDefinitionError(
+            f"{getattr(problem, 'name', type(problem).__name__)}.{member} must return an array "
+            f"of shape {shape} for {shape[0]} particles, got {what}")
+    return value
 
 
 def generic_step(problem: ReachAvoidProblem, X: np.ndarray, u: np.ndarray, dt: float,

@@ -72,7 +72,7 @@ from ..conformal import conformal_rank
 from .. import spec
 from ..errors import InvalidParameterError, NonFiniteError
 from ..geometry_kernel import PARALLEL_MIN as _PARALLEL_MIN
-from ..problem import fast_path, marked_tree_trace
+from ..problem import fast_path, marked_tree_trace, per_particle
 from .qp import solve_safety_qp
 from .options import MAX_GAMMA, MAX_INTERVALS, RefBCBFOptions  # noqa: F401  (re-exported)
 from .types import ControlStack, SafeAction
@@ -552,7 +552,8 @@ class BeliefCBF:
     def _history(self, belief) -> np.ndarray:
         """xi (the scores are rho = -xi); pointwise h(x_t) if the belief keeps no history."""
         if not getattr(belief, "track_history", True):
-            return np.asarray(self.problem.barrier(belief.X), dtype=float)
+            return np.asarray(per_particle(self.problem, "barrier", self.problem.barrier(belief.X),
+                                           (belief.X.shape[0],)), dtype=float)
         xi = np.asarray(belief.xi, dtype=float)
         if np.isnan(xi).any():
             raise NonFiniteError("the history state xi of the belief holds NaN")

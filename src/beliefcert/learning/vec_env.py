@@ -59,12 +59,12 @@ import numpy as np
 from gymnasium.utils import seeding
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
-from ..belief import measurement_dim
+from ..belief import PLUS_INF, measurement_dim
 from ..conformal import conformal_rank, localization_radius
 from ..errors import InvalidParameterError, NonFiniteError, require_finite
 from ..normals import standard_normal
 from ..particle_stats import _scores, compiled_dims
-from ..problem import fast_path
+from ..problem import fast_path, per_particle
 from ..resampling import _systematic_kernel, roughen
 from ..spec import roughening
 from .. import validate
@@ -521,7 +521,7 @@ class BatchedBeliefEnv(VecEnv):
                 if type(ll) is np.ndarray and ll.dtype == np.float64 and ll.shape == (N,):
                     LL[i] = ll
                 else:
-                    slow.append((i, ll))
+                    slow.append((i, per_particle(p, "log_likelihood", ll, (N,))))
         nan_row = np.zeros(B, dtype=np.bool_)
         lmax = np.full(B, -math.inf)
         fast = rows if not slow else np.setdiff1d(rows, [i for i, _ in slow])
@@ -536,6 +536,8 @@ class BatchedBeliefEnv(VecEnv):
                 LL[i] = ll - m
         if nan_row.any():
             raise NonFiniteError(f"{p.name}.log_likelihood returned NaN")
+        if (lmax == math.inf).any():
+            raise NonFiniteError(PLUS_INF.format(p.name))
         active = np.zeros(B, dtype=np.bool_)
         u0 = np.zeros(B)
         for i in rows:
