@@ -72,6 +72,12 @@ PLUS_INF = ("{}.log_likelihood returned +inf: a log-likelihood is finite or -inf
             "measurement), and +inf would make every weight NaN")
 
 
+def wrong_dz(problem, dz: int, got: int) -> InvalidParameterError:
+    """The error of a measurement that does not hold the problem's dz numbers."""
+    return InvalidParameterError(f"measurement z must hold {dz} number(s) ({problem.name} "
+                                 f"measures dz = {dz}), got {got}")
+
+
 def _barrier(problem, X: np.ndarray) -> np.ndarray:
     """h of every particle, checked to be one number per particle (`per_particle`)."""
     return per_particle(problem, "barrier", problem.barrier(X), (X.shape[0],))
@@ -200,9 +206,7 @@ class ParticleBelief:
         if dz is None:
             dz = self._dz = measurement_dim(self.problem)
         if z.shape[0] != dz:
-            raise InvalidParameterError(
-                f"measurement z must hold {dz} number(s) ({self.problem.name} measures dz = {dz}), "
-                f"got {z.shape[0]}")
+            raise wrong_dz(self.problem, dz, z.shape[0])
         require_finite("measurement z", z)
         ll = per_particle(self.problem, "log_likelihood", self.problem.log_likelihood(z, self.X),
                           (self.X.shape[0],))

@@ -224,17 +224,11 @@ def _reproduces_numpy(fill) -> bool:
 def standard_normal(rng: np.random.Generator, size=None, *, out: np.ndarray | None = None):
     """``rng.standard_normal(size)`` (or into ``out``, float64): the same numbers, the same
     generator state afterwards, compiled for numpy's default ``PCG64`` (module docstring)."""
-    if out is None:
-        n = 1 if size is None else math.prod((size,) if np.isscalar(size) else size)
-        if (n < MIN_COMPILED or type(getattr(rng, "bit_generator", None)) is not np.random.PCG64
-                or not compiled_available()):
-            return rng.standard_normal(size)
-        res = np.empty(size if size is not None else ())
-        _compiled_fill(rng, res.reshape(-1))
-        return res if size is not None else float(res)
-    if (out.size < MIN_COMPILED or out.dtype != np.float64 or not out.flags.c_contiguous
-            or type(getattr(rng, "bit_generator", None)) is not np.random.PCG64
+    n = out.size if out is not None else math.prod(np.atleast_1d(size)) if size is not None else 1
+    if (n < MIN_COMPILED or type(getattr(rng, "bit_generator", None)) is not np.random.PCG64
+            or (out is not None and (out.dtype != np.float64 or not out.flags.c_contiguous))
             or not compiled_available()):
-        return rng.standard_normal(out=out)
-    _compiled_fill(rng, out.reshape(-1))
-    return out
+        return rng.standard_normal(size) if out is None else rng.standard_normal(out=out)
+    res = np.empty(size) if out is None else out
+    _compiled_fill(rng, res.reshape(-1))
+    return res

@@ -59,7 +59,7 @@ import numpy as np
 from gymnasium.utils import seeding
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
-from ..belief import PLUS_INF, measurement_dim
+from ..belief import PLUS_INF, measurement_dim, wrong_dz
 from ..conformal import conformal_rank, localization_radius
 from ..errors import InvalidParameterError, NonFiniteError, require_finite
 from ..normals import standard_normal
@@ -480,9 +480,7 @@ class BatchedBeliefEnv(VecEnv):
             for k, i in enumerate(rows.tolist()):
                 z = np.asarray(p.measure(x[i][None], self.rngs[i])[0], dtype=float).ravel()
                 if z.shape[0] != dz:
-                    raise InvalidParameterError(
-                        f"measurement z must hold {dz} number(s) ({p.name} measures dz = "
-                        f"{dz}), got {z.shape[0]}")
+                    raise wrong_dz(p, dz, z.shape[0])
                 Zm[k] = z
         if not np.isfinite(Zm).all():
             require_finite("measurement z", Zm[~np.isfinite(Zm).all(axis=1)][0])

@@ -226,38 +226,36 @@ def _barrier_h_kernel(X, boxes, k, tau, H):
     _h_rows_any(X, boxes, k, tau, H, 0, X.shape[0])
 
 
-@numba.njit(cache=True)
-def _h_serial(X, boxes, k, tau, H):
+@numba.njit(cache=True, inline="always")
+def _h_rows(X, boxes, k, tau, H, lo, hi):
+    """h of rows lo..hi-1: the unrolled body for one or two boxes, else the box loop."""
     nb = boxes.shape[0]
     if nb == 2:
-        _h_rows_2box(X, boxes, k, tau, H, 0, X.shape[0])
+        _h_rows_2box(X, boxes, k, tau, H, lo, hi)
     elif nb == 1:
-        _h_rows_1box(X, boxes, k, tau, H, 0, X.shape[0])
+        _h_rows_1box(X, boxes, k, tau, H, lo, hi)
     else:
-        _h_rows_any(X, boxes, k, tau, H, 0, X.shape[0])
+        _h_rows_any(X, boxes, k, tau, H, lo, hi)
+
+
+@numba.njit(cache=True)
+def _h_serial(X, boxes, k, tau, H):
+    _h_rows(X, boxes, k, tau, H, 0, X.shape[0])
 
 
 @numba.njit(cache=True, parallel=True)
 def _h_parallel(X, boxes, k, tau, H, T):
     """`_h_serial` in T chunks, one per thread (each particle's h alone: the same numbers)."""
     N = X.shape[0]
-    nb = boxes.shape[0]
     for c in numba.prange(T):
-        lo = c * N // T
-        hi = (c + 1) * N // T
-        if nb == 2:
-            _h_rows_2box(X, boxes, k, tau, H, lo, hi)
-        elif nb == 1:
-            _h_rows_1box(X, boxes, k, tau, H, lo, hi)
-        else:
-            _h_rows_any(X, boxes, k, tau, H, lo, hi)
+        _h_rows(X, boxes, k, tau, H, c * N // T, (c + 1) * N // T)
 
 
 #: particle count from which `SpacePlatform.barrier` (h alone: the history state of every
 #: propagation step) runs on all numba threads: the geometry kernels' `PARALLEL_MIN`.  Not
-#: lower: at 8000 particles two threads took 0.16 ms against one thread's 0.26 ms with the
-#: second core idle, but 8.0 ms (median of 300) with another process on it (2026-12-22,
-#: ``pf_step_space_N8000``): the chunk of a descheduled thread waits a time slice.
+#: lower: at 8000 particles two threads took 0.16 ms against one thread's 0.26 ms at load 1.4,
+#: but 8.0 ms (median of 300, ``pf_step_space_N8000``) at load 2.7, with other processes on
+#: the cores (2026-12-22): the chunk of a descheduled thread waits a time slice.
 H_PARALLEL_MIN = _geometry_kernel.PARALLEL_MIN
 
 
