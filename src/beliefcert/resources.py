@@ -156,6 +156,12 @@ def _gb(b: float) -> str:
     return f"{b / 1e9:.2f} GB" if b >= 1e8 else f"{b / 1e6:.1f} MB"
 
 
+def ig_decisions(problem) -> int:
+    """The most IG decisions one episode can hold (``ceil(horizon / ig_period)``, at least 1):
+    what the analyses that keep a record per decision budget their memory by."""
+    return max(1, math.ceil(float(problem.horizon) / float(problem.ig_period)))
+
+
 def require_memory(needed: int, what: str, *, hint: str = "",
                    available: int | None = None) -> None:
     """Raise `InvalidParameterError` if ``needed`` bytes exceed the memory available.

@@ -186,7 +186,7 @@ def _check_memory(problem, episodes: int) -> None:
     ``--episodes 10000000000000`` ran episode after episode towards an out-of-memory kill."""
     from .. import resources
 
-    decisions = max(1, math.ceil(float(problem.horizon) / float(problem.ig_period)))
+    decisions = resources.ig_decisions(problem)
     resources.require_memory(
         episodes * (resources.RESULT_BYTES + decisions * ROW_BYTES),
         f"an admissibility trace of {episodes:,} episodes (up to {decisions:,} decisions each)",

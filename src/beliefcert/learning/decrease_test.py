@@ -113,7 +113,7 @@ def _check_memory(problem, beliefs: int, mc: int, episodes: int | None) -> None:
     N, n = int(problem.n_particles), int(problem.n)
     belief = N * n * 8
     runs = max(2, math.ceil(beliefs / 10)) if episodes is None else int(episodes)
-    decisions = max(1, math.ceil(float(problem.horizon) / float(problem.ig_period)))
+    decisions = resources.ig_decisions(problem)
     pool = runs * decisions * belief
     resources.require_memory(pool + 3 * mc * belief,
                              f"a decrease test of {beliefs:,} beliefs ({runs:,} episodes of up "
